@@ -1,0 +1,206 @@
+"""The `robotd` command. Each sub-command imports only what it needs: `replay` never loads zenoh, gpiozero or
+pyserial, and nothing heavy is imported before the command line has been checked."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+from robotd.errors import EXIT_CANTCREAT, EXIT_OK, EXIT_USAGE, RobotdError
+
+
+def _progress(label: str):
+    """A progress printer for long work: on stderr, only when a person is watching."""
+    if not sys.stderr.isatty():
+        return None
+
+    def show(done: int, total: int) -> None:
+        end = "\n" if done >= total else ""
+        print(f"\r{label} {done}/{total}", end=end, file=sys.stderr, flush=True)
+
+    return show
+
+
+# ---------------------------------------------------------------------------------------------------------------
+def cmd_replay(args: argparse.Namespace) -> int:
+    from robotd.replay import replay
+
+    params = None
+    estimator = args.estimator
+    if args.config is not None:
+        from robotd.config import load
+
+        cfg = load(args.config)
+        params = cfg.estimator.keyframe.params()
+        estimator = estimator or cfg.estimator.name
+    out = Path(args.out)
+    if not out.parent.is_dir():
+        print(f"robotd replay: cannot write {out}: directory {out.parent} does not exist", file=sys.stderr)
+        return EXIT_CANTCREAT
+    summary = replay(Path(args.recording), out, estimator=estimator or "keyframe", params=params,
+                     progress=_progress("frame"))  # fmt: skip
+    print(json.dumps(summary))
+    return EXIT_OK
+
+
+def _floats(text: str, n: int, what: str) -> tuple[float, ...]:
+    try:
+        values = tuple(float(v) for v in text.split(":"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{what} must be {n} numbers separated by ':', not {text!r}") from None
+    if len(values) != n:
+        raise argparse.ArgumentTypeError(f"{what} must be {n} numbers separated by ':', not {text!r}")
+    return values
+
+
+def cmd_simulate(args: argparse.Namespace) -> int:
+    from dataclasses import replace
+
+    from robotd.sim.floor import TEXTURES, Band
+    from robotd.sim.render import Effects
+    from robotd.sim.simulate import TYPICAL_DISTORTION, SimSpec, Slip, simulate
+
+    unknown = [t for t in args.texture.split(",") if t not in TEXTURES]
+    if unknown:
+        print(f"robotd simulate: unknown texture {unknown[0]!r}; choose from {', '.join(TEXTURES)}", file=sys.stderr)
+        return EXIT_USAGE
+    spec = SimSpec(
+        scenario=args.scenario,
+        width=args.width,
+        height=args.height,
+        fps=args.fps,
+        textures=tuple(args.texture.split(",")),
+        seed=args.seed,
+        speed_scale=args.speed_scale,
+        camera_height_m=args.camera_height,
+        pitch_deg=args.pitch_deg,
+        mount_yaw_deg=args.mount_yaw_deg,
+        repetitive=args.repetitive,
+        featureless=tuple(Band(*_floats(b, 2, "--featureless")) for b in args.featureless),
+        slips=tuple(Slip(*_floats(s, 3, "--slip")) for s in args.slip),
+        encoder=not args.no_encoder,
+    )
+    if args.all_effects:
+        spec = spec.with_all_effects()
+    fx = spec.effects
+    spec = replace(
+        spec,
+        distortion=TYPICAL_DISTORTION if args.distortion else spec.distortion,
+        effects=Effects(
+            noise_sigma=args.noise if args.noise is not None else fx.noise_sigma,
+            exposure_s=args.exposure_s if args.exposure_s is not None else fx.exposure_s,
+            vignetting=args.vignetting if args.vignetting is not None else fx.vignetting,
+            gain_jitter=args.gain_jitter if args.gain_jitter is not None else fx.gain_jitter,
+            readout_s=args.readout_s if args.readout_s is not None else fx.readout_s,
+        ),
+        drop_rate=args.drop_rate if args.drop_rate is not None else spec.drop_rate,
+        jitter_s=args.jitter_us * 1e-6 if args.jitter_us is not None else spec.jitter_s,
+    )
+    out = Path(args.out)
+    if out.exists() and any(out.iterdir()) and not args.force:
+        print(f"robotd simulate: {out} exists and is not empty; choose another directory or pass --force",
+              file=sys.stderr)  # fmt: skip
+        return EXIT_CANTCREAT
+    summary = simulate(out, spec, progress=_progress("rendering frame"))
+    print(json.dumps({"recording": str(out), "scenario": spec.scenario, **summary}))
+    return EXIT_OK
+
+
+def cmd_check_config(args: argparse.Namespace) -> int:
+    import yaml
+
+    from robotd.config import load
+
+    cfg = load(args.config)
+    print(yaml.safe_dump(cfg.model_dump(mode="json"), sort_keys=False), end="")
+    return EXIT_OK
+
+
+def cmd_bench(args: argparse.Namespace) -> int:
+    from robotd.bench import main as bench_main
+
+    return bench_main(args)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+def build_parser() -> argparse.ArgumentParser:
+    from robotd.sim.trajectory import SCENARIOS  # pure Python, no image libraries
+
+    p = argparse.ArgumentParser(prog="robotd", description="Optical-flow odometry for a ground robot.")
+    sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    r = sub.add_parser("replay", help="run the estimator over a recording and write its trajectory (TUM)")
+    r.add_argument("recording", metavar="REC", help="a robotd-recording/1 directory")
+    r.add_argument("--out", required=True, metavar="EST.tum", help="where to write the estimated trajectory")
+    r.add_argument("--config", metavar="CFG", help="config.yaml whose estimator section to use")
+    r.add_argument("--no-fusion", action="store_true", help="flow alone (the only mode until fusion lands)")
+    r.add_argument("--estimator", choices=("keyframe", "ksigma", "baseline"), default=None,
+                   help="keyframe (default), ksigma (the ARES paper's method) or baseline (plain OpenCV)")  # fmt: skip
+    r.set_defaults(func=cmd_replay)
+
+    s = sub.add_parser("simulate", help="render a simulated drive as a recording with truth.tum")
+    s.add_argument("out", metavar="OUT", help="directory to write the recording into")
+    s.add_argument("--scenario", required=True, choices=sorted(SCENARIOS))
+    s.add_argument("--width", type=int, default=320)
+    s.add_argument("--height", type=int, default=240)
+    s.add_argument("--fps", type=float, default=120.0)
+    s.add_argument("--texture", default="gravel", help="floor photograph(s), comma-separated (skimage.data)")
+    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--speed-scale", type=float, default=1.0, help="scale every speed of the scenario")
+    s.add_argument("--camera-height", type=float, default=0.20, metavar="M")
+    s.add_argument("--pitch-deg", type=float, default=0.0, help="camera tilted forward (≤ 25° is realistic)")
+    s.add_argument("--mount-yaw-deg", type=float, default=0.0)
+    s.add_argument("--all-effects", action="store_true", help="every effect on at realistic levels")
+    s.add_argument("--distortion", action="store_true", help="a typical wide-lens barrel distortion")
+    s.add_argument("--noise", type=float, metavar="SIGMA", help="sensor read noise in grey levels")
+    s.add_argument("--exposure-s", type=float, help="exposure time, for motion blur")
+    s.add_argument("--vignetting", type=float, metavar="0..1", help="vignetting and LED hot spot strength")
+    s.add_argument("--gain-jitter", type=float, metavar="REL", help="std of frame-to-frame gain changes")
+    s.add_argument("--readout-s", type=float, help="rolling-shutter readout time, top to bottom row")
+    s.add_argument("--drop-rate", type=float, metavar="P", help="probability that a frame is dropped")
+    s.add_argument("--jitter-us", type=float, help="std of timestamp jitter in microseconds")
+    s.add_argument("--repetitive", action="store_true", help="one tile repeated: a tiled floor")
+    s.add_argument("--featureless", action="append", default=[], metavar="X0:X1",
+                   help="plain floor between world x0 and x1 metres (repeatable)")  # fmt: skip
+    s.add_argument("--slip", action="append", default=[], metavar="S0:S1:EXTRA",
+                   help="the wheel turns EXTRA m more than the floor between distances S0 and S1 (repeatable)")  # fmt: skip
+    s.add_argument("--no-encoder", action="store_true", help="write no encoder.csv")
+    s.add_argument("--force", action="store_true", help="write into a non-empty OUT")
+    s.set_defaults(func=cmd_simulate)
+
+    c = sub.add_parser("check-config", help="validate a config file and print the effective configuration")
+    c.add_argument("config", metavar="FILE")
+    c.set_defaults(func=cmd_check_config)
+
+    b = sub.add_parser("bench", help="speed and accuracy of the estimators on simulated drives")
+    b.add_argument("--quick", action="store_true", help="fewer, shorter drives (a smoke run)")
+    b.add_argument("--workdir", default=None, help="keep the simulated recordings here (default: a temp dir)")
+    b.add_argument("--markdown", action="store_true", help="print the table as Markdown")
+    b.set_defaults(func=cmd_bench)
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as e:  # argparse has printed its message
+        return EXIT_USAGE if e.code not in (0, None) else EXIT_OK
+    try:
+        return args.func(args)
+    except RobotdError as e:
+        print(f"robotd {args.command}: {e}", file=sys.stderr)
+        return e.exit_code
+    except argparse.ArgumentTypeError as e:
+        print(f"robotd {args.command}: {e}", file=sys.stderr)
+        return EXIT_USAGE
+    except KeyboardInterrupt:
+        print(f"robotd {args.command}: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

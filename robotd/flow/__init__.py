@@ -1,0 +1,24 @@
+"""Flow estimators: the default keyframe LK + SE(2) method, the paper's ksigma method, a plain OpenCV baseline."""
+
+from __future__ import annotations
+
+from robotd.flow.base import FlowEstimator, FlowStep
+from robotd.flow.keyframe import KeyframeFlow, KeyframeParams
+from robotd.flow.meanflow import BASELINE, KSIGMA, MeanFlow
+from robotd.geometry import CameraModel
+
+ESTIMATORS = ("keyframe", "ksigma", "baseline")
+
+
+def make_estimator(name: str, camera: CameraModel, params: KeyframeParams | None = None) -> FlowEstimator:
+    """The estimator called `name` for this camera."""
+    if name == "keyframe":
+        return KeyframeFlow(camera, params)
+    if name == "ksigma":
+        return MeanFlow(camera, KSIGMA, "ksigma")
+    if name == "baseline":
+        return MeanFlow(camera, BASELINE, "baseline")
+    raise ValueError(f"unknown estimator {name!r}; choose from {', '.join(ESTIMATORS)}")
+
+
+__all__ = ["ESTIMATORS", "FlowEstimator", "FlowStep", "KeyframeFlow", "KeyframeParams", "make_estimator"]

@@ -1,0 +1,303 @@
+"""The default estimator: keyframe-anchored pyramidal Lucas–Kanade with robust SE(2) motion on the floor.
+
+Each keyframe's Shi-Tomasi features are tracked from the keyframe image straight into every new frame (not
+frame to frame), with the previous solution as the initial guess, so a frame's error does not carry into the
+next: drift grows once per keyframe. A forward–backward check drops unreliable tracks; tracked pixels become
+floor points through the full camera model, get moved to the middle-row time when the shutter rolls, and a
+RANSAC + least-squares fit gives the planar motion since the keyframe with its covariance. A new keyframe is
+taken when the overlap, the inliers or the rotation run out.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from robotd.flow.base import FlowStep, Pose2
+from robotd.flow.flatfield import FlatField
+from robotd.flow.motion import RigidRansac
+from robotd.geometry import CameraModel, between, compose, compose_jacobians
+
+ZERO3 = np.zeros((3, 3))
+
+
+@dataclass(frozen=True)
+class KeyframeParams:
+    max_features: int = 48
+    min_inliers: int = 10  # a frame with fewer consistent tracks gives no measurement
+    renew_below: float = 0.55  # new keyframe when inliers fall below this share of its features…
+    renew_min: int = 16  # …or below this count
+    max_keyframe_yaw_rad: float = 0.15  # LK windows do not rotate: renew before the templates turn too far
+    window_px: int = 9
+    quality_level: float = 0.01
+    min_distance_frac: float = 0.035  # of the image width, between features
+    fb_threshold_px: float = 0.3  # forward–backward disagreement that rejects a track
+    ransac_threshold_px: float = 0.8
+    recovery_levels: int = 3  # pyramid levels when tracking from the prediction fails
+    lk_iterations: int = 12
+    lk_epsilon_px: float = 0.01
+    sigma_floor_px: float = 0.03  # the smallest per-point noise the covariance will assume
+    footprint_ratio: float = 1.6  # detect only where a pixel covers at most this × the finest footprint
+    detect_retry_frames: int = 4  # on a featureless floor, look for features only every this many frames
+    velocity_smoothing: float = 0.3  # weight of the old velocity in the per-frame update
+    flat_field: bool = True  # divide out the fixed illumination pattern (LED hot spot, vignetting)
+
+
+def floor_sight_mask(camera: CameraModel, scale: int, border_px: int, footprint_ratio: float) -> np.ndarray:
+    """uint8 mask (at 1/scale resolution) of pixels that see the floor finely and sit away from the border."""
+    h, w = camera.height // scale, camera.width // scale
+    v, u = np.mgrid[0:h, 0:w].astype(np.float64)
+    centres = np.column_stack([(u.ravel() + 0.5) * scale - 0.5, (v.ravel() + 0.5) * scale - 0.5])
+    p0 = camera.pixel_to_floor(centres)
+    p1 = camera.pixel_to_floor(centres + (1.0, 0.0))
+    p2 = camera.pixel_to_floor(centres + (0.0, 1.0))
+    foot = np.sqrt(np.abs((p1[:, 0] - p0[:, 0]) * (p2[:, 1] - p0[:, 1]) - (p1[:, 1] - p0[:, 1]) * (p2[:, 0] - p0[:, 0])))
+    ok = np.isfinite(foot)
+    finest = np.nanmin(foot[ok]) if ok.any() else 1.0
+    ok &= foot <= footprint_ratio * finest
+    mask = ok.reshape(h, w).astype(np.uint8) * 255
+    b = int(math.ceil(border_px / scale))
+    mask[:b, :] = 0
+    mask[-b:, :] = 0
+    mask[:, :b] = 0
+    mask[:, -b:] = 0
+    return mask
+
+
+class KeyframeFlow:
+    """Pure estimator: step(frame, t_ns) → FlowStep. No hardware, threads or I/O."""
+
+    name = "keyframe"
+
+    def __init__(self, camera: CameraModel, params: KeyframeParams | None = None, *, seed: int = 0) -> None:
+        self.camera = camera
+        self.p = p = params or KeyframeParams()
+        self._mpp = camera.metres_per_pixel()
+        self._win = (p.window_px, p.window_px)
+        self._crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, p.lk_iterations, p.lk_epsilon_px)
+        self._margin = p.window_px // 2 + 2
+        # Detect on a half-size image above 400 px: Shi-Tomasi costs ~4× less and LK refines at full size.
+        self._scale = 2 if camera.width > 400 else 1
+        self._mask = floor_sight_mask(camera, self._scale, self._margin + 2, p.footprint_ratio)
+        self._ransac = RigidRansac(seed=seed)
+        self._seed = seed
+        self._flat = FlatField(camera.width, camera.height) if p.flat_field else None
+        self.reset()
+
+    # ---------------------------------------------------------------------------------------------------------
+    def reset(self) -> None:
+        self._kf_img: np.ndarray | None = None
+        self._kf_pts = np.empty((0, 2), np.float32)
+        self._kf_floor = np.empty((0, 2))
+        self._kf_pose: Pose2 = (0.0, 0.0, 0.0)
+        self._kf_cov = ZERO3.copy()
+        self._pts = np.empty((0, 2), np.float32)  # latest position of each keyframe feature
+        self._pts_vel = np.empty((0, 2), np.float32)  # its pixel velocity, px/s
+        self._alive = np.empty(0, bool)
+        self._rel: Pose2 = (0.0, 0.0, 0.0)  # current pose in the keyframe
+        self._rel_cov = ZERO3.copy()
+        self._pose: Pose2 = (0.0, 0.0, 0.0)
+        self._cov = ZERO3.copy()
+        self._vel: Pose2 = (0.0, 0.0, 0.0)
+        self._t_ns: int | None = None
+        self._detect_wait = 0
+        self._ransac = RigidRansac(seed=self._seed)
+        if self._flat is not None:
+            self._flat.reset()
+
+    # ---------------------------------------------------------------------------------------------------------
+    def _detect(self, frame: np.ndarray) -> np.ndarray:
+        """Shi-Tomasi corners where the floor is seen best, preferring the side new floor comes from."""
+        p, s = self.p, self._scale
+        img = cv2.resize(frame, (frame.shape[1] // s, frame.shape[0] // s), interpolation=cv2.INTER_AREA) if s > 1 else frame
+        mask = self._mask
+        flow = self._pixel_flow_direction()
+        if flow is not None:
+            # Floor enters the image against the flow: corners there stay in view longest.
+            h, w = mask.shape
+            v, u = np.ogrid[0:h, 0:w]
+            along = (u - w / 2) * flow[0] + (v - h / 2) * flow[1]
+            mask = np.where(along < 0.15 * max(h, w), mask, 0).astype(np.uint8)
+        corners = cv2.goodFeaturesToTrack(
+            img,
+            maxCorners=p.max_features,
+            qualityLevel=p.quality_level,
+            minDistance=max(2.0, p.min_distance_frac * frame.shape[1] / s),
+            mask=mask,
+            blockSize=3,
+        )
+        if corners is None:
+            return np.empty((0, 2), np.float32)
+        pts = corners.reshape(-1, 2)
+        if s > 1:
+            pts = (pts + 0.5) * s - 0.5
+        return pts.astype(np.float32)
+
+    def _pixel_flow_direction(self) -> np.ndarray | None:
+        if not self._alive.any():
+            return None
+        v = self._pts_vel[self._alive].mean(axis=0)
+        n = float(np.hypot(v[0], v[1]))
+        # Below ~2 px/s the direction means little (standing, or turning on the spot).
+        return v / n if n > 2.0 else None
+
+    def _to_mid_row_time(self, pixels: np.ndarray, floor: np.ndarray, vel: Pose2) -> np.ndarray:
+        """Moves floor points seen by rolling-shutter rows to where they were at the frame's (middle-row) time."""
+        if self.camera.readout_s == 0.0:
+            return floor
+        dt = self.camera.row_time_offsets_s(pixels[:, 1])
+        vx, vy, w = vel
+        out = floor.copy()
+        out[:, 0] += dt * (vx - w * floor[:, 1])
+        out[:, 1] += dt * (vy + w * floor[:, 0])
+        return out
+
+    def _new_keyframe(self, frame: np.ndarray) -> None:
+        self._kf_pose, self._kf_cov = self._pose, self._cov
+        self._rel, self._rel_cov = (0.0, 0.0, 0.0), ZERO3.copy()
+        pts = self._detect(frame)
+        # Frames may be views of a ring buffer that is about to be overwritten; a corrected frame is our own.
+        self._kf_img = frame if self._flat is not None else frame.copy()
+        self._kf_pts = pts
+        floor = self.camera.pixel_to_floor(pts)
+        self._kf_floor = self._to_mid_row_time(pts, floor, self._vel)
+        self._pts = pts.copy()
+        self._alive = np.isfinite(self._kf_floor[:, 0])
+        # Predicted pixel velocity of each new feature from the body velocity (handles rotation and distortion).
+        vx, vy, w = self._vel
+        if len(pts) and (abs(vx) + abs(vy) + abs(w)) > 0:
+            eps = 0.01
+            moved = floor - eps * np.column_stack([vx - w * floor[:, 1], vy + w * floor[:, 0]])
+            self._pts_vel = ((self.camera.floor_to_pixel(moved) - pts) / eps).astype(np.float32)
+        else:
+            self._pts_vel = np.zeros_like(pts)
+        self._detect_wait = 0 if len(pts) >= self.p.min_inliers else self.p.detect_retry_frames
+
+    def _track(self, frame: np.ndarray, idx: np.ndarray, guess: np.ndarray, levels: int) -> tuple[np.ndarray, np.ndarray]:
+        p0 = self._kf_pts[idx]
+        flags = cv2.OPTFLOW_USE_INITIAL_FLOW
+        p1, st1, _ = cv2.calcOpticalFlowPyrLK(
+            self._kf_img, frame, p0, guess.copy(), winSize=self._win, maxLevel=levels, criteria=self._crit, flags=flags
+        )
+        back, st2, _ = cv2.calcOpticalFlowPyrLK(
+            frame, self._kf_img, p1, p0.copy(), winSize=self._win, maxLevel=levels, criteria=self._crit, flags=flags
+        )
+        fb = np.abs(back - p0).max(axis=1)
+        m = self._margin
+        h, w = frame.shape
+        good = (
+            (st1.ravel() == 1)
+            & (st2.ravel() == 1)
+            & (fb < self.p.fb_threshold_px)
+            & (p1[:, 0] >= m)
+            & (p1[:, 1] >= m)
+            & (p1[:, 0] <= w - 1 - m)
+            & (p1[:, 1] <= h - 1 - m)
+        )
+        return p1, good
+
+    # ---------------------------------------------------------------------------------------------------------
+    def step(self, frame: np.ndarray, t_ns: int) -> FlowStep:
+        if self._flat is not None:
+            frame = self._flat.correct(frame)  # a new array, so the keyframe may keep it without a copy
+        if self._kf_img is None or self._t_ns is None:
+            self._t_ns = t_ns
+            self._new_keyframe(frame)
+            return FlowStep(t_ns, self._pose, ZERO3.copy(), (0.0, 0.0, 0.0), ZERO3.copy(), self._vel, 0.0, False)
+        dt = (t_ns - self._t_ns) * 1e-9
+        self._t_ns = t_ns
+        p = self.p
+        prev_rel, prev_rel_cov = self._rel, self._rel_cov
+        vx, vy, wz = self._vel
+        predicted = compose(prev_rel, (vx * dt, vy * dt, wz * dt))
+
+        fit, tracked = self._measure(frame, dt, predicted)
+        if fit is not None:
+            self._rel, self._rel_cov = fit.motion, fit.cov
+            inliers = int(np.count_nonzero(fit.inliers))
+            valid = True
+            quality = self._quality(inliers, tracked, fit.rms_m)
+        else:
+            # No measurement: carry on at the last velocity, with growing uncertainty.
+            self._rel = predicted
+            lin = (0.2 * abs(vx) * dt + 1e-4) ** 2
+            self._rel_cov = prev_rel_cov + np.diag([lin, lin, (0.01 + 0.2 * abs(wz)) ** 2 * dt])
+            valid, inliers, quality = False, 0, 0.0
+
+        ja, jb = compose_jacobians(self._kf_pose, self._rel)
+        self._pose = compose(self._kf_pose, self._rel)
+        self._cov = ja @ self._kf_cov @ ja.T + jb @ self._rel_cov @ jb.T
+        delta = between(prev_rel, self._rel)
+        c, s = math.cos(prev_rel[2]), math.sin(prev_rel[2])
+        rot = np.array([[c, s, 0.0], [-s, c, 0.0], [0.0, 0.0, 1.0]])
+        # Both ends of the increment carry keyframe noise; adding them is the conservative bound.
+        delta_cov = rot @ (self._rel_cov + (prev_rel_cov if valid else ZERO3)) @ rot.T
+        if valid and dt > 0:
+            a = p.velocity_smoothing
+            self._vel = (
+                a * vx + (1 - a) * delta[0] / dt,
+                a * vy + (1 - a) * delta[1] / dt,
+                a * wz + (1 - a) * delta[2] / dt,
+            )
+
+        renew = (
+            not valid
+            or inliers < max(p.renew_min, p.renew_below * len(self._kf_pts))
+            or abs(self._rel[2]) > p.max_keyframe_yaw_rad
+        )
+        became_keyframe = False
+        if renew:
+            if self._detect_wait > 0 and not valid:
+                self._detect_wait -= 1  # featureless floor: do not pay for a detection every frame
+            else:
+                self._new_keyframe(frame)
+                became_keyframe = True
+        return FlowStep(
+            t_ns, self._pose, self._cov, delta, delta_cov, self._vel, quality, valid, tracked, inliers, became_keyframe
+        )
+
+    def _measure(self, frame: np.ndarray, dt: float, predicted: Pose2):
+        """Tracks the keyframe's live features into frame and fits the motion; (fit or None, tracked count)."""
+        p = self.p
+        if not self._alive.any():
+            return None, 0
+        guess = self._pts + self._pts_vel * dt
+        m = self._margin
+        h, w = frame.shape
+        gx, gy = guess[:, 0], guess[:, 1]
+        inside = (gx >= m) & (gy >= m) & (gx <= w - 1 - m) & (gy <= h - 1 - m)
+        idx = np.flatnonzero(self._alive & inside)
+        if len(idx) < p.min_inliers:
+            self._alive[:] = False
+            return None, 0
+        g = guess[idx]
+        p1, good = self._track(frame, idx, g, 0)
+        if np.count_nonzero(good) < p.min_inliers:
+            p1, good = self._track(frame, idx, g, p.recovery_levels)
+        ig, p1g = idx[good], p1[good]
+        tracked = len(ig)
+        fit = None
+        if tracked >= p.min_inliers:
+            b = self._to_mid_row_time(p1g, self.camera.pixel_to_floor(p1g), self._vel)
+            fit = self._ransac.fit(
+                self._kf_floor[ig], b, p.ransac_threshold_px * self._mpp, p.sigma_floor_px * self._mpp, guess=predicted
+            )
+        if fit is None or np.count_nonzero(fit.inliers) < p.min_inliers:
+            self._alive[:] = False
+            return None, tracked
+        # Inlier tracks live on, with their pixel velocity for the next prediction; the rest are dropped.
+        keep, new_pos = ig[fit.inliers], p1g[fit.inliers]
+        self._pts_vel[keep] = (new_pos - self._pts[keep]) / max(dt, 1e-6)
+        self._pts[keep] = new_pos
+        self._alive[:] = False
+        self._alive[keep] = True
+        return fit, tracked
+
+    def _quality(self, inliers: int, tracked: int, rms_m: float) -> float:
+        rms_px = rms_m / self._mpp
+        count = min(1.0, inliers / 24.0)
+        share = inliers / max(tracked, 1)
+        return float(count * share / (1.0 + (rms_px / 0.25) ** 2))

@@ -1,0 +1,214 @@
+"""SE(2) helpers and the camera model that turns a pixel into a point on the floor.
+
+Frames (see ARCHITECTURE.md): the base frame has x forward, y left, z up, origin at the rear-axle centre on the
+floor. The camera frame is OpenCV's: x to the right of the image, y down the image, z along the optical axis.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+# ---------------------------------------------------------------------------------------------------------------
+# SE(2): a pose or motion is (x, y, yaw); compose(a, b) is "b expressed in a's frame, then a".
+
+
+def wrap_angle(a: float) -> float:
+    """Angle folded into [-pi, pi)."""
+    return (a + math.pi) % (2.0 * math.pi) - math.pi
+
+
+def compose(a: tuple[float, float, float], b: tuple[float, float, float]) -> tuple[float, float, float]:
+    """a ⊕ b: the pose b, given in the frame of pose a, expressed in a's parent frame."""
+    ax, ay, ath = a
+    c, s = math.cos(ath), math.sin(ath)
+    return (ax + c * b[0] - s * b[1], ay + s * b[0] + c * b[1], wrap_angle(ath + b[2]))
+
+
+def inverse(a: tuple[float, float, float]) -> tuple[float, float, float]:
+    """The pose that undoes a: compose(a, inverse(a)) is the identity."""
+    ax, ay, ath = a
+    c, s = math.cos(ath), math.sin(ath)
+    return (-c * ax - s * ay, s * ax - c * ay, wrap_angle(-ath))
+
+
+def between(a: tuple[float, float, float], b: tuple[float, float, float]) -> tuple[float, float, float]:
+    """The motion from a to b, in a's frame: compose(a, between(a, b)) == b."""
+    return compose(inverse(a), b)
+
+
+def compose_jacobians(a: tuple[float, float, float], b: tuple[float, float, float]) -> tuple[np.ndarray, np.ndarray]:
+    """Jacobians of compose(a, b) with respect to a and to b, for covariance propagation."""
+    _, _, ath = a
+    c, s = math.cos(ath), math.sin(ath)
+    ja = np.array([[1.0, 0.0, -s * b[0] - c * b[1]], [0.0, 1.0, c * b[0] - s * b[1]], [0.0, 0.0, 1.0]])
+    jb = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    return ja, jb
+
+
+def yaw_to_quaternion(yaw: float) -> tuple[float, float, float, float]:
+    """(qx, qy, qz, qw) of a rotation by yaw about z."""
+    return (0.0, 0.0, math.sin(yaw / 2.0), math.cos(yaw / 2.0))
+
+
+def quaternion_to_yaw(qx: float, qy: float, qz: float, qw: float) -> float:
+    """The yaw of a quaternion (its rotation about z; roll and pitch are ignored)."""
+    return math.atan2(2.0 * (qw * qz + qx * qy), 1.0 - 2.0 * (qy * qy + qz * qz))
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Camera
+
+# Iterate the undistortion to convergence: OpenCV's default of 5 fixed iterations leaves errors in the corners.
+_UNDISTORT_CRITERIA = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 20, 1e-9)
+
+
+def _undistort(pts: np.ndarray, k: np.ndarray, d: np.ndarray, r: np.ndarray | None) -> np.ndarray:
+    """Undistorted normalised points, mapped through r (any 3×3, with the perspective division) if given."""
+    if hasattr(cv2, "undistortPointsIter"):  # OpenCV 4.x
+        return cv2.undistortPointsIter(pts, k, d, r, None, _UNDISTORT_CRITERIA)
+    return cv2.undistortPoints(pts, k, d, None, r, None, _UNDISTORT_CRITERIA)  # OpenCV 5.x
+
+
+def _image_border(width: int, height: int, step: int = 8) -> np.ndarray:
+    """Pixels along the edge of the image, where a tilted camera first sees above the horizon."""
+    u = np.arange(0, width, step, dtype=np.float64)
+    v = np.arange(0, height, step, dtype=np.float64)
+    top = np.column_stack([u, np.zeros_like(u)])
+    bottom = np.column_stack([u, np.full_like(u, height - 1)])
+    left = np.column_stack([np.zeros_like(v), v])
+    right = np.column_stack([np.full_like(v, width - 1), v])
+    return np.vstack([top, bottom, left, right, [[width - 1, height - 1]]])
+
+
+@dataclass(frozen=True)
+class Intrinsics:
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+
+
+@dataclass(frozen=True)
+class Mount:
+    """Where the camera sits on the base: optical centre and orientation (ARCHITECTURE.md conventions)."""
+
+    x_m: float = 0.0
+    y_m: float = 0.0
+    height_m: float = 0.2
+    pitch_rad: float = 0.0
+    yaw_rad: float = 0.0
+
+
+def mount_rotation(mount: Mount) -> np.ndarray:
+    """R such that a direction in the camera frame d_cam maps to R @ d_cam in the base frame."""
+    # Looking straight down, top of the image forward, right of the image to the robot's right:
+    # x_cam = -y_base, y_cam = -x_base, z_cam = -z_base.
+    down = np.array([[0.0, -1.0, 0.0], [-1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
+    # Positive pitch tilts the optical axis forward: a rotation about base y by -pitch.
+    cp, sp = math.cos(-mount.pitch_rad), math.sin(-mount.pitch_rad)
+    pitch = np.array([[cp, 0.0, sp], [0.0, 1.0, 0.0], [-sp, 0.0, cp]])
+    cy, sy = math.cos(mount.yaw_rad), math.sin(mount.yaw_rad)
+    yaw = np.array([[cy, -sy, 0.0], [sy, cy, 0.0], [0.0, 0.0, 1.0]])
+    return yaw @ pitch @ down
+
+
+@dataclass(frozen=True)
+class CameraModel:
+    """A pinhole camera with OpenCV distortion on a known mount above a flat floor."""
+
+    width: int
+    height: int
+    intrinsics: Intrinsics
+    mount: Mount
+    distortion: tuple[float, ...] = (0.0, 0.0, 0.0, 0.0, 0.0)
+    readout_s: float = 0.0
+    _k: np.ndarray = field(init=False, repr=False, compare=False)
+    _d: np.ndarray = field(init=False, repr=False, compare=False)
+    _r: np.ndarray = field(init=False, repr=False, compare=False)
+    _has_distortion: bool = field(init=False, repr=False, compare=False)
+    _floor_h: np.ndarray = field(init=False, repr=False, compare=False)
+    _floor_h_pix: np.ndarray = field(init=False, repr=False, compare=False)
+    _whole_image_sees_floor: bool = field(init=False, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        i = self.intrinsics
+        object.__setattr__(self, "_k", np.array([[i.fx, 0.0, i.cx], [0.0, i.fy, i.cy], [0.0, 0.0, 1.0]]))
+        object.__setattr__(self, "_d", np.asarray(self.distortion, dtype=np.float64))
+        object.__setattr__(self, "_r", mount_rotation(self.mount))
+        object.__setattr__(self, "_has_distortion", bool(np.any(self._d != 0.0)))
+        h = self._floor_homography()
+        object.__setattr__(self, "_floor_h", h)
+        object.__setattr__(self, "_floor_h_pix", h @ np.linalg.inv(self._k))
+        object.__setattr__(self, "_whole_image_sees_floor", True)
+        border = _image_border(self.width, self.height)
+        dz = self._r[2] @ np.column_stack([self.normalized(border), np.ones(len(border))]).T
+        object.__setattr__(self, "_whole_image_sees_floor", bool(np.all(dz < -1e-6)))
+
+    @property
+    def camera_matrix(self) -> np.ndarray:
+        return self._k
+
+    @property
+    def distorted(self) -> bool:
+        return self._has_distortion
+
+    def normalized(self, pixels: np.ndarray) -> np.ndarray:
+        """Undistorted normalised image coordinates (N, 2) of pixels (N, 2)."""
+        pts = np.asarray(pixels, dtype=np.float64).reshape(-1, 1, 2)
+        if not self._has_distortion:
+            i = self.intrinsics
+            return (pts.reshape(-1, 2) - (i.cx, i.cy)) / (i.fx, i.fy)
+        return _undistort(pts, self._k, self._d, None).reshape(-1, 2)
+
+    def pixel_to_floor(self, pixels: np.ndarray) -> np.ndarray:
+        """Floor points (N, 2) in the base frame seen at pixels (N, 2); NaN where a ray misses the floor."""
+        pts = np.asarray(pixels, dtype=np.float64).reshape(-1, 1, 2)
+        # One OpenCV call: undistort, then the homography from the normalised image plane to the floor.
+        if self._has_distortion:
+            out = _undistort(pts, self._k, self._d, self._floor_h).reshape(-1, 2)
+        else:
+            out = cv2.perspectiveTransform(pts, self._floor_h_pix).reshape(-1, 2)
+        if not self._whole_image_sees_floor:
+            r = self._r
+            n = self.normalized(pts)
+            dz = r[2, 0] * n[:, 0] + r[2, 1] * n[:, 1] + r[2, 2]
+            out[dz >= -1e-9] = np.nan
+        return out
+
+    def _floor_homography(self) -> np.ndarray:
+        """H with floor ∝ H·(xn, yn, 1): the ray c + s·R·(xn, yn, 1) meets z = 0 where s = -height / d_z."""
+        r, m = self._r, self.mount
+        return np.array(
+            [
+                m.x_m * r[2] - m.height_m * r[0],
+                m.y_m * r[2] - m.height_m * r[1],
+                r[2],
+            ]
+        )
+
+    def floor_to_pixel(self, points: np.ndarray) -> np.ndarray:
+        """Pixels (N, 2) at which floor points (N, 2) of the base frame appear (distortion applied)."""
+        p = np.asarray(points, dtype=np.float64).reshape(-1, 2)
+        world = np.column_stack([p, np.zeros(len(p))])
+        centre = np.array([self.mount.x_m, self.mount.y_m, self.mount.height_m])
+        cam = (world - centre) @ self._r  # R^T (p - c), row-wise
+        rvec = np.zeros(3)
+        pix, _ = cv2.projectPoints(cam.reshape(-1, 1, 3), rvec, rvec, self._k, self._d)
+        return pix.reshape(-1, 2)
+
+    def metres_per_pixel(self, pixel: tuple[float, float] | None = None) -> float:
+        """Floor distance covered by one pixel step at a pixel (default: the principal point)."""
+        i = self.intrinsics
+        u, v = pixel if pixel is not None else (i.cx, i.cy)
+        p = self.pixel_to_floor(np.array([[u, v], [u + 1.0, v], [u, v + 1.0]]))
+        return float(0.5 * (np.linalg.norm(p[1] - p[0]) + np.linalg.norm(p[2] - p[0])))
+
+    def row_time_offsets_s(self, rows: np.ndarray) -> np.ndarray:
+        """Capture time of image rows relative to the frame's timestamp (the middle row), in seconds."""
+        if self.readout_s == 0.0 or self.height < 2:
+            return np.zeros(np.shape(rows))
+        return (np.asarray(rows, dtype=np.float64) / (self.height - 1) - 0.5) * self.readout_s

@@ -1,0 +1,347 @@
+"""The robotd-recording/1 format: a directory with recording.yaml, frames.npy, frames.csv and optionally
+encoder.csv and truth.tum. See the README for the exact layout.
+
+The reader checks everything it can before any frame is used and reports the first problem as one sentence
+naming the file; the writer appends frames so that long drives never sit in memory.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import yaml
+
+from robotd.errors import RecordingError, RecordingMissing
+from robotd.geometry import CameraModel, Intrinsics, Mount
+from robotd.tum import Trajectory, read_tum
+
+FORMAT = "robotd-recording/1"
+NPY_HEADER_BYTES = 128  # fixed, so the frame count can be rewritten in place while appending
+
+
+@dataclass(frozen=True)
+class EncoderInfo:
+    counts_per_rev: int = 128
+    wheel_diameter_m: float = 0.058
+
+    @property
+    def metres_per_count(self) -> float:
+        return math.pi * self.wheel_diameter_m / self.counts_per_rev
+
+
+@dataclass(frozen=True)
+class EncoderStream:
+    """Encoder samples: t_ns (M,) int64 and the absolute positions as read, (M,) int64."""
+
+    t_ns: np.ndarray
+    position: np.ndarray
+    info: EncoderInfo
+
+    def unwrapped_counts(self) -> np.ndarray:
+        """Signed cumulative counts from the first sample; steps are taken the short way round."""
+        cpr = self.info.counts_per_rev
+        step = np.diff(self.position)
+        step = (step + cpr // 2) % cpr - cpr // 2
+        return np.concatenate([[0], np.cumsum(step)])
+
+    def distance_m(self) -> np.ndarray:
+        return self.unwrapped_counts() * self.info.metres_per_count
+
+
+@dataclass(frozen=True)
+class Recording:
+    path: Path
+    camera: CameraModel
+    fps: float
+    frames: np.ndarray  # (N, H, W) uint8, memory-mapped
+    t_ns: np.ndarray  # (N,) int64
+    encoder: EncoderStream | None
+    truth: Trajectory | None
+    metadata: dict[str, Any]
+
+    def __len__(self) -> int:
+        return len(self.t_ns)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Reading
+
+
+def _fail(path: Path, problem: str) -> RecordingError:
+    return RecordingError(f"{path}: {problem}")
+
+
+def _number(path: Path, section: dict, key: str, where: str, default: float | None = None) -> float:
+    if key not in section:
+        if default is not None:
+            return default
+        raise _fail(path, f"{where}.{key} is missing")
+    value = section[key]
+    if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
+        raise _fail(path, f"{where}.{key} must be a finite number, not {value!r}")
+    return float(value)
+
+
+def _mapping(path: Path, doc: dict, key: str, where: str) -> dict:
+    value = doc.get(key)
+    if not isinstance(value, dict):
+        raise _fail(path, f"{where}{key} must be a mapping" if key in doc else f"{where}{key} is missing")
+    return value
+
+
+def camera_from_yaml(path: Path, cam: dict) -> tuple[CameraModel, float]:
+    """The CameraModel and nominal fps of a recording.yaml `camera:` section."""
+    width = _number(path, cam, "width", "camera")
+    height = _number(path, cam, "height", "camera")
+    if width != int(width) or height != int(height) or width < 8 or height < 8:
+        raise _fail(path, f"camera.width and camera.height must be whole numbers ≥ 8, not {width} × {height}")
+    fps = _number(path, cam, "fps", "camera")
+    readout = _number(path, cam, "readout_s", "camera", default=0.0)
+    if fps <= 0 or readout < 0:
+        raise _fail(path, "camera.fps must be > 0 and camera.readout_s ≥ 0")
+    intr = _mapping(path, cam, "intrinsics", "camera.")
+    fx, fy, cx, cy = (_number(path, intr, k, "camera.intrinsics") for k in ("fx", "fy", "cx", "cy"))
+    if fx <= 0 or fy <= 0:
+        raise _fail(path, "camera.intrinsics fx and fy must be > 0")
+    dist = cam.get("distortion", [0.0] * 5)
+    if (
+        not isinstance(dist, list)
+        or len(dist) not in (4, 5, 8)
+        or not all(isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v) for v in dist)
+    ):
+        raise _fail(path, f"camera.distortion must be a list of 4, 5 or 8 numbers (k1, k2, p1, p2[, k3…]), not {dist!r}")
+    m = _mapping(path, cam, "mount", "camera.")
+    mount = Mount(
+        x_m=_number(path, m, "x_m", "camera.mount", 0.0),
+        y_m=_number(path, m, "y_m", "camera.mount", 0.0),
+        height_m=_number(path, m, "height_m", "camera.mount"),
+        pitch_rad=_number(path, m, "pitch_rad", "camera.mount", 0.0),
+        yaw_rad=_number(path, m, "yaw_rad", "camera.mount", 0.0),
+    )
+    if mount.height_m <= 0 or abs(mount.pitch_rad) >= math.radians(80):
+        raise _fail(path, "camera.mount.height_m must be > 0 and |pitch_rad| < 80°")
+    model = CameraModel(
+        width=int(width),
+        height=int(height),
+        intrinsics=Intrinsics(fx, fy, cx, cy),
+        mount=mount,
+        distortion=tuple(float(v) for v in dist),
+        readout_s=readout,
+    )
+    return model, fps
+
+
+def _read_int_csv(path: Path, header: list[str]) -> np.ndarray:
+    """Integer CSV with an exact header; (rows, len(header)) int64."""
+    try:
+        text = path.read_text(encoding="utf-8")
+    except UnicodeDecodeError:
+        raise _fail(path, "is not UTF-8 text") from None
+    lines = text.splitlines()
+    if not lines or [h.strip() for h in lines[0].split(",")] != header:
+        got = lines[0] if lines else "nothing"
+        raise _fail(path, f"the header must be '{','.join(header)}', found {got!r}")
+    rows = []
+    for lineno, line in enumerate(lines[1:], start=2):
+        if not line.strip():
+            continue
+        fields = line.split(",")
+        if len(fields) != len(header):
+            raise _fail(path, f"line {lineno} has {len(fields)} fields, expected {len(header)}: {line!r}")
+        try:
+            rows.append([int(f) for f in fields])
+        except ValueError:
+            raise _fail(path, f"line {lineno} is not whole numbers: {line!r}") from None
+    return np.array(rows, dtype=np.int64).reshape(-1, len(header))
+
+
+def _strictly_increasing(path: Path, t: np.ndarray, what: str) -> None:
+    bad = np.flatnonzero(np.diff(t) <= 0)
+    if bad.size:
+        i = int(bad[0])
+        raise _fail(path, f"{what} must be strictly increasing, but row {i + 2} ({t[i + 1]}) follows {t[i]}")
+
+
+def load(path: str | os.PathLike, *, with_truth: bool = True) -> Recording:
+    """Opens and validates a recording; frames stay memory-mapped. Raises RecordingError."""
+    root = Path(path)
+    if not root.is_dir():
+        raise RecordingMissing(f"{root}: no such recording directory")
+    meta_path = root / "recording.yaml"
+    if not meta_path.is_file():
+        raise RecordingMissing(f"{meta_path}: missing; a recording needs recording.yaml, frames.npy and frames.csv")
+    try:
+        doc = yaml.safe_load(meta_path.read_text(encoding="utf-8"))
+    except (yaml.YAMLError, UnicodeDecodeError) as e:
+        where = getattr(e, "problem_mark", None)
+        at = f" at line {where.line + 1}" if where is not None else ""
+        raise _fail(meta_path, f"is not valid YAML{at}") from None
+    if not isinstance(doc, dict):
+        raise _fail(meta_path, "must be a YAML mapping")
+    if doc.get("format") != FORMAT:
+        raise _fail(meta_path, f"format must be '{FORMAT}', found {doc.get('format')!r}")
+    camera, fps = camera_from_yaml(meta_path, _mapping(meta_path, doc, "camera", ""))
+
+    frames_path = root / "frames.npy"
+    if not frames_path.is_file():
+        raise RecordingMissing(f"{frames_path}: missing")
+    try:
+        frames = np.load(frames_path, mmap_mode="r", allow_pickle=False)
+    except (ValueError, OSError, EOFError) as e:
+        raise _fail(frames_path, f"is not a readable .npy array, truncated or corrupt ({e})") from None
+    if frames.dtype != np.uint8 or frames.ndim != 3:
+        raise _fail(frames_path, f"must be uint8 of shape (N, height, width), is {frames.dtype} {frames.shape}")
+    if frames.shape[1:] != (camera.height, camera.width):
+        raise _fail(
+            frames_path,
+            f"frames are {frames.shape[2]}×{frames.shape[1]} but recording.yaml says {camera.width}×{camera.height}",
+        )
+
+    times_path = root / "frames.csv"
+    if not times_path.is_file():
+        raise RecordingMissing(f"{times_path}: missing")
+    t_ns = _read_int_csv(times_path, ["t_ns"])[:, 0]
+    if len(t_ns) != len(frames):
+        raise _fail(times_path, f"has {len(t_ns)} timestamps but frames.npy holds {len(frames)} frames")
+    if len(t_ns) == 0:
+        raise _fail(frames_path, "holds no frames")
+    _strictly_increasing(times_path, t_ns, "t_ns")
+
+    encoder = None
+    enc_path = root / "encoder.csv"
+    if enc_path.exists():
+        e = doc.get("encoder", {})
+        if not isinstance(e, dict):
+            raise _fail(meta_path, "encoder must be a mapping")
+        cpr = _number(meta_path, e, "counts_per_rev", "encoder", 128.0)
+        diameter = _number(meta_path, e, "wheel_diameter_m", "encoder", 0.058)
+        if cpr != int(cpr) or cpr < 2 or diameter <= 0:
+            raise _fail(meta_path, "encoder.counts_per_rev must be a whole number ≥ 2 and wheel_diameter_m > 0")
+        info = EncoderInfo(int(cpr), diameter)
+        rows = _read_int_csv(enc_path, ["t_ns", "position"])
+        _strictly_increasing(enc_path, rows[:, 0], "t_ns")
+        bad = np.flatnonzero((rows[:, 1] < 0) | (rows[:, 1] >= info.counts_per_rev))
+        if bad.size:
+            i = int(bad[0])
+            raise _fail(enc_path, f"row {i + 2}: position {rows[i, 1]} is outside 0…{info.counts_per_rev - 1}")
+        encoder = EncoderStream(rows[:, 0].copy(), rows[:, 1].copy(), info)
+
+    truth = None
+    truth_path = root / "truth.tum"
+    if with_truth and truth_path.exists():
+        truth = read_tum(truth_path)
+    return Recording(root, camera, fps, frames, t_ns, encoder, truth, doc)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Writing
+
+
+def camera_to_yaml(camera: CameraModel, fps: float) -> dict:
+    i, m = camera.intrinsics, camera.mount
+    return {
+        "width": camera.width,
+        "height": camera.height,
+        "fps": float(fps),
+        "readout_s": float(camera.readout_s),
+        "intrinsics": {"fx": i.fx, "fy": i.fy, "cx": i.cx, "cy": i.cy},
+        "distortion": [float(v) for v in camera.distortion],
+        "mount": {"x_m": m.x_m, "y_m": m.y_m, "height_m": m.height_m, "pitch_rad": m.pitch_rad, "yaw_rad": m.yaw_rad},
+    }
+
+
+def _npy_header(count: int, height: int, width: int) -> bytes:
+    body = repr({"descr": "|u1", "fortran_order": False, "shape": (count, height, width)}).encode("ascii")
+    pad = NPY_HEADER_BYTES - 10 - len(body) - 1
+    if pad < 0:
+        raise ValueError("frame count too large for the fixed .npy header")
+    return b"\x93NUMPY\x01\x00" + (NPY_HEADER_BYTES - 10).to_bytes(2, "little") + body + b" " * pad + b"\n"
+
+
+class RecordingWriter:
+    """Writes a recording frame by frame. Use as a context manager; close() is idempotent.
+
+    frames.npy keeps a fixed-size header whose frame count is rewritten on every flush, so a recording cut off
+    after a flush is valid up to that point.
+    """
+
+    def __init__(
+        self,
+        path: str | os.PathLike,
+        camera: CameraModel,
+        fps: float,
+        *,
+        encoder: EncoderInfo | None = None,
+        metadata: dict[str, Any] | None = None,
+    ) -> None:
+        self.path = Path(path)
+        self.path.mkdir(parents=True, exist_ok=True)
+        self.camera = camera
+        self.count = 0
+        self._last_t: int | None = None
+        self._last_enc_t: int | None = None
+        doc: dict[str, Any] = {"format": FORMAT, "camera": camera_to_yaml(camera, fps)}
+        if encoder is not None:
+            doc["encoder"] = {"counts_per_rev": encoder.counts_per_rev, "wheel_diameter_m": encoder.wheel_diameter_m}
+        doc.update(metadata or {})
+        (self.path / "recording.yaml").write_text(yaml.safe_dump(doc, sort_keys=False), encoding="utf-8")
+        self._frames = open(self.path / "frames.npy", "wb")  # noqa: SIM115 - closed in close()
+        self._frames.write(_npy_header(0, camera.height, camera.width))
+        self._times = open(self.path / "frames.csv", "w", encoding="utf-8")  # noqa: SIM115
+        self._times.write("t_ns\n")
+        self._encoder = None
+        if encoder is not None:
+            self._encoder = open(self.path / "encoder.csv", "w", encoding="utf-8")  # noqa: SIM115
+            self._encoder.write("t_ns,position\n")
+        self.closed = False
+
+    def add_frame(self, frame: np.ndarray, t_ns: int) -> None:
+        if frame.shape != (self.camera.height, self.camera.width) or frame.dtype != np.uint8:
+            raise ValueError(f"frame must be uint8 {self.camera.height}×{self.camera.width}, got {frame.dtype} {frame.shape}")
+        if self._last_t is not None and t_ns <= self._last_t:
+            raise ValueError(f"frame timestamps must increase: {t_ns} after {self._last_t}")
+        self._frames.write(np.ascontiguousarray(frame).data)
+        self._times.write(f"{int(t_ns)}\n")
+        self._last_t = int(t_ns)
+        self.count += 1
+
+    def add_encoder(self, t_ns: int, position: int) -> None:
+        if self._encoder is None:
+            raise ValueError("this recording was opened without an encoder section")
+        if self._last_enc_t is not None and t_ns <= self._last_enc_t:
+            raise ValueError(f"encoder timestamps must increase: {t_ns} after {self._last_enc_t}")
+        self._encoder.write(f"{int(t_ns)},{int(position)}\n")
+        self._last_enc_t = int(t_ns)
+
+    def flush(self) -> None:
+        """Makes everything written so far a valid recording on disk."""
+        self._frames.flush()
+        end = self._frames.tell()
+        self._frames.seek(0)
+        self._frames.write(_npy_header(self.count, self.camera.height, self.camera.width))
+        self._frames.seek(end)
+        self._frames.flush()
+        self._times.flush()
+        if self._encoder is not None:
+            self._encoder.flush()
+
+    def close(self) -> None:
+        if self.closed:
+            return
+        self.flush()
+        self._frames.close()
+        self._times.close()
+        if self._encoder is not None:
+            self._encoder.close()
+        self.closed = True
+
+    def __enter__(self) -> RecordingWriter:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()

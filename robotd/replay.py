@@ -1,0 +1,65 @@
+"""`robotd replay`: the Odometry object over a recording, as fast as it goes, poses written as TUM."""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from robotd import recording
+from robotd.evaluate import compare
+from robotd.flow import KeyframeParams
+from robotd.odometry import Odometry
+from robotd.tum import Trajectory, TumWriter
+
+
+def replay(
+    rec_path: Path,
+    out: Path,
+    *,
+    estimator: str = "keyframe",
+    params: KeyframeParams | None = None,
+    progress: Callable[[int, int], None] | None = None,
+) -> dict:
+    """Runs the estimator over a recording, writes one pose per frame to `out`, returns the summary."""
+    cv2.setNumThreads(1)  # one core, as on the robot's worker; OpenCV's pool only adds jitter at this size
+    rec = recording.load(rec_path)
+    odo = Odometry(rec.camera, estimator=estimator, params=params)
+    n = len(rec)
+    xy = np.empty((n, 2))
+    yaw = np.empty(n)
+    quality = np.empty(n)
+    invalid = keyframes = 0
+    spent = 0.0
+    frames, stamps = rec.frames, rec.t_ns.tolist()
+    with open(out, "w", encoding="utf-8") as f:
+        tum = TumWriter(f)
+        for i in range(n):
+            frame = frames[i]
+            t0 = time.perf_counter()
+            pose = odo.step(frame, stamps[i])
+            spent += time.perf_counter() - t0
+            tum.write(stamps[i], pose.x_m, pose.y_m, pose.yaw_rad)
+            xy[i] = pose.x_m, pose.y_m
+            yaw[i] = pose.yaw_rad
+            quality[i] = pose.quality
+            invalid += not pose.flow.valid
+            keyframes += pose.flow.keyframe
+            if progress is not None and (i % 500 == 0 or i == n - 1):
+                progress(i + 1, n)
+    summary: dict = {
+        "recording": str(rec_path),
+        "estimator": estimator,
+        "fusion": False,
+        "frames": n,
+        "ms_per_frame": round(1e3 * spent / n, 4),
+        "quality_mean": round(float(quality.mean()), 4),
+        "frames_without_flow": invalid,
+        "keyframes": keyframes,
+    }
+    if rec.truth is not None:
+        summary.update(compare(Trajectory(rec.t_ns, xy, yaw), rec.truth))
+    return summary

@@ -1,0 +1,1 @@
+"""Simulation: photographic floors, chassis-like drives, an independent renderer. Not needed on the robot."""

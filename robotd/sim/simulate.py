@@ -1,0 +1,169 @@
+"""`robotd simulate`: a drive over a photographic floor, written as a robotd-recording/1 plus truth.tum."""
+
+from __future__ import annotations
+
+import math
+import sys
+from collections.abc import Callable
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+
+import numpy as np
+
+from robotd.geometry import CameraModel, Intrinsics, Mount
+from robotd.recording import EncoderInfo, RecordingWriter
+from robotd.sim.floor import Band, Floor
+from robotd.sim.render import Effects, Lens, Placement, Renderer
+from robotd.sim.trajectory import Drive, make_drive
+from robotd.tum import write_tum
+
+HFOV_DEG = 53.5  # OV5647 with the 3.6 mm lens
+TYPICAL_DISTORTION = (-0.28, 0.10, 0.0005, -0.0003, 0.0)  # a cheap wide lens: ~10 % barrel in the corners
+
+
+@dataclass(frozen=True)
+class Slip:
+    """The wheel turns `extra_m` more than the floor moves while the robot covers s0_m … s1_m."""
+
+    s0_m: float
+    s1_m: float
+    extra_m: float
+
+
+@dataclass(frozen=True)
+class SimSpec:
+    scenario: str = "straight-1m"
+    width: int = 320
+    height: int = 240
+    fps: float = 120.0
+    textures: tuple[str, ...] = ("gravel",)
+    seed: int = 0
+    speed_scale: float = 1.0
+    camera_height_m: float = 0.20
+    mount_x_m: float = 0.12
+    mount_y_m: float = 0.0
+    pitch_deg: float = 0.0
+    mount_yaw_deg: float = 0.0
+    distortion: tuple[float, float, float, float, float] = (0.0, 0.0, 0.0, 0.0, 0.0)
+    effects: Effects = field(default_factory=Effects)
+    drop_rate: float = 0.0
+    jitter_s: float = 0.0
+    repetitive: bool = False
+    featureless: tuple[Band, ...] = ()
+    slips: tuple[Slip, ...] = ()
+    encoder: bool = True
+    encoder_rate_hz: float = 500.0
+
+    def with_all_effects(self) -> SimSpec:
+        """Every effect on, at levels seen on the real robot."""
+        return replace(
+            self,
+            distortion=TYPICAL_DISTORTION,
+            pitch_deg=self.pitch_deg or 15.0,
+            effects=Effects(noise_sigma=2.0, exposure_s=0.002, vignetting=0.5, gain_jitter=0.02, readout_s=0.005),
+            drop_rate=self.drop_rate or 0.02,
+            jitter_s=self.jitter_s or 50e-6,
+        )
+
+    def lens(self) -> Lens:
+        f = (self.width / 2.0) / math.tan(math.radians(HFOV_DEG) / 2.0)
+        return Lens(self.width, self.height, f, f, (self.width - 1) / 2.0, (self.height - 1) / 2.0, self.distortion)
+
+    def placement(self) -> Placement:
+        return Placement(
+            self.mount_x_m,
+            self.mount_y_m,
+            self.camera_height_m,
+            math.radians(self.pitch_deg),
+            math.radians(self.mount_yaw_deg),
+        )
+
+    def camera_model(self) -> CameraModel:
+        """The calibration written into the recording (what a perfect calibration would give)."""
+        lens, p = self.lens(), self.placement()
+        return CameraModel(
+            width=self.width,
+            height=self.height,
+            intrinsics=Intrinsics(lens.fx, lens.fy, lens.cx, lens.cy),
+            mount=Mount(p.x_m, p.y_m, p.height_m, p.pitch_rad, p.yaw_rad),
+            distortion=lens.distortion,
+            readout_s=self.effects.readout_s,
+        )
+
+
+def wheel_distance(drive: Drive, t: np.ndarray, slips: tuple[Slip, ...]) -> np.ndarray:
+    """What the encoder wheel has rolled: the rear-axle distance plus any slip."""
+    s = drive.distance(t)
+    travelled = np.interp(t, drive.t_s, np.concatenate([[0.0], np.cumsum(np.abs(np.diff(drive.s)))]))
+    for slip in slips:
+        span = max(slip.s1_m - slip.s0_m, 1e-9)
+        s = s + slip.extra_m * np.clip((travelled - slip.s0_m) / span, 0.0, 1.0)
+    return s
+
+
+def simulate(out: Path, spec: SimSpec, progress: Callable[[int, int], None] | None = None) -> dict:
+    """Renders the drive into a recording at `out`; returns a summary."""
+    rng = np.random.default_rng(spec.seed)
+    drive = make_drive(spec.scenario, speed_scale=spec.speed_scale)
+    lens, place = spec.lens(), spec.placement()
+    floor = Floor(
+        spec.textures,
+        repetitive=spec.repetitive,
+        featureless=spec.featureless,
+        pixel_m=spec.camera_height_m / lens.fx,
+        seed=spec.seed,
+    )
+    renderer = Renderer(lens, place, floor, drive, spec.effects, seed=spec.seed + 1)
+
+    period = 1.0 / spec.fps
+    n = int(drive.duration_s / period)
+    true_t = np.arange(n) * period
+    keep = rng.random(n) >= spec.drop_rate
+    keep[0] = True
+    true_t = true_t[keep]
+    t0_ns = 1_000_000_000  # recordings start at 1 s on the monotonic clock, like a freshly booted Pi
+    stamp_ns = t0_ns + np.round((true_t + rng.normal(0.0, spec.jitter_s, len(true_t))) * 1e9).astype(np.int64)
+    stamp_ns = np.maximum.accumulate(stamp_ns + np.arange(len(stamp_ns)))  # strictly increasing, as the format needs
+
+    info = EncoderInfo(128, 0.058) if spec.encoder else None
+    meta = {
+        "simulation": {
+            "scenario": spec.scenario,
+            "textures": list(spec.textures),
+            "seed": spec.seed,
+            "dropped_frames": int((~keep).sum()),
+            "effects": {k: float(v) for k, v in vars(spec.effects).items()},
+            "jitter_s": spec.jitter_s,
+            "slips": [vars(s) for s in spec.slips],
+            "featureless": [vars(b) for b in spec.featureless],
+            "repetitive": spec.repetitive,
+        }
+    }
+    camera = spec.camera_model()
+    with RecordingWriter(out, camera, spec.fps, encoder=info, metadata=meta) as rec:
+        for i, (t, ts) in enumerate(zip(true_t, stamp_ns, strict=True)):
+            rec.add_frame(renderer.render(float(t)), int(ts))
+            if progress is not None and (i % 200 == 0 or i == len(true_t) - 1):
+                progress(i + 1, len(true_t))
+        if info is not None:
+            te = np.arange(0.0, drive.duration_s, 1.0 / spec.encoder_rate_hz)
+            te = te + rng.uniform(0.0, 20e-6, len(te))
+            turns = wheel_distance(drive, te, spec.slips) / (math.pi * info.wheel_diameter_m)
+            phase = rng.uniform(0.0, 1.0)
+            pos = np.floor(turns * info.counts_per_rev + phase * info.counts_per_rev).astype(np.int64)
+            pos %= info.counts_per_rev
+            te_ns = t0_ns + np.round(te * 1e9).astype(np.int64)
+            for t, p in zip(te_ns, pos, strict=True):
+                rec.add_encoder(int(t), int(p))
+    x, y, yaw = drive.pose(true_t)
+    write_tum(out / "truth.tum", stamp_ns, np.column_stack([x, y]), yaw)
+    return {
+        "frames": len(true_t),
+        "dropped": int((~keep).sum()),
+        "duration_s": round(drive.duration_s, 3),
+        "path_m": round(drive.path_length(), 4),
+    }
+
+
+def print_progress(done: int, total: int) -> None:
+    print(f"\rrendering frame {done}/{total}", end="" if done < total else "\n", file=sys.stderr, flush=True)
