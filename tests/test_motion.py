@@ -1,0 +1,81 @@
+"""Known shifts and rotations are recovered: the SE(2) solver alone, then the whole estimator on synthetic images."""
+
+import math
+
+import cv2
+import numpy as np
+import pytest
+
+from robotd.flow import KeyframeFlow
+from robotd.flow.meanflow import ksigma_filter
+from robotd.flow.motion import RigidRansac
+from robotd.geometry import CameraModel, Intrinsics, Mount
+
+
+def test_rigid_ransac_recovers_motion_despite_outliers():
+    rng = np.random.default_rng(1)
+    b = rng.uniform(-0.1, 0.1, (60, 2))
+    yaw, t = 0.2, np.array([0.03, -0.01])
+    r = np.array([[math.cos(yaw), -math.sin(yaw)], [math.sin(yaw), math.cos(yaw)]])
+    a = b @ r.T + t + rng.normal(0, 1e-5, b.shape)
+    a[:15] += rng.uniform(-0.02, 0.02, (15, 2))  # a quarter of gross outliers
+    fit = RigidRansac(seed=0).fit(a, b, threshold_m=1e-4)
+    assert fit is not None
+    assert fit.motion == pytest.approx((0.03, -0.01, 0.2), abs=2e-5)
+    assert not fit.inliers[:15].any() and fit.inliers[15:].all()
+    # The covariance is positive definite and of the size the noise implies.
+    assert np.all(np.linalg.eigvalsh(fit.cov) > 0)
+    assert math.sqrt(fit.cov[0, 0]) == pytest.approx(1e-5 / math.sqrt(45), rel=0.5)
+
+
+def test_rigid_ransac_gives_up_on_noise():
+    rng = np.random.default_rng(2)
+    assert RigidRansac().fit(rng.uniform(size=(20, 2)), rng.uniform(size=(20, 2)), threshold_m=1e-6) is None
+
+
+def test_ksigma_filter_keeps_values_within_one_sigma():
+    v = np.array([1.0, 1.1, 0.9, 1.0, 5.0])
+    kept = ksigma_filter(v, 1.0)
+    assert 5.0 not in kept and len(kept) == 4
+
+
+def _texture(size=900, seed=0):
+    rng = np.random.default_rng(seed)
+    img = cv2.GaussianBlur(rng.uniform(0, 255, (size, size)).astype(np.float32), (0, 0), 2.0)
+    return cv2.normalize(img, None, 20, 235, cv2.NORM_MINMAX).astype(np.uint8)
+
+
+def _view(texture, dx_px, dy_px, angle_deg, w=320, h=240):
+    """The window of the texture after the texture moved by (dx, dy) px and turned by angle about the centre."""
+    c = ((texture.shape[1] - 1) / 2, (texture.shape[0] - 1) / 2)  # lands on the view's centre pixel
+    m = cv2.getRotationMatrix2D(c, angle_deg, 1.0)
+    m[:, 2] += (dx_px, dy_px)
+    moved = cv2.warpAffine(texture, m, texture.shape[::-1], flags=cv2.INTER_CUBIC)
+    y0, x0 = round(c[1] - (h - 1) / 2), round(c[0] - (w - 1) / 2)
+    return np.ascontiguousarray(moved[y0 : y0 + h, x0 : x0 + w])
+
+
+@pytest.mark.parametrize(("dx", "dy", "angle"), [(0, 6, 0), (4, 0, 0), (0, 0, 3), (2, 5, -2)])
+def test_estimator_recovers_known_image_motion(dx, dy, angle):
+    # A camera straight down at the origin: image right is -y, image down is -x, 1 px = h / f metres.
+    f, h = 300.0, 0.2
+    cam = CameraModel(320, 240, Intrinsics(f, f, 159.5, 119.5), Mount(0.0, 0.0, h, 0.0, 0.0))
+    est = KeyframeFlow(cam)
+    tex = _texture()
+    steps = 6
+    for i in range(steps + 1):
+        k = i / steps
+        res = est.step(_view(tex, k * dx, k * dy, k * angle), 1_000_000_000 + i * 10_000_000)
+    assert res.valid
+    x, y, yaw = res.pose
+    # The floor moving down the image by dy px means the robot drove forward by dy·h/f; moving right, left.
+    # cv2 turns the content counter-clockwise on screen for positive angles; the image is a top view of the
+    # base frame, so the floor turned counter-clockwise and the robot clockwise: yaw = -angle. With the
+    # floor's move df applied after its turn, the robot is at R(-angle)·(-df).
+    mpp = h / f
+    a = math.radians(-angle)
+    fx, fy = dy * mpp, dx * mpp  # -df
+    ex, ey = math.cos(a) * fx - math.sin(a) * fy, math.sin(a) * fx + math.cos(a) * fy
+    assert x == pytest.approx(ex, abs=0.02 * mpp)
+    assert y == pytest.approx(ey, abs=0.02 * mpp)
+    assert math.degrees(yaw) == pytest.approx(-angle, abs=0.02)
