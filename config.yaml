@@ -6,7 +6,7 @@ robot_id: robot1          # Zenoh keys are robotd/<robot_id>/...
 estimator:
   name: keyframe          # keyframe (default) | ksigma (the ARES paper's method) | baseline (plain OpenCV)
   keyframe:
-    max_features: 48      # Shi-Tomasi features per keyframe
+    max_features: 64      # Shi-Tomasi features per keyframe
     window_px: 9          # Lucas–Kanade window
     fb_threshold_px: 0.3  # forward–backward disagreement that rejects a track
     ransac_threshold_px: 0.8

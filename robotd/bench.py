@@ -145,7 +145,8 @@ def markdown(result: dict) -> str:
     for s in summarise(result):
         lines.append(
             f"| {s['resolution']} | {s['estimator']} | {s['drives']} | {s['ms_per_frame']} |"
-            f" {s['speedup_vs_baseline']} | {s['end_err_pct_median']} | {s['end_err_pct_max']} | {s['yaw_err_deg_max']} |"
+            f" {s['speedup_vs_baseline']} | {s['end_err_pct_median']} | {s['end_err_pct_max']} |"
+            f" {s['yaw_err_deg_max']} |"
         )
     lines += ["", "| drive | texture | resolution | keyframe end error % | yaw error ° | ksigma end error % |"
               " baseline end error % |", "|---|---|---|---|---|---|---|"]  # fmt: skip

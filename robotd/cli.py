@@ -166,7 +166,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--featureless", action="append", default=[], metavar="X0:X1",
                    help="plain floor between world x0 and x1 metres (repeatable)")  # fmt: skip
     s.add_argument("--slip", action="append", default=[], metavar="S0:S1:EXTRA",
-                   help="the wheel turns EXTRA m more than the floor between distances S0 and S1 (repeatable)")  # fmt: skip
+                   help="the wheel turns EXTRA m more than the floor between distances S0 and S1")  # fmt: skip
     s.add_argument("--no-encoder", action="store_true", help="write no encoder.csv")
     s.add_argument("--force", action="store_true", help="write into a non-empty OUT")
     s.set_defaults(func=cmd_simulate)

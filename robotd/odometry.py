@@ -31,7 +31,9 @@ class OdometryPose:
 class Odometry:
     """Pure: step(frame, t_ns) → OdometryPose. No hardware, threads, network or clocks inside."""
 
-    def __init__(self, camera: CameraModel, *, estimator: str = "keyframe", params: KeyframeParams | None = None) -> None:
+    def __init__(
+        self, camera: CameraModel, *, estimator: str = "keyframe", params: KeyframeParams | None = None
+    ) -> None:
         self.camera = camera
         self.estimator: FlowEstimator = make_estimator(estimator, camera, params)
 

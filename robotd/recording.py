@@ -114,7 +114,7 @@ def camera_from_yaml(path: Path, cam: dict) -> tuple[CameraModel, float]:
         or len(dist) not in (4, 5, 8)
         or not all(isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v) for v in dist)
     ):
-        raise _fail(path, f"camera.distortion must be a list of 4, 5 or 8 numbers (k1, k2, p1, p2[, k3…]), not {dist!r}")
+        raise _fail(path, f"camera.distortion must be a list of 4, 5 or 8 numbers (k1, k2, p1, p2[, k3…]), not {dist}")
     m = _mapping(path, cam, "mount", "camera.")
     mount = Mount(
         x_m=_number(path, m, "x_m", "camera.mount", 0.0),
@@ -302,7 +302,8 @@ class RecordingWriter:
 
     def add_frame(self, frame: np.ndarray, t_ns: int) -> None:
         if frame.shape != (self.camera.height, self.camera.width) or frame.dtype != np.uint8:
-            raise ValueError(f"frame must be uint8 {self.camera.height}×{self.camera.width}, got {frame.dtype} {frame.shape}")
+            want = f"{self.camera.height}×{self.camera.width}"
+            raise ValueError(f"frame must be uint8 {want}, got {frame.dtype} {frame.shape}")
         if self._last_t is not None and t_ns <= self._last_t:
             raise ValueError(f"frame timestamps must increase: {t_ns} after {self._last_t}")
         self._frames.write(np.ascontiguousarray(frame).data)

@@ -14,7 +14,8 @@ import numpy as np
 import yaml
 
 rec = sys.argv[1]
-meta = yaml.safe_load(open(f"{rec}/recording.yaml"))
+with open(f"{rec}/recording.yaml") as f:
+    meta = yaml.safe_load(f)
 frames = np.load(f"{rec}/frames.npy", mmap_mode="r")
 cam = meta["camera"]
 h, w = frames.shape[1:]

@@ -21,7 +21,7 @@ class FlatField:
         *,
         stride: int = 8,
         rate: float = 0.03,
-        blur_frac: float = 0.12,
+        blur_frac: float = 0.05,
         refresh_every: int = 16,
     ) -> None:
         self.width, self.height = width, height
@@ -31,13 +31,15 @@ class FlatField:
         small = ((height + stride - 1) // stride, (width + stride - 1) // stride)
         self._sigma = max(1.0, blur_frac * max(small))
         self._mean = np.zeros(small, np.float32)
-        self._gain = np.ones((height, width), np.float32)
+        self._gain = np.full((height, width), 255, np.uint8)
+        self._unit = 255.0
         self._frames = 0
         self.level = 0.0  # mean grey level of the latest frame (uncorrected)
 
     def reset(self) -> None:
         self._frames = 0
-        self._gain.fill(1.0)
+        self._gain.fill(255)
+        self._unit = 255.0
 
     def correct(self, frame: np.ndarray) -> np.ndarray:
         """The frame with the illumination pattern divided out (uint8, a new array)."""
@@ -49,7 +51,12 @@ class FlatField:
         self.level = float(small.mean())
         if self._frames % self.refresh_every == 0:
             pattern = cv2.GaussianBlur(self._mean, (0, 0), self._sigma, borderType=cv2.BORDER_REFLECT)
-            gain_small = float(pattern.mean()) / np.maximum(pattern, 1.0)
-            self._gain = cv2.resize(gain_small, (self.width, self.height), interpolation=cv2.INTER_LINEAR)
+            # Gains keep the mean level and are stored as uint8 in steps of 1/unit, the finest steps that
+            # still hold the largest gain: a uint8 × uint8 multiply is the cheapest full-frame operation
+            # there is, and steps of well under 1 % are below the sensor noise.
+            gain = float(pattern.mean()) / np.maximum(pattern, 1.0)
+            self._unit = min(255.0, 255.0 / float(gain.max()))
+            gain = cv2.resize(gain, (self.width, self.height), interpolation=cv2.INTER_LINEAR)
+            self._gain = np.clip(gain * self._unit + 0.5, 1, 255).astype(np.uint8)
         self._frames += 1
-        return cv2.multiply(frame, self._gain, dtype=cv2.CV_8U)
+        return cv2.multiply(frame, self._gain, scale=1.0 / self._unit)

@@ -26,7 +26,7 @@ ZERO3 = np.zeros((3, 3))
 
 @dataclass(frozen=True)
 class KeyframeParams:
-    max_features: int = 48
+    max_features: int = 64
     min_inliers: int = 10  # a frame with fewer consistent tracks gives no measurement
     renew_below: float = 0.55  # new keyframe when inliers fall below this share of its features…
     renew_min: int = 16  # …or below this count
@@ -40,7 +40,7 @@ class KeyframeParams:
     lk_iterations: int = 12
     lk_epsilon_px: float = 0.01
     sigma_floor_px: float = 0.03  # the smallest per-point noise the covariance will assume
-    footprint_ratio: float = 1.6  # detect only where a pixel covers at most this × the finest footprint
+    footprint_ratio: float = 1.3  # detect only where a pixel covers at most this × the finest footprint
     detect_retry_frames: int = 4  # on a featureless floor, look for features only every this many frames
     velocity_smoothing: float = 0.3  # weight of the old velocity in the per-frame update
     flat_field: bool = True  # divide out the fixed illumination pattern (LED hot spot, vignetting)
@@ -54,12 +54,13 @@ def floor_sight_mask(camera: CameraModel, scale: int, border_px: int, footprint_
     p0 = camera.pixel_to_floor(centres)
     p1 = camera.pixel_to_floor(centres + (1.0, 0.0))
     p2 = camera.pixel_to_floor(centres + (0.0, 1.0))
-    foot = np.sqrt(np.abs((p1[:, 0] - p0[:, 0]) * (p2[:, 1] - p0[:, 1]) - (p1[:, 1] - p0[:, 1]) * (p2[:, 0] - p0[:, 0])))
+    e1, e2 = p1 - p0, p2 - p0
+    foot = np.sqrt(np.abs(e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0]))  # square root of the pixel's floor area
     ok = np.isfinite(foot)
     finest = np.nanmin(foot[ok]) if ok.any() else 1.0
     ok &= foot <= footprint_ratio * finest
     mask = ok.reshape(h, w).astype(np.uint8) * 255
-    b = int(math.ceil(border_px / scale))
+    b = math.ceil(border_px / scale)
     mask[:b, :] = 0
     mask[-b:, :] = 0
     mask[:, :b] = 0
@@ -79,6 +80,7 @@ class KeyframeFlow:
         self._win = (p.window_px, p.window_px)
         self._crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, p.lk_iterations, p.lk_epsilon_px)
         self._margin = p.window_px // 2 + 2
+        self._crop_pad = p.window_px // 2 + 8  # window plus how far LK may walk from its starting guess
         # Detect on a half-size image above 400 px: Shi-Tomasi costs ~4× less and LK refines at full size.
         self._scale = 2 if camera.width > 400 else 1
         self._mask = floor_sight_mask(camera, self._scale, self._margin + 2, p.footprint_ratio)
@@ -112,7 +114,9 @@ class KeyframeFlow:
     def _detect(self, frame: np.ndarray) -> np.ndarray:
         """Shi-Tomasi corners where the floor is seen best, preferring the side new floor comes from."""
         p, s = self.p, self._scale
-        img = cv2.resize(frame, (frame.shape[1] // s, frame.shape[0] // s), interpolation=cv2.INTER_AREA) if s > 1 else frame
+        img = frame
+        if s > 1:
+            img = cv2.resize(frame, (frame.shape[1] // s, frame.shape[0] // s), interpolation=cv2.INTER_AREA)
         mask = self._mask
         flow = self._pixel_flow_direction()
         if flow is not None:
@@ -176,18 +180,34 @@ class KeyframeFlow:
             self._pts_vel = np.zeros_like(pts)
         self._detect_wait = 0 if len(pts) >= self.p.min_inliers else self.p.detect_retry_frames
 
-    def _track(self, frame: np.ndarray, idx: np.ndarray, guess: np.ndarray, levels: int) -> tuple[np.ndarray, np.ndarray]:
+    def _track(self, frame: np.ndarray, idx: np.ndarray, guess: np.ndarray, levels: int) -> tuple[np.ndarray, ...]:
         p0 = self._kf_pts[idx]
+        h, w = frame.shape
+        kf, cur = self._kf_img, frame
+        if levels == 0:
+            # Hand OpenCV only the rectangle the windows can reach: it differentiates the whole image it is
+            # given, which costs more than the tracking itself. The pad keeps every window clear of the cut.
+            pad = self._crop_pad
+            lo = np.minimum(p0.min(axis=0), guess.min(axis=0))
+            hi = np.maximum(p0.max(axis=0), guess.max(axis=0))
+            x0, y0 = max(int(lo[0]) - pad, 0), max(int(lo[1]) - pad, 0)
+            x1, y1 = min(int(hi[0]) + pad + 2, w), min(int(hi[1]) + pad + 2, h)
+            kf, cur = kf[y0:y1, x0:x1], cur[y0:y1, x0:x1]
+            off = np.array([x0, y0], np.float32)
+            p0, guess = p0 - off, guess - off
+        else:
+            guess = guess.copy()  # LK writes its answer into the guess; the caller may retry with it
         flags = cv2.OPTFLOW_USE_INITIAL_FLOW
         p1, st1, _ = cv2.calcOpticalFlowPyrLK(
-            self._kf_img, frame, p0, guess.copy(), winSize=self._win, maxLevel=levels, criteria=self._crit, flags=flags
+            kf, cur, p0, guess, winSize=self._win, maxLevel=levels, criteria=self._crit, flags=flags
         )
         back, st2, _ = cv2.calcOpticalFlowPyrLK(
-            frame, self._kf_img, p1, p0.copy(), winSize=self._win, maxLevel=levels, criteria=self._crit, flags=flags
+            cur, kf, p1, p0.copy(), winSize=self._win, maxLevel=levels, criteria=self._crit, flags=flags
         )
         fb = np.abs(back - p0).max(axis=1)
+        if levels == 0:
+            p1 += off
         m = self._margin
-        h, w = frame.shape
         good = (
             (st1.ravel() == 1)
             & (st2.ravel() == 1)
