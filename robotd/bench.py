@@ -22,12 +22,13 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
+import numpy as np
 
 from robotd.flow import ESTIMATORS
 from robotd.replay import replay
 from robotd.sim.simulate import SimSpec, simulate
 
-TUNED_ON = ("gravel", "grass")
+TUNED_ON = ("gravel", "grass", "chelsea", "coins")
 HELD_OUT = ("brick", "moon", "coffee", "astronaut", "rocket", "camera", "hubble_deep_field")
 REPO = Path(__file__).resolve().parent.parent
 
@@ -166,7 +167,68 @@ def markdown(result: dict) -> str:
     return "\n".join(lines)
 
 
+# ---------------------------------------------------------------------------------------------------------------
+# The ARES paper's Table 4: straight drives of 1, 3 and 5 m, repeated, path length in pixels.
+
+
+def _table4_drive(args: tuple[str, int, Path]) -> dict:
+    from robotd import recording
+    from robotd.flow.meanflow import KSIGMA, MeanFlow
+
+    scenario, seed, root = args
+    texture = HELD_OUT[seed % len(HELD_OUT)]
+    out = root / f"t4_{scenario}_{seed}"
+    if not (out / "truth.tum").exists():
+        simulate(out, SimSpec(scenario, textures=(texture,), seed=seed).with_all_effects())
+    rec = recording.load(out)
+    paper = MeanFlow(rec.camera, KSIGMA, "ksigma")
+    for i in range(len(rec)):
+        paper.step(np.array(rec.frames[i]), int(rec.t_ns[i]))
+    ours = replay(out, root / f"t4_{scenario}_{seed}.tum")
+    # Image down is forward and image right is the robot's right: the paper's X is along the drive.
+    return {"scenario": scenario, "x_px": float(paper.pixels[1]), "y_px": float(-paper.pixels[0]),
+            "path_m": ours["path_m"], "ksigma_x_m": float(paper._x), "ours_err_pct": ours["end_err_pct"]}  # fmt: skip
+
+
+def table4(reps: int, workdir: Path) -> str:
+    cv2.setNumThreads(1)
+    jobs = [(s, 1000 + 100 * k + r, workdir) for k, s in enumerate(("straight-1m", "straight-3m", "straight-5m"))
+            for r in range(reps)]  # fmt: skip
+    with ProcessPoolExecutor(max_workers=min(2, os.cpu_count() or 1)) as pool:
+        rows = []
+        for i, row in enumerate(pool.map(_table4_drive, jobs), 1):
+            rows.append(row)
+            print(f"table 4: {i}/{len(jobs)} drives", file=sys.stderr, flush=True)
+    lines = [
+        f"ARES Table 4 repeated in simulation ({reps} drives each, every effect on, 320×240, textures not tuned on),"
+        f" {dt.date.today().isoformat()}:",
+        "",
+        "| path | ksigma X mean [px] | X std [px] | Y mean [px] | Y std [px] | ksigma length error % (mean ± std) |"
+        " keyframe end error % (mean ± std) |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for s in ("straight-1m", "straight-3m", "straight-5m"):
+        sel = [r for r in rows if r["scenario"] == s]
+        xs, ys = [r["x_px"] for r in sel], [r["y_px"] for r in sel]
+        lerr = [100 * (r["ksigma_x_m"] - r["path_m"]) / r["path_m"] for r in sel]
+        ours = [r["ours_err_pct"] for r in sel]
+        lines.append(
+            f"| {s[9:]} | {statistics.mean(xs):.1f} | {statistics.pstdev(xs):.2f} | {statistics.mean(ys):.2f} |"
+            f" {statistics.pstdev(ys):.2f} | {statistics.mean(lerr):+.2f} ± {statistics.pstdev(lerr):.2f} |"
+            f" {statistics.mean(ours):.3f} ± {statistics.pstdev(ours):.3f} |"
+        )
+    return "\n".join(lines)
+
+
 def main(args: argparse.Namespace) -> int:
+    if args.table4:
+        if args.workdir:
+            Path(args.workdir).mkdir(parents=True, exist_ok=True)
+            print(table4(args.reps, Path(args.workdir)))
+        else:
+            with tempfile.TemporaryDirectory(prefix="robotd-table4-") as tmp:
+                print(table4(args.reps, Path(tmp)))
+        return 0
     if args.workdir:
         workdir = Path(args.workdir)
         workdir.mkdir(parents=True, exist_ok=True)

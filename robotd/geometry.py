@@ -66,11 +66,17 @@ def quaternion_to_yaw(qx: float, qy: float, qz: float, qw: float) -> float:
 _UNDISTORT_CRITERIA = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 20, 1e-9)
 
 
-def _undistort(pts: np.ndarray, k: np.ndarray, d: np.ndarray, r: np.ndarray | None) -> np.ndarray:
-    """Undistorted normalised points, mapped through r (any 3×3, with the perspective division) if given."""
-    if hasattr(cv2, "undistortPointsIter"):  # OpenCV 4.x
+if hasattr(cv2, "undistortPointsIter"):  # OpenCV 4.x
+
+    def _undistort(pts: np.ndarray, k: np.ndarray, d: np.ndarray, r: np.ndarray | None) -> np.ndarray:
+        """Undistorted normalised points, mapped through r (any 3×3, with the perspective division) if given."""
         return cv2.undistortPointsIter(pts, k, d, r, None, _UNDISTORT_CRITERIA)
-    return cv2.undistortPoints(pts, k, d, None, r, None, _UNDISTORT_CRITERIA)  # OpenCV 5.x
+
+else:  # OpenCV 5.x folded the iterative variant into undistortPoints
+
+    def _undistort(pts: np.ndarray, k: np.ndarray, d: np.ndarray, r: np.ndarray | None) -> np.ndarray:
+        """Undistorted normalised points, mapped through r (any 3×3, with the perspective division) if given."""
+        return cv2.undistortPoints(pts, k, d, None, r, None, _UNDISTORT_CRITERIA)
 
 
 def _image_border(width: int, height: int, step: int = 8) -> np.ndarray:

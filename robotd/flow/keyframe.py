@@ -22,18 +22,23 @@ from robotd.flow.motion import RigidRansac
 from robotd.geometry import CameraModel, between, compose, compose_jacobians
 
 ZERO3 = np.zeros((3, 3))
+GRID_OVERSAMPLE = 2  # grid cells per wanted feature: spread against strength
+UPSTREAM = 0.85  # share of the image, on the side new floor enters from, where new features are detected
+DETECT_HALF_ABOVE_PX = 400  # detect on a half-size image above this width: Shi-Tomasi costs 4× less
 
 
 @dataclass(frozen=True)
 class KeyframeParams:
     max_features: int = 64
     min_inliers: int = 10  # a frame with fewer consistent tracks gives no measurement
-    renew_below: float = 0.55  # new keyframe when inliers fall below this share of its features…
+    renew_below: float = 0.5  # new keyframe when inliers fall below this share of its features…
     renew_min: int = 16  # …or below this count
     max_keyframe_yaw_rad: float = 0.15  # LK windows do not rotate: renew before the templates turn too far
+    # …and do not stretch: perspective and distortion deform a template as it crosses the image, so renew
+    # after this share of the image's short side of travel.
+    max_travel_frac: float = 0.15
     window_px: int = 9
     quality_level: float = 0.01
-    min_distance_frac: float = 0.035  # of the image width, between features
     fb_threshold_px: float = 0.3  # forward–backward disagreement that rejects a track
     ransac_threshold_px: float = 0.8
     recovery_levels: int = 3  # pyramid levels when tracking from the prediction fails
@@ -81,9 +86,13 @@ class KeyframeFlow:
         self._crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, p.lk_iterations, p.lk_epsilon_px)
         self._margin = p.window_px // 2 + 2
         self._crop_pad = p.window_px // 2 + 8  # window plus how far LK may walk from its starting guess
+        self._max_travel_m = p.max_travel_frac * min(camera.width, camera.height) * self._mpp
         # Detect on a half-size image above 400 px: Shi-Tomasi costs ~4× less and LK refines at full size.
-        self._scale = 2 if camera.width > 400 else 1
+        self._scale = 2 if camera.width > DETECT_HALF_ABOVE_PX else 1
         self._mask = floor_sight_mask(camera, self._scale, self._margin + 2, p.footprint_ratio)
+        self._mask_f = (self._mask > 0).astype(np.float32)
+        bx, by, bw, bh = cv2.boundingRect(self._mask)
+        self._mask_box = (bx, by, bx + bw, by + bh)
         self._ransac = RigidRansac(seed=seed)
         self._seed = seed
         self._flat = FlatField(camera.width, camera.height) if p.flat_field else None
@@ -117,25 +126,34 @@ class KeyframeFlow:
         img = frame
         if s > 1:
             img = cv2.resize(frame, (frame.shape[1] // s, frame.shape[0] // s), interpolation=cv2.INTER_AREA)
-        mask = self._mask
+        h, w = self._mask.shape
+        x0, y0, x1, y1 = self._mask_box
         flow = self._pixel_flow_direction()
         if flow is not None:
-            # Floor enters the image against the flow: corners there stay in view longest.
-            h, w = mask.shape
-            v, u = np.ogrid[0:h, 0:w]
-            along = (u - w / 2) * flow[0] + (v - h / 2) * flow[1]
-            mask = np.where(along < 0.15 * max(h, w), mask, 0).astype(np.uint8)
-        corners = cv2.goodFeaturesToTrack(
-            img,
-            maxCorners=p.max_features,
-            qualityLevel=p.quality_level,
-            minDistance=max(2.0, p.min_distance_frac * frame.shape[1] / s),
-            mask=mask,
-            blockSize=3,
-        )
-        if corners is None:
+            # Floor enters the image against the flow: corners there stay in view longest. Cutting the
+            # image (rather than masking it) also spares Shi-Tomasi the part it would not use.
+            if abs(flow[1]) >= abs(flow[0]):
+                y0, y1 = (y0, min(y1, int(UPSTREAM * h))) if flow[1] > 0 else (max(y0, int((1 - UPSTREAM) * h)), y1)
+            else:
+                x0, x1 = (x0, min(x1, int(UPSTREAM * w))) if flow[0] > 0 else (max(x0, int((1 - UPSTREAM) * w)), x1)
+        # The Shi-Tomasi response (the smaller eigenvalue of the structure tensor), and its best pixel in each
+        # cell of a grid with about max_features cells: features spread over the whole region, which the
+        # yaw estimate needs, for half of what cv2.goodFeaturesToTrack spends on sorting and spacing.
+        resp = cv2.cornerMinEigenVal(img[y0:y1, x0:x1], 3)
+        resp *= self._mask_f[y0:y1, x0:x1]
+        hh, ww = resp.shape
+        cell = max(4, int(math.sqrt(hh * ww / (GRID_OVERSAMPLE * p.max_features))))
+        gh, gw = hh // cell, ww // cell
+        if gh == 0 or gw == 0:
             return np.empty((0, 2), np.float32)
-        pts = corners.reshape(-1, 2)
+        cells = resp[: gh * cell, : gw * cell].reshape(gh, cell, gw, cell).transpose(0, 2, 1, 3).reshape(gh * gw, -1)
+        at = cells.argmax(axis=1)
+        best = cells[np.arange(len(at)), at]
+        order = np.argsort(-best)[: p.max_features]
+        order = order[best[order] > max(p.quality_level * float(best[order[0]]), 0.0)]
+        cy, cx = np.divmod(at[order], cell)
+        gy, gx = np.divmod(order, gw)
+        pts = np.column_stack([gx * cell + cx + x0, gy * cell + cy + y0]).astype(np.float32)
         if s > 1:
             pts = (pts + 0.5) * s - 0.5
         return pts.astype(np.float32)
@@ -160,8 +178,15 @@ class KeyframeFlow:
         return out
 
     def _new_keyframe(self, frame: np.ndarray) -> None:
+        """Makes frame the keyframe, with fresh features.
+
+        Carrying the live tracks over as the new keyframe's features (and only topping them up) was tried:
+        it saves detections but chains each track's error through keyframes, and came out no better in
+        accuracy or time on the tuning drives.
+        """
         self._kf_pose, self._kf_cov = self._pose, self._cov
         self._rel, self._rel_cov = (0.0, 0.0, 0.0), ZERO3.copy()
+        p = self.p
         pts = self._detect(frame)
         # Frames may be views of a ring buffer that is about to be overwritten; a corrected frame is our own.
         self._kf_img = frame if self._flat is not None else frame.copy()
@@ -170,15 +195,14 @@ class KeyframeFlow:
         self._kf_floor = self._to_mid_row_time(pts, floor, self._vel)
         self._pts = pts.copy()
         self._alive = np.isfinite(self._kf_floor[:, 0])
-        # Predicted pixel velocity of each new feature from the body velocity (handles rotation and distortion).
+        # Each feature gets the pixel velocity the body velocity predicts (rotation and distortion included).
+        self._pts_vel = np.zeros_like(pts)
         vx, vy, w = self._vel
         if len(pts) and (abs(vx) + abs(vy) + abs(w)) > 0:
             eps = 0.01
             moved = floor - eps * np.column_stack([vx - w * floor[:, 1], vy + w * floor[:, 0]])
             self._pts_vel = ((self.camera.floor_to_pixel(moved) - pts) / eps).astype(np.float32)
-        else:
-            self._pts_vel = np.zeros_like(pts)
-        self._detect_wait = 0 if len(pts) >= self.p.min_inliers else self.p.detect_retry_frames
+        self._detect_wait = 0 if len(pts) >= p.min_inliers else p.detect_retry_frames
 
     def _track(self, frame: np.ndarray, idx: np.ndarray, guess: np.ndarray, levels: int) -> tuple[np.ndarray, ...]:
         p0 = self._kf_pts[idx]
@@ -267,6 +291,7 @@ class KeyframeFlow:
             not valid
             or inliers < max(p.renew_min, p.renew_below * len(self._kf_pts))
             or abs(self._rel[2]) > p.max_keyframe_yaw_rad
+            or math.hypot(self._rel[0], self._rel[1]) > self._max_travel_m
         )
         became_keyframe = False
         if renew:

@@ -15,7 +15,10 @@ import cv2
 import numpy as np
 
 # Photographs in skimage.data that look like, or stand in for, a textured floor seen from 20 cm.
-TEXTURES = ("gravel", "brick", "grass", "moon", "coffee", "astronaut", "rocket", "camera", "hubble_deep_field")
+TEXTURES = (
+    *("gravel", "brick", "grass", "moon", "coffee", "astronaut"),
+    *("rocket", "camera", "hubble_deep_field", "chelsea", "coins"),
+)
 PAD = 2  # replicated border around each atlas tile, so bilinear sampling never bleeds into a neighbour
 
 
