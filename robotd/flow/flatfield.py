@@ -48,7 +48,7 @@ class FlatField:
             self._mean[...] = small
         else:
             cv2.accumulateWeighted(small, self._mean, self.rate)
-        self.level = float(small.mean())
+        self.level = cv2.mean(small)[0]
         if self._frames % self.refresh_every == 0:
             pattern = cv2.GaussianBlur(self._mean, (0, 0), self._sigma, borderType=cv2.BORDER_REFLECT)
             # Gains keep the mean level and are stored as uint8 in steps of 1/unit, the finest steps that

@@ -86,6 +86,9 @@ class KeyframeFlow:
         self._crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, p.lk_iterations, p.lk_epsilon_px)
         self._margin = p.window_px // 2 + 2
         self._crop_pad = p.window_px // 2 + 8  # window plus how far LK may walk from its starting guess
+        # Tracks must keep their window this far inside the image: |p - centre| <= half_inner.
+        self._centre = np.array([(camera.width - 1) / 2, (camera.height - 1) / 2], np.float32)
+        self._half_inner = self._centre - self._margin
         self._max_travel_m = p.max_travel_frac * min(camera.width, camera.height) * self._mpp
         # Detect on a half-size image above 400 px: Shi-Tomasi costs ~4× less and LK refines at full size.
         self._scale = 2 if camera.width > DETECT_HALF_ABOVE_PX else 1
@@ -212,8 +215,8 @@ class KeyframeFlow:
             # Hand OpenCV only the rectangle the windows can reach: it differentiates the whole image it is
             # given, which costs more than the tracking itself. The pad keeps every window clear of the cut.
             pad = self._crop_pad
-            lo = np.minimum(p0.min(axis=0), guess.min(axis=0))
-            hi = np.maximum(p0.max(axis=0), guess.max(axis=0))
+            both = np.concatenate((p0, guess))
+            lo, hi = both.min(axis=0), both.max(axis=0)
             x0, y0 = max(int(lo[0]) - pad, 0), max(int(lo[1]) - pad, 0)
             x1, y1 = min(int(hi[0]) + pad + 2, w), min(int(hi[1]) + pad + 2, h)
             kf, cur = kf[y0:y1, x0:x1], cur[y0:y1, x0:x1]
@@ -231,16 +234,8 @@ class KeyframeFlow:
         fb = np.abs(back - p0).max(axis=1)
         if levels == 0:
             p1 += off
-        m = self._margin
-        good = (
-            (st1.ravel() == 1)
-            & (st2.ravel() == 1)
-            & (fb < self.p.fb_threshold_px)
-            & (p1[:, 0] >= m)
-            & (p1[:, 1] >= m)
-            & (p1[:, 0] <= w - 1 - m)
-            & (p1[:, 1] <= h - 1 - m)
-        )
+        inside = np.abs(p1 - self._centre) <= self._half_inner
+        good = (st1 & st2).ravel().astype(bool) & (fb < self.p.fb_threshold_px) & inside[:, 0] & inside[:, 1]
         return p1, good
 
     # ---------------------------------------------------------------------------------------------------------
@@ -310,11 +305,8 @@ class KeyframeFlow:
         if not self._alive.any():
             return None, 0
         guess = self._pts + self._pts_vel * dt
-        m = self._margin
-        h, w = frame.shape
-        gx, gy = guess[:, 0], guess[:, 1]
-        inside = (gx >= m) & (gy >= m) & (gx <= w - 1 - m) & (gy <= h - 1 - m)
-        idx = np.flatnonzero(self._alive & inside)
+        inside = np.abs(guess - self._centre) <= self._half_inner
+        idx = np.flatnonzero(self._alive & inside[:, 0] & inside[:, 1])
         if len(idx) < p.min_inliers:
             self._alive[:] = False
             return None, 0
