@@ -109,6 +109,19 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def cmd_run(args: argparse.Namespace) -> int:
+    from robotd.config import load
+
+    cfg = load(args.config)
+    if args.replay is not None:
+        from robotd import recording
+
+        recording.load(args.replay)  # a bad recording is reported before anything starts
+    from robotd.daemon.service import run
+
+    return run(cfg, Path(args.replay) if args.replay else None)
+
+
 def cmd_check_config(args: argparse.Namespace) -> int:
     import yaml
 
@@ -170,6 +183,11 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--no-encoder", action="store_true", help="write no encoder.csv")
     s.add_argument("--force", action="store_true", help="write into a non-empty OUT")
     s.set_defaults(func=cmd_simulate)
+
+    d = sub.add_parser("run", help="the daemon: camera, encoder, LED, flow worker, Zenoh publishing")
+    d.add_argument("--config", required=True, metavar="FILE", help="config.yaml")
+    d.add_argument("--replay", metavar="REC", help="play a recording in real time instead of the camera and encoder")
+    d.set_defaults(func=cmd_run)
 
     c = sub.add_parser("check-config", help="validate a config file and print the effective configuration")
     c.add_argument("config", metavar="FILE")

@@ -1,8 +1,4 @@
-"""config.yaml: pydantic models (frozen, unknown keys rejected) and load() → Config or ConfigError.
-
-This holds what the estimator needs today; the daemon's sections (camera driver, encoder, illuminator, worker)
-join it with the daemon.
-"""
+"""config.yaml: pydantic models (frozen, unknown keys rejected) and load() → Config or ConfigError."""
 
 from __future__ import annotations
 
@@ -51,8 +47,77 @@ class EstimatorSection(_Strict):
     keyframe: KeyframeSection = KeyframeSection()
 
 
+class Intrinsics(_Strict):
+    fx: float = Field(317.4, gt=0)
+    fy: float = Field(317.4, gt=0)
+    cx: float = 159.5
+    cy: float = 119.5
+
+
+class Mount(_Strict):
+    x_m: float = 0.12
+    y_m: float = 0.0
+    height_m: float = Field(0.20, gt=0)
+    pitch_rad: float = Field(0.0, ge=-1.3, le=1.3)
+    yaw_rad: float = 0.0
+
+
+class Calibration(_Strict):
+    """The camera model at the configured output size (`robotd calibrate` refines height and mount yaw)."""
+
+    intrinsics: Intrinsics = Intrinsics()
+    distortion: list[float] = Field(default_factory=lambda: [0.0] * 5, min_length=4, max_length=8)
+    mount: Mount = Mount()
+    readout_s: float = Field(0.0, ge=0, lt=0.1)
+
+
+class CameraSection(_Strict):
+    driver: Literal["picamera2", "replay"] = "picamera2"
+    width: int = Field(320, ge=16, le=4056)
+    height: int = Field(240, ge=16, le=3040)
+    fps: float = Field(120.0, gt=0, le=240)
+    # The sensor mode: with the stock kernel the OV5647's fastest is 640×480 at 58.9 fps.
+    sensor_size: tuple[int, int] | None = None
+    exposure_us: int = Field(2000, ge=10, le=1_000_000)
+    analogue_gain: float = Field(2.0, ge=1.0, le=16.0)
+    recording: str | None = Field(None, description="for the replay driver")
+    calibration: Calibration = Calibration()
+
+
+class EncoderSection(_Strict):
+    driver: Literal["gpio", "serial", "replay", "none"] = "gpio"
+    pins: list[int] = Field(default_factory=lambda: [5, 6, 12, 13, 16, 19, 20, 26], min_length=8, max_length=8)
+    poll_hz: float = Field(500.0, gt=0, le=5000)
+    port: str = "/dev/ttyACM0"
+    baudrate: int = Field(115200, gt=0)
+    counts_per_rev: int = Field(128, ge=2)
+    wheel_diameter_m: float = Field(0.058, gt=0)
+
+
+class IlluminatorSection(_Strict):
+    pin: int = Field(18, ge=0, le=40, description="BCM number of the MOSFET's gate (hardware PWM on 12, 13, 18, 19)")
+    band: tuple[float, float] = (100.0, 140.0)
+    max_duty: float = Field(0.8, gt=0, le=1)
+    start_duty: float = Field(0.5, ge=0, le=1)
+    frequency_hz: float = Field(1000.0, gt=0)
+    mock: bool = Field(False, description="drive gpiozero's MockFactory instead of a real pin")
+
+
+class WorkerSection(_Strict):
+    ring_slots: int = Field(8, ge=3, le=256)
+
+
+class HealthSection(_Strict):
+    period_s: float = Field(1.0, gt=0, le=60)
+
+
 class Config(_Strict):
     robot_id: str = Field("robot1", pattern=r"^[A-Za-z0-9_-]+$", description="used in the Zenoh key robotd/<id>/…")
+    camera: CameraSection = CameraSection()
+    encoder: EncoderSection = EncoderSection()
+    illuminator: IlluminatorSection = IlluminatorSection()
+    worker: WorkerSection = WorkerSection()
+    health: HealthSection = HealthSection()
     estimator: EstimatorSection = EstimatorSection()
     # Passed to zenoh unchanged as its own configuration (peer/client mode, endpoints, TLS, access control).
     zenoh: dict[str, Any] = Field(default_factory=dict)

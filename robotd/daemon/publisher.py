@@ -1,0 +1,68 @@
+"""Zenoh publishing: pose, health, a read-only status queryable and a liveliness token.
+
+The config's `zenoh:` section is given to zenoh unchanged as its own configuration, so peer or client mode,
+routers, TLS and access control are all zenoh's. Nothing received over the network changes the daemon: the
+only inbound path is the status query, answered from a string the event loop prepared.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+from typing import Any
+
+from robotd.errors import ConfigError
+from robotd.messages import key
+
+
+class Publisher:
+    def __init__(self, robot_id: str, zenoh_config: dict[str, Any]) -> None:
+        import zenoh
+
+        try:
+            conf = zenoh.Config.from_json5(json.dumps(zenoh_config))
+        except Exception as e:  # zenoh raises its own ZError for unknown or malformed keys
+            raise ConfigError(f"zenoh: zenoh rejected the section: {e}") from None
+        try:
+            self._session = zenoh.open(conf)
+        except Exception as e:
+            raise ConfigError(f"zenoh: cannot open a session with this section: {e}") from None
+        json_enc = zenoh.Encoding.APPLICATION_JSON
+        # Drop rather than block when the network is congested: a slow subscriber must never stall the loop.
+        drop = zenoh.CongestionControl.DROP
+        self._pose = self._session.declare_publisher(key(robot_id, "pose"), encoding=json_enc, congestion_control=drop)
+        self._health = self._session.declare_publisher(key(robot_id, "health"), encoding=json_enc)
+        self._status_key = key(robot_id, "status")
+        self._status_json = "{}"
+        self._queryable = self._session.declare_queryable(self._status_key, self._answer)
+        self._token = self._session.liveliness().declare_token(key(robot_id, "alive"))
+        self._encoding = json_enc
+        self.closed = False
+
+    def _answer(self, query) -> None:
+        # Runs on a zenoh thread: reply with what the loop prepared, never touch daemon state.
+        query.reply(self._status_key, self._status_json, encoding=self._encoding)
+
+    def publish_pose(self, payload: str) -> None:
+        self._pose.put(payload)
+
+    def publish_health(self, payload: str) -> None:
+        self._health.put(payload)
+
+    def set_status(self, payload: str) -> None:
+        self._status_json = payload  # one reference swap: atomic for the zenoh thread that reads it
+
+    def close(self) -> None:
+        if self.closed:
+            return
+        self.closed = True
+        for entity in (self._token, self._queryable, self._pose, self._health):
+            with contextlib.suppress(Exception):
+                entity.undeclare()
+        self._session.close()
+
+    def __enter__(self) -> Publisher:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()

@@ -1,0 +1,369 @@
+"""`robotd run`: the asyncio daemon that owns the camera, the encoder, the illuminator and the flow worker.
+
+Start-up goes in dependency order and shut-down in reverse, through one AsyncExitStack: LED (off first), Zenoh,
+frame ring, worker, encoder, capture. The capture thread only writes frames into the shared-memory ring and
+tells the worker their numbers; the event loop publishes what the worker sends back, runs the illuminator's
+loop, health, the systemd watchdog and restarts a worker that dies.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import signal
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from robotd import __version__
+from robotd.config import Config
+from robotd.daemon.notify import Notifier
+from robotd.daemon.publisher import Publisher
+from robotd.daemon.ring import FrameRing
+from robotd.daemon.worker import RESULT_POSE, WorkerProcess, WorkerSpec
+from robotd.geometry import CameraModel, Intrinsics, Mount, compose
+from robotd.hardware.camera import Camera, Picamera2Camera, ReplayCamera
+from robotd.hardware.encoder import EncoderOdometer, EncoderSample, GpioAce128, ReplayEncoder, SerialAce128
+from robotd.hardware.illuminator import Illuminator
+from robotd.messages import Health, Pose, Status
+
+ILLUMINATOR_EVERY = 8  # frames between steps of the LED loop: slower than the camera's exposure settles
+
+
+@dataclass
+class Counters:
+    frames_captured: int = 0
+    frames_processed: int = 0
+    frames_dropped: int = 0
+    worker_restarts: int = 0
+    encoder_samples: int = 0
+    started_ns: int = field(default_factory=time.monotonic_ns)
+
+
+def camera_model_from_config(cfg: Config) -> CameraModel:
+    c = cfg.camera.calibration
+    i, m = c.intrinsics, c.mount
+    return CameraModel(
+        cfg.camera.width,
+        cfg.camera.height,
+        Intrinsics(i.fx, i.fy, i.cx, i.cy),
+        Mount(m.x_m, m.y_m, m.height_m, m.pitch_rad, m.yaw_rad),
+        tuple(c.distortion),
+        c.readout_s,
+    )
+
+
+class Capture:
+    """The capture thread: camera → ring slot → the worker is told the frame's number."""
+
+    def __init__(self, camera: Camera, ring: FrameRing, service: Service) -> None:
+        self.camera, self.ring, self.service = camera, ring, service
+        self._stop = threading.Event()
+        self.error: Exception | None = None
+        self.finished = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="robotd-capture", daemon=True)
+
+    def start(self) -> None:
+        self.camera.open()
+        self._thread.start()
+
+    def _run(self) -> None:
+        seq = 0
+        try:
+            while not self._stop.is_set():
+                t_ns = self.camera.read_into(self.ring.begin(seq))
+                if t_ns is None:
+                    break  # end of a replay
+                arrival = time.monotonic_ns()
+                self.ring.commit(seq, t_ns, arrival)
+                self.service.frame_captured(seq)
+                seq += 1
+        except Exception as e:
+            self.error = e
+        finally:
+            self.finished.set()
+            self.service.capture_finished()
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=1.0)
+        self.camera.close()
+
+
+class Service:
+    def __init__(self, cfg: Config, *, replay: Path | None = None, notifier: Notifier | None = None) -> None:
+        self.cfg = cfg
+        self.replay = replay
+        self.notifier = notifier or Notifier()
+        self.counters = Counters()
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._stop = asyncio.Event()
+        self._worker: WorkerProcess | None = None
+        self._worker_lock = threading.Lock()
+        self._latencies: deque[tuple[int, float]] = deque()
+        self._recent: deque[int] = deque()
+        self._last_seq_sent = -1
+        self._last_seq_done = -1
+        self._capture_done = False
+        self._offset = (0.0, 0.0, 0.0)  # pose the current worker starts from (after a restart)
+        self._last_pose = (0.0, 0.0, 0.0)
+        self._last_worker_pose = (0.0, 0.0, 0.0)
+        self._ready = False
+        self._grey = 0.0
+        self._health: Health | None = None
+        self._odometer = EncoderOdometer(cfg.encoder.counts_per_rev, cfg.encoder.wheel_diameter_m)
+        self._encoder = None
+        self.camera_model = camera_model_from_config(cfg)
+        self.exit_reason = ""
+
+    # -- drivers, chosen once from the config -----------------------------------------------------------------
+    def _make_camera(self) -> Camera:
+        if self.replay is not None or self.cfg.camera.driver == "replay":
+            from robotd import recording
+
+            rec = recording.load(self.replay or self.cfg.camera.recording or "")
+            self.camera_model = rec.camera  # the recording's calibration, as `robotd replay` uses it
+            self._recording = rec
+            return ReplayCamera(rec.frames, rec.t_ns)
+        c = self.cfg.camera
+        return Picamera2Camera(c.width, c.height, c.fps, exposure_us=c.exposure_us, analogue_gain=c.analogue_gain,
+                               sensor_size=c.sensor_size)  # fmt: skip
+
+    def _make_encoder(self, camera: Camera):
+        e = self.cfg.encoder
+        if self.replay is not None or e.driver == "replay":
+            rec = self._recording
+            if rec.encoder is None:
+                return None
+            return ReplayEncoder(rec.encoder.t_ns, rec.encoder.position, rec_t0_ns=int(rec.t_ns[0]),
+                                 mono_t0_ns=camera.mono_t0_ns)  # type: ignore[attr-defined]  # fmt: skip
+        if e.driver == "gpio":
+            return GpioAce128(e.pins, poll_hz=e.poll_hz)
+        if e.driver == "serial":
+            return SerialAce128(e.port, baudrate=e.baudrate)
+        return None
+
+    def _make_illuminator(self) -> Illuminator:
+        i = self.cfg.illuminator
+        factory = None
+        if self.replay is not None or i.mock:
+            from gpiozero.pins.mock import MockFactory, MockPWMPin
+
+            factory = MockFactory(pin_class=MockPWMPin)
+        self.pin_factory = factory
+        return Illuminator(i.pin, band=i.band, max_duty=i.max_duty, start_duty=i.start_duty,
+                           frequency_hz=i.frequency_hz, pin_factory=factory)  # fmt: skip
+
+    # -- called from other threads --------------------------------------------------------------------------
+    def frame_captured(self, seq: int) -> None:
+        """Capture thread: a frame is in the ring."""
+        self.counters.frames_captured += 1
+        with self._worker_lock:
+            sent = self._worker is not None and self._worker.send_frame(seq)
+        if sent:
+            self._last_seq_sent = seq
+        else:
+            self.counters.frames_dropped += 1
+
+    def capture_finished(self) -> None:
+        if self._loop is not None:
+            self._loop.call_soon_threadsafe(self._on_capture_finished)
+
+    def _on_encoder(self, sample: EncoderSample) -> None:
+        """Encoder thread: fusion will consume these (issue 4); today they feed the odometer and health."""
+        self.counters.encoder_samples += 1
+        self._odometer.update(sample.position)
+
+    # -- event loop -----------------------------------------------------------------------------------------
+    def _on_capture_finished(self) -> None:
+        self._capture_done = True
+        self._maybe_finish()
+
+    def _maybe_finish(self) -> None:
+        # A replay ends when every frame sent to the worker has come back (processed or dropped).
+        if self._capture_done and self._last_seq_done >= self._last_seq_sent:
+            self.exit_reason = self.exit_reason or "end of recording"
+            self._stop.set()
+
+    def _start_worker(self) -> None:
+        spec = WorkerSpec(self._ring.name, self._ring.slots, self.camera_model, self.cfg.estimator.name,
+                          self.cfg.estimator.keyframe.params())  # fmt: skip
+        worker = WorkerProcess(spec)
+        with self._worker_lock:
+            self._worker = worker
+        assert self._loop is not None
+        self._loop.add_reader(worker.results.fileno(), self._on_results, worker)
+        self._loop.add_reader(worker.process.sentinel, self._on_worker_exit, worker)
+
+    def _on_worker_exit(self, worker: WorkerProcess) -> None:
+        assert self._loop is not None
+        self._loop.remove_reader(worker.process.sentinel)
+        with contextlib.suppress(Exception):
+            self._on_results(worker)  # what it sent before dying
+        self._loop.remove_reader(worker.results.fileno())
+        if self._stop.is_set():
+            return
+        # A crashed worker: continue from the last published pose with a new one.
+        with self._worker_lock:
+            self._worker = None
+        worker.close(timeout_s=0.2)
+        self.counters.worker_restarts += 1
+        self._offset = self._last_pose
+        self._last_worker_pose = (0.0, 0.0, 0.0)
+        self.counters.frames_dropped += max(0, self._last_seq_sent - self._last_seq_done)
+        self._last_seq_done = self._last_seq_sent
+        self._start_worker()
+        self._maybe_finish()
+
+    def _on_results(self, worker: WorkerProcess) -> None:
+        conn = worker.results
+        try:
+            while conn.poll():
+                msg = conn.recv()
+                if msg[0] == RESULT_POSE:
+                    self._publish_pose(msg)
+                else:
+                    self.counters.frames_dropped += 1
+                self._last_seq_done = max(self._last_seq_done, msg[1])
+        except (EOFError, OSError):
+            return
+        self._maybe_finish()
+
+    def _publish_pose(self, msg: tuple) -> None:
+        _, seq, t_ns, arrival_ns, x, y, yaw, vx, wz, cov, quality, source, grey = msg
+        self._last_worker_pose = (x, y, yaw)
+        px, py, pyaw = compose(self._offset, (x, y, yaw)) if self._offset != (0.0, 0.0, 0.0) else (x, y, yaw)
+        self._last_pose = (px, py, pyaw)
+        pose = Pose(t_ns=t_ns, seq=seq, x_m=px, y_m=py, yaw_rad=pyaw, vx_mps=vx, yaw_rate_rps=wz, cov=cov,
+                    quality=min(1.0, max(0.0, quality)), source=source)  # fmt: skip
+        self._publisher.publish_pose(pose.model_dump_json())
+        now = time.monotonic_ns()
+        self._latencies.append((now, (now - arrival_ns) / 1e6))
+        self._recent.append(now)
+        self.counters.frames_processed += 1
+        self._grey = grey
+        if self.counters.frames_processed % ILLUMINATOR_EVERY == 0:
+            self._illuminator.update(grey)
+        if not self._ready:
+            self._ready = True
+            self.notifier.send("READY=1")
+
+    def health(self, state: str | None = None) -> Health:
+        now = time.monotonic_ns()
+        horizon = now - int(1e9)
+        while self._recent and self._recent[0] < horizon:
+            self._recent.popleft()
+        while self._latencies and self._latencies[0][0] < horizon:
+            self._latencies.popleft()
+        lat = np.array([v for _, v in self._latencies]) if self._latencies else np.zeros(1)
+        fps = float(len(self._recent))
+        if state is None:
+            state = "ok"
+            if self._capture_error is not None:
+                state = "failed"
+            elif fps < 0.5 * self.cfg.camera.fps and not self._capture_done:
+                state = "degraded"
+        enc = self._encoder.stats if self._encoder is not None else None
+        return Health(
+            state=state,  # type: ignore[arg-type]
+            t_ns=now,
+            fps=fps,
+            frames_dropped=self.counters.frames_dropped,
+            worker_restarts=self.counters.worker_restarts,
+            latency_ms_p50=round(float(np.percentile(lat, 50)), 3),
+            latency_ms_p99=round(float(np.percentile(lat, 99)), 3),
+            led_duty=round(self._illuminator.duty, 4),
+            encoder_invalid=(enc.invalid + enc.bad_lines) if enc else 0,
+            uptime_s=round((now - self.counters.started_ns) / 1e9, 3),
+            frames=self.counters.frames_processed,
+            encoder_samples=self.counters.encoder_samples,
+            grey_level=round(self._grey, 2),
+            reason=str(self._capture_error or ""),
+        )
+
+    def _publish_health(self, state: str | None = None) -> Health:
+        h = self.health(state)
+        self._health = h
+        self._publisher.publish_health(h.model_dump_json())
+        cfg = self.cfg.model_dump(mode="json")
+        status = Status(robot_id=self.cfg.robot_id, version=__version__, health=h, config=cfg)
+        self._publisher.set_status(status.model_dump_json())
+        return h
+
+    async def _health_loop(self) -> None:
+        while True:
+            await asyncio.sleep(self.cfg.health.period_s)
+            self._publish_health()
+
+    async def _watchdog_loop(self) -> None:
+        assert self.notifier.watchdog_s is not None
+        while True:
+            self.notifier.send("WATCHDOG=1")
+            await asyncio.sleep(self.notifier.watchdog_s / 2)
+
+    @property
+    def _capture_error(self) -> Exception | None:
+        cap = getattr(self, "_capture", None)
+        return cap.error if cap is not None else None
+
+    # -------------------------------------------------------------------------------------------------------
+    async def run(self) -> int:
+        self._loop = loop = asyncio.get_running_loop()
+        for sig in (signal.SIGTERM, signal.SIGINT):
+            loop.add_signal_handler(sig, self._on_signal, sig)
+        tasks: list[asyncio.Task] = []
+        try:
+            async with contextlib.AsyncExitStack() as stack:
+                # The LED first (and off), so nothing that fails later can leave it lit.
+                self._illuminator = stack.enter_context(self._make_illuminator())
+                camera = self._make_camera()
+                self._publisher = stack.enter_context(Publisher(self.cfg.robot_id, self.cfg.zenoh))
+                cam = self.camera_model
+                self._ring = stack.enter_context(FrameRing(None, self.cfg.worker.ring_slots, cam.height, cam.width,
+                                                           create=True))  # fmt: skip
+                self._start_worker()
+                stack.callback(self._stop_worker)
+                self._capture = Capture(camera, self._ring, self)
+                self._illuminator.on()
+                self._capture.start()
+                stack.callback(self._capture.close)
+                self._encoder = self._make_encoder(camera)
+                if self._encoder is not None:
+                    self._encoder.start(self._on_encoder)
+                    stack.push(self._encoder.__exit__)
+                self._publish_health()
+                tasks.append(asyncio.create_task(self._health_loop()))
+                if self.notifier.watchdog_s:
+                    tasks.append(asyncio.create_task(self._watchdog_loop()))
+                await self._stop.wait()
+                self.notifier.send("STOPPING=1")
+                for t in tasks:
+                    t.cancel()
+                self._illuminator.off()
+                self._publish_health("stopped")
+        finally:
+            for sig in (signal.SIGTERM, signal.SIGINT):
+                loop.remove_signal_handler(sig)
+            self.notifier.close()
+        return 0
+
+    def _on_signal(self, sig: int) -> None:
+        self.exit_reason = signal.Signals(sig).name
+        self._stop.set()
+
+    def _stop_worker(self) -> None:
+        with self._worker_lock:
+            worker, self._worker = self._worker, None
+        if worker is not None and self._loop is not None:
+            for fd in (worker.process.sentinel, worker.results.fileno()):
+                with contextlib.suppress(Exception):
+                    self._loop.remove_reader(fd)
+            worker.close()
+
+
+def run(cfg: Config, replay: Path | None) -> int:
+    return asyncio.run(Service(cfg, replay=replay).run())

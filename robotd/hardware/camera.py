@@ -1,0 +1,136 @@
+"""Camera drivers behind one small interface: open(), read_into(out) → t_ns or None at the end, close().
+
+read_into copies the frame straight into the caller's buffer (a shared-memory ring slot), so the driver can
+release its own buffer at once. The timestamp is the capture time of the frame on CLOCK_MONOTONIC (the
+sensor's, not the arrival time); replay keeps the recording's own times.
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Any, Protocol
+
+import numpy as np
+
+
+class Camera(Protocol):
+    width: int
+    height: int
+
+    def open(self) -> None: ...
+
+    def read_into(self, out: np.ndarray) -> int | None: ...
+
+    def close(self) -> None: ...
+
+
+class CameraError(RuntimeError):
+    """The camera cannot be opened or has stopped delivering frames."""
+
+
+class ReplayCamera:
+    """A recording's frames, paced in real time by their timestamps (from open() on)."""
+
+    def __init__(self, frames: np.ndarray, t_ns: np.ndarray, *, realtime: bool = True) -> None:
+        self._frames, self._t = frames, [int(t) for t in t_ns]
+        self.height, self.width = frames.shape[1:]
+        self.realtime = realtime
+        self._i = 0
+        self.mono_t0_ns = 0
+        self.closed = False
+
+    def open(self) -> None:
+        self.mono_t0_ns = time.monotonic_ns()
+        self._i = 0
+
+    def read_into(self, out: np.ndarray) -> int | None:
+        if self._i >= len(self._t):
+            return None
+        t = self._t[self._i]
+        if self.realtime:
+            delay = (self.mono_t0_ns + (t - self._t[0]) - time.monotonic_ns()) / 1e9
+            if delay > 0:
+                time.sleep(delay)
+        np.copyto(out, self._frames[self._i])
+        self._i += 1
+        return t
+
+    def close(self) -> None:
+        self.closed = True
+
+
+class Picamera2Camera:
+    """The OV5647 through picamera2 (Raspberry Pi OS only; imported when opened, never before).
+
+    The Y plane of a YUV420 stream at the configured size, fixed exposure and analogue gain (auto-exposure
+    off, so it does not fight the illuminator's loop), the frame rate through FrameDurationLimits, and the
+    request's SensorTimestamp. Requests are released as soon as the frame is copied out.
+    """
+
+    def __init__(
+        self,
+        width: int,
+        height: int,
+        fps: float,
+        *,
+        exposure_us: int,
+        analogue_gain: float,
+        sensor_size: tuple[int, int] | None = None,
+        buffer_count: int = 4,
+    ) -> None:
+        self.width, self.height, self.fps = width, height, fps
+        self.exposure_us, self.analogue_gain = exposure_us, analogue_gain
+        self.sensor_size = sensor_size
+        self.buffer_count = buffer_count
+        self._cam: Any = None
+        self.closed = False
+
+    def open(self) -> None:
+        try:
+            from picamera2 import Picamera2
+        except ImportError as e:
+            raise CameraError(
+                "picamera2 is not installed; on Raspberry Pi OS install python3-picamera2, elsewhere use the "
+                "replay or sim camera driver"
+            ) from e
+        frame_us = round(1e6 / self.fps)
+        try:
+            cam = Picamera2()
+            sensor = {"output_size": self.sensor_size} if self.sensor_size else {}
+            config = cam.create_video_configuration(
+                main={"size": (self.width, self.height), "format": "YUV420"},
+                sensor=sensor,
+                controls={
+                    "FrameDurationLimits": (frame_us, frame_us),
+                    "AeEnable": False,
+                    "ExposureTime": int(self.exposure_us),
+                    "AnalogueGain": float(self.analogue_gain),
+                },
+                buffer_count=self.buffer_count,
+            )
+            cam.configure(config)
+            cam.start()
+        except Exception as e:  # libcamera reports busy or missing cameras as assorted errors
+            raise CameraError(f"cannot open the camera: {e}") from e
+        self._cam = cam
+
+    def read_into(self, out: np.ndarray) -> int | None:
+        if self._cam is None:
+            raise CameraError("the camera is not open")
+        with self._cam.captured_request() as request:
+            # YUV420 is one buffer, the Y plane first; rows may be padded beyond the width.
+            y = request.make_array("main")
+            np.copyto(out, y[: self.height, : self.width])
+            t_ns = int(request.get_metadata()["SensorTimestamp"])
+        return t_ns
+
+    def close(self) -> None:
+        if self.closed:
+            return
+        self.closed = True
+        if self._cam is not None:
+            try:
+                self._cam.stop()
+            finally:
+                self._cam.close()
+                self._cam = None

@@ -1,0 +1,275 @@
+"""Wheel encoder drivers: the ACE-128 on eight GPIO inputs, a microcontroller on a serial line, and a replay.
+
+Every driver runs its own thread and hands each sample to a callback: EncoderSample(t_ns, position), with
+t_ns from time.monotonic_ns() — CLOCK_MONOTONIC, the clock libcamera's SensorTimestamp uses — so frames and
+wheel share one time line (replay keeps the recording's own times). Invalid readings are counted, never
+passed on. EncoderOdometer turns positions into a signed count and metres.
+
+Serial line protocol (one line per reading, ASCII, NMEA-style checksum):
+
+    $ACE,<seq>,<position>*<XX>\\r\\n
+
+seq counts readings modulo 65536 (gaps reveal lost lines), position is 0…127 (255 marks an invalid code the
+microcontroller read), XX is the XOR of every byte between '$' and '*' as two hex digits. Lines that do not
+parse or whose checksum fails are counted and skipped; when the port vanishes the driver reopens it with
+back-off.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+import threading
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+
+from robotd.hardware import ace128
+
+
+@dataclass(frozen=True)
+class EncoderSample:
+    t_ns: int
+    position: int  # 0 … counts_per_rev-1
+
+
+@dataclass
+class EncoderStats:
+    samples: int = 0
+    invalid: int = 0  # readings that are not a valid code (or out of range)
+    bad_lines: int = 0  # serial lines that did not parse or failed the checksum
+    lost_lines: int = 0  # serial sequence gaps
+    reconnects: int = 0
+
+
+SampleCallback = Callable[[EncoderSample], None]
+
+
+class _Threaded:
+    """A driver thread with a stop event and a bounded join; close() is idempotent."""
+
+    name = "encoder"
+
+    def __init__(self) -> None:
+        self.stats = EncoderStats()
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._callback: SampleCallback | None = None
+        self.closed = False
+
+    def start(self, callback: SampleCallback) -> None:
+        self._callback = callback
+        self._thread = threading.Thread(target=self._run, name=self.name, daemon=True)
+        self._thread.start()
+
+    def _emit(self, t_ns: int, position: int) -> None:
+        self.stats.samples += 1
+        if self._callback is not None:
+            self._callback(EncoderSample(t_ns, position))
+
+    def _run(self) -> None:  # pragma: no cover - overridden
+        raise NotImplementedError
+
+    def close(self) -> None:
+        if self.closed:
+            return
+        self.closed = True
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=2.0)
+        self._release()
+
+    def _release(self) -> None:
+        pass
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+class GpioAce128(_Threaded):
+    """The ACE-128 wired to eight GPIO inputs (P1…P8 in `pins`), polled at poll_hz through gpiozero.
+
+    The contacts close to ground, so the inputs use pull-ups and read active-low. A sample is passed on when
+    the position changes, and every heartbeat_s while it does not, so a standing robot is seen as standing.
+    """
+
+    name = "encoder-gpio"
+
+    def __init__(
+        self, pins: Sequence[int], *, poll_hz: float = 500.0, heartbeat_s: float = 0.05, pin_factory=None
+    ) -> None:
+        super().__init__()
+        from gpiozero import DigitalInputDevice
+
+        if len(pins) != 8:
+            raise ValueError(f"the ACE-128 has 8 contacts; got {len(pins)} pins")
+        self._inputs = [DigitalInputDevice(p, pull_up=True, pin_factory=pin_factory) for p in pins]
+        self._period = 1.0 / poll_hz
+        self._heartbeat_ns = int(heartbeat_s * 1e9)
+
+    def read_position(self) -> int:
+        return ace128.decode(ace128.reading_from_bits([d.value for d in self._inputs]))
+
+    def _run(self) -> None:
+        last, last_t = None, 0
+        next_t = time.monotonic()
+        while not self._stop.is_set():
+            pos = self.read_position()
+            now = time.monotonic_ns()
+            if pos == ace128.INVALID:
+                self.stats.invalid += 1
+            elif pos != last or now - last_t >= self._heartbeat_ns:
+                self._emit(now, pos)
+                last, last_t = pos, now
+            next_t += self._period
+            delay = next_t - time.monotonic()
+            if delay > 0:
+                self._stop.wait(delay)
+            else:
+                next_t = time.monotonic()  # fell behind (a busy core): do not try to catch up in a burst
+
+    def _release(self) -> None:
+        for d in self._inputs:
+            d.close()
+
+
+def checksum(body: bytes) -> int:
+    c = 0
+    for b in body:
+        c ^= b
+    return c
+
+
+def format_line(seq: int, position: int) -> bytes:
+    """A protocol line, as the microcontroller sends it (for fakes and tests)."""
+    body = f"ACE,{seq % 65536},{position}".encode("ascii")
+    return b"$" + body + f"*{checksum(body):02X}\r\n".encode("ascii")
+
+
+def parse_line(line: bytes) -> tuple[int, int] | None:
+    """(seq, position) of a well-formed line with a correct checksum, else None."""
+    line = line.strip()
+    if not line.startswith(b"$") or b"*" not in line:
+        return None
+    body, _, tail = line[1:].rpartition(b"*")
+    try:
+        if int(tail, 16) != checksum(body) or len(tail) != 2:
+            return None
+        tag, seq, pos = body.split(b",")
+        if tag != b"ACE":
+            return None
+        return int(seq), int(pos)
+    except ValueError:
+        return None
+
+
+class SerialAce128(_Threaded):
+    """ACE-128 readings from a microcontroller on a serial line (any pyserial URL: /dev/ttyACM0, loop://)."""
+
+    name = "encoder-serial"
+
+    def __init__(self, port: str, *, baudrate: int = 115200, reopen_max_s: float = 5.0) -> None:
+        super().__init__()
+        self.port, self.baudrate = port, baudrate
+        self._reopen_max_s = reopen_max_s
+        self._serial = None
+        self.connected = threading.Event()
+
+    def _open(self):
+        import serial
+
+        return serial.serial_for_url(self.port, baudrate=self.baudrate, timeout=0.1)
+
+    def _run(self) -> None:
+        import serial
+
+        backoff = 0.1
+        last_seq = None
+        while not self._stop.is_set():
+            if self._serial is None:
+                try:
+                    self._serial = self._open()
+                    self.connected.set()
+                    backoff = 0.1
+                except (serial.SerialException, OSError):
+                    self._stop.wait(backoff)
+                    backoff = min(self._reopen_max_s, backoff * 2)
+                    continue
+            try:
+                line = self._serial.readline()
+            except (serial.SerialException, OSError, TypeError):
+                # The port vanished (USB unplugged, EOF): reopen it when it comes back.
+                self._drop_port()
+                self.stats.reconnects += 1
+                continue
+            if not line:
+                continue
+            now = time.monotonic_ns()
+            parsed = parse_line(line)
+            if parsed is None:
+                self.stats.bad_lines += 1
+                continue
+            seq, pos = parsed
+            if last_seq is not None and seq != (last_seq + 1) % 65536:
+                self.stats.lost_lines += (seq - last_seq - 1) % 65536
+            last_seq = seq
+            if not 0 <= pos < ace128.COUNTS_PER_REV:
+                self.stats.invalid += 1
+                continue
+            self._emit(now, pos)
+
+    def _drop_port(self) -> None:
+        self.connected.clear()
+        if self._serial is not None:
+            with contextlib.suppress(Exception):
+                self._serial.close()
+        self._serial = None
+
+    def _release(self) -> None:
+        self._drop_port()
+
+
+class ReplayEncoder(_Threaded):
+    """A recording's encoder.csv played in real time at its own timestamps (t0_mono: when the replay began)."""
+
+    name = "encoder-replay"
+
+    def __init__(self, t_ns, positions, *, rec_t0_ns: int, mono_t0_ns: int) -> None:
+        super().__init__()
+        self._t = [int(t) for t in t_ns]
+        self._p = [int(p) for p in positions]
+        self._rec_t0, self._mono_t0 = rec_t0_ns, mono_t0_ns
+
+    def _run(self) -> None:
+        for t, p in zip(self._t, self._p, strict=True):
+            due = self._mono_t0 + (t - self._rec_t0)
+            delay = (due - time.monotonic_ns()) / 1e9
+            if delay > 0 and self._stop.wait(delay):
+                return
+            if self._stop.is_set():
+                return
+            self._emit(t, p)
+
+
+class EncoderOdometer:
+    """Unwraps absolute positions into a signed count (the short way round) and metres travelled."""
+
+    def __init__(self, counts_per_rev: int = 128, wheel_diameter_m: float = 0.058) -> None:
+        self.cpr = counts_per_rev
+        self.metres_per_count = math.pi * wheel_diameter_m / counts_per_rev
+        self.count = 0
+        self._last: int | None = None
+
+    def update(self, position: int) -> int:
+        if self._last is not None:
+            step = (position - self._last + self.cpr // 2) % self.cpr - self.cpr // 2
+            self.count += step
+        self._last = position
+        return self.count
+
+    @property
+    def distance_m(self) -> float:
+        return self.count * self.metres_per_count

@@ -1,0 +1,70 @@
+"""The IR illuminator: 15 × 1 W 850 nm LEDs behind a MOSFET on a PWM pin, driven through gpiozero's PWMLED.
+
+A closed loop holds the floor's mean grey level inside a band by changing the duty (the exposure is fixed,
+so the LEDs are the only brightness control), never above a duty ceiling that keeps the LEDs cool. The LED is
+switched off when the illuminator is created — before anything else, so a daemon killed with SIGKILL leaves
+it on only until the next start — and whenever it is closed.
+"""
+
+from __future__ import annotations
+
+
+class Illuminator:
+    def __init__(
+        self,
+        pin: int | str,
+        *,
+        band: tuple[float, float] = (100.0, 140.0),
+        max_duty: float = 0.8,
+        start_duty: float = 0.5,
+        gain_per_level: float = 0.004,
+        frequency_hz: float = 1000.0,
+        pin_factory=None,
+    ) -> None:
+        from gpiozero import PWMLED
+
+        self.band = band
+        self.max_duty = max_duty
+        self.start_duty = min(start_duty, max_duty)
+        self.gain = gain_per_level
+        self._led = PWMLED(pin, frequency=frequency_hz, initial_value=0.0, pin_factory=pin_factory)
+        self.closed = False
+
+    @property
+    def duty(self) -> float:
+        return 0.0 if self.closed else float(self._led.value)
+
+    def on(self) -> None:
+        self._led.value = self.start_duty
+
+    def off(self) -> None:
+        if not self.closed:
+            self._led.value = 0.0
+
+    def update(self, grey_level: float) -> float:
+        """One step of the loop from a frame's mean grey level; returns the new duty."""
+        lo, hi = self.band
+        if self.closed:
+            return 0.0
+        target = 0.5 * (lo + hi)
+        if grey_level < lo or grey_level > hi:
+            # Proportional to how far the level is from the middle of the band; brightness is about linear
+            # in duty, so scaling the step by the duty keeps the loop's speed the same at any level.
+            duty = self._led.value * (1.0 + self.gain * (target - grey_level)) if self._led.value > 0 else 0.05
+            self._led.value = min(self.max_duty, max(0.02, duty))
+        return float(self._led.value)
+
+    def close(self) -> None:
+        if self.closed:
+            return
+        try:
+            self._led.value = 0.0
+        finally:
+            self._led.close()
+            self.closed = True
+
+    def __enter__(self) -> Illuminator:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()

@@ -1,0 +1,62 @@
+"""What robotd publishes over Zenoh: the message models that the daemon and every subscriber share.
+
+Keys (<id> is the config's robot_id), JSON payloads in UTF-8 with encoding application/json:
+- robotd/<id>/pose    one Pose per processed frame
+- robotd/<id>/health  one Health a second, and a last one with state "stopped" on shutdown
+- robotd/<id>/status  a queryable answering with Status: the latest health and the effective configuration
+- robotd/<id>/alive   a liveliness token, present while the daemon runs
+"""
+
+from __future__ import annotations
+
+from typing import Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field
+
+KEY_PREFIX = "robotd"
+
+
+def key(robot_id: str, topic: str) -> str:
+    return f"{KEY_PREFIX}/{robot_id}/{topic}"
+
+
+class _Message(BaseModel):
+    # Subscribers must accept fields that later versions add, so unknown keys are ignored, not errors.
+    model_config = ConfigDict(frozen=True, extra="ignore")
+
+
+class Pose(_Message):
+    t_ns: int = Field(description="capture time of the frame, CLOCK_MONOTONIC nanoseconds")
+    seq: int = Field(ge=0, description="frame sequence number since the daemon started")
+    x_m: float
+    y_m: float
+    yaw_rad: float
+    vx_mps: float
+    yaw_rate_rps: float
+    cov: list[float] = Field(min_length=9, max_length=9, description="row-major 3×3 covariance of x, y, yaw")
+    quality: float = Field(ge=0.0, le=1.0)
+    source: Literal["flow", "fused", "encoder"]
+
+
+class Health(_Message):
+    state: Literal["ok", "degraded", "failed", "stopped"]
+    t_ns: int
+    fps: float
+    frames_dropped: int
+    worker_restarts: int
+    latency_ms_p50: float
+    latency_ms_p99: float
+    led_duty: float
+    encoder_invalid: int
+    uptime_s: float
+    frames: int = 0
+    encoder_samples: int = 0
+    grey_level: float = 0.0
+    reason: str = ""
+
+
+class Status(_Message):
+    robot_id: str
+    version: str
+    health: Health | None
+    config: dict[str, Any]
