@@ -221,6 +221,12 @@ def table4(reps: int, workdir: Path) -> str:
 
 
 def main(args: argparse.Namespace) -> int:
+    if args.daemon:
+        from robotd import bench_daemon
+
+        for row in bench_daemon.main(args.workdir, bench_daemon.DEFAULT_SPECS):
+            print(json.dumps(row))
+        return 0
     if args.table4:
         if args.workdir:
             Path(args.workdir).mkdir(parents=True, exist_ok=True)

@@ -24,13 +24,14 @@ from robotd.config import Config
 from robotd.daemon.notify import Notifier
 from robotd.daemon.publisher import Publisher
 from robotd.daemon.ring import FrameRing
-from robotd.daemon.worker import RESULT_POSE, WorkerProcess, WorkerSpec
+from robotd.daemon.worker import RESULT_DROPPED, RESULT_POSE, RESULT_READY, WorkerProcess, WorkerSpec
 from robotd.geometry import CameraModel, Intrinsics, Mount, compose
 from robotd.hardware.camera import Camera, Picamera2Camera, ReplayCamera
 from robotd.hardware.encoder import EncoderOdometer, EncoderSample, GpioAce128, ReplayEncoder, SerialAce128
 from robotd.hardware.illuminator import Illuminator
 from robotd.messages import Health, Pose, Status
 
+WORKER_START_TIMEOUT_S = 60.0  # a Pi 2 importing OpenCV from an SD card is slow
 ILLUMINATOR_EVERY = 8  # frames between steps of the LED loop: slower than the camera's exposure settles
 
 
@@ -102,6 +103,7 @@ class Service:
         self.counters = Counters()
         self._loop: asyncio.AbstractEventLoop | None = None
         self._stop = asyncio.Event()
+        self._worker_ready = asyncio.Event()
         self._worker: WorkerProcess | None = None
         self._worker_lock = threading.Lock()
         self._latencies: deque[tuple[int, float]] = deque()
@@ -226,8 +228,11 @@ class Service:
                 msg = conn.recv()
                 if msg[0] == RESULT_POSE:
                     self._publish_pose(msg)
-                else:
+                elif msg[0] == RESULT_DROPPED:
                     self.counters.frames_dropped += 1
+                elif msg[0] == RESULT_READY:
+                    self._worker_ready.set()
+                    continue
                 self._last_seq_done = max(self._last_seq_done, msg[1])
         except (EOFError, OSError):
             return
@@ -327,6 +332,8 @@ class Service:
                                                            create=True))  # fmt: skip
                 self._start_worker()
                 stack.callback(self._stop_worker)
+                # The spawned worker takes a moment to import OpenCV; frames before that would only be dropped.
+                await asyncio.wait_for(self._worker_ready.wait(), timeout=WORKER_START_TIMEOUT_S)
                 self._capture = Capture(camera, self._ring, self)
                 self._illuminator.on()
                 self._capture.start()

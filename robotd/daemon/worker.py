@@ -18,6 +18,7 @@ from robotd.geometry import CameraModel
 
 RESULT_POSE = 0
 RESULT_DROPPED = 1
+RESULT_READY = 2
 
 
 @dataclass(frozen=True)
@@ -42,6 +43,7 @@ def worker_main(spec: WorkerSpec, frames, results) -> None:
     ring = FrameRing(spec.ring_name, spec.slots, cam.height, cam.width, create=False)
     odo = Odometry(cam, estimator=spec.estimator, params=spec.params)
     buf = np.empty((cam.height, cam.width), np.uint8)
+    results.send((RESULT_READY, -1))  # imports and set-up done: frames can come
     try:
         while True:
             try:

@@ -29,7 +29,12 @@ class CameraError(RuntimeError):
 
 
 class ReplayCamera:
-    """A recording's frames, paced in real time by their timestamps (from open() on)."""
+    """A recording's frames, paced in real time by their timestamps (from open() on).
+
+    Frames of a memory-mapped recording are read from the file straight into the caller's buffer rather than
+    through the mapping, so the daemon's resident memory stays what it would be with a real camera instead of
+    growing with every page of the recording it has touched.
+    """
 
     def __init__(self, frames: np.ndarray, t_ns: np.ndarray, *, realtime: bool = True) -> None:
         self._frames, self._t = frames, [int(t) for t in t_ns]
@@ -37,11 +42,15 @@ class ReplayCamera:
         self.realtime = realtime
         self._i = 0
         self.mono_t0_ns = 0
+        self._file = None
         self.closed = False
 
     def open(self) -> None:
         self.mono_t0_ns = time.monotonic_ns()
         self._i = 0
+        path = getattr(self._frames, "filename", None)
+        if path is not None and self._frames.flags.c_contiguous:
+            self._file = open(path, "rb", buffering=0)  # noqa: SIM115 - closed in close()
 
     def read_into(self, out: np.ndarray) -> int | None:
         if self._i >= len(self._t):
@@ -51,12 +60,21 @@ class ReplayCamera:
             delay = (self.mono_t0_ns + (t - self._t[0]) - time.monotonic_ns()) / 1e9
             if delay > 0:
                 time.sleep(delay)
-        np.copyto(out, self._frames[self._i])
+        if self._file is not None and out.flags.c_contiguous:
+            size = self.height * self.width
+            self._file.seek(self._frames.offset + self._i * size)
+            if self._file.readinto(memoryview(out).cast("B")) != size:
+                raise CameraError(f"{self._file.name}: frame {self._i} is truncated")
+        else:
+            np.copyto(out, self._frames[self._i])
         self._i += 1
         return t
 
     def close(self) -> None:
         self.closed = True
+        if self._file is not None:
+            self._file.close()
+            self._file = None
 
 
 class Picamera2Camera:

@@ -155,6 +155,7 @@ SCENARIOS: dict[str, Callable[[], list[Leg]]] = {
     "circle": _circle,
     "s-curve": _s_curve,
     "square": _square,
+    "patrol": lambda: _square() * 4,  # four laps of the square, about a minute: for soak and daemon benchmarks
 }
 
 

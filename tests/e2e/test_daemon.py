@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import contextlib
+import itertools
 import os
 import signal
 import subprocess
@@ -31,25 +33,26 @@ def start_daemon(cfg: Path, rec: Path) -> subprocess.Popen:
 
 def test_daemon_publishes_the_replay_trajectory_and_stops_cleanly(short_drive, tmp_path):
     port = free_port()
-    cfg = write_config(tmp_path / "robotd.yaml", "e2e", loopback_config(listen=port))
-    daemon = start_daemon(cfg, short_drive)
-    try:
-        with open_session(loopback_config(connect=port)) as session:
-            col = Collector(session, "robotd/e2e/**")
+    # The subscriber listens and the daemon connects: the link is up before the first frame.
+    cfg = write_config(tmp_path / "robotd.yaml", "e2e", loopback_config(connect=port))
+    with open_session(loopback_config(listen=port)) as session:
+        col = Collector(session, "robotd/e2e/**")
+        daemon = start_daemon(cfg, short_drive)
+        try:
             finished = col.wait_for(lambda s: any(h["state"] == "stopped" for h in s["robotd/e2e/health"]), 120)
             daemon.wait(timeout=30)
-    finally:
-        if daemon.poll() is None:
-            daemon.kill()
+        finally:
+            if daemon.poll() is None:
+                daemon.kill()
     assert finished, daemon.stderr.read()
     assert daemon.returncode == 0
     assert col.encodings == {"application/json"}
     poses = [Pose.model_validate(p) for p in col.samples["robotd/e2e/pose"]]
     health = [Health.model_validate(h) for h in col.samples["robotd/e2e/health"]]
     assert health[-1].state == "stopped" and health[-1].led_duty == 0.0
-    # The subscriber may join after the first frames; everything after that must equal robotd replay's poses.
+    # Every frame was published (the link came up first) and equals robotd replay's pose to within 1 mm.
     ref = replay(short_drive, tmp_path / "ref.tum")
-    assert ref["frames"] - len(poses) < 60
+    assert len(poses) == ref["frames"] - health[-1].frames_dropped
     from robotd.tum import read_tum
 
     est = read_tum(tmp_path / "ref.tum")
@@ -84,8 +87,8 @@ def test_sigterm_stops_within_two_seconds_with_a_last_health(short_drive, tmp_pa
 def test_invalid_config_exits_78(tmp_path, short_drive):
     bad = tmp_path / "bad.yaml"
     bad.write_text("robot_id: ok\ncamera:\n  fps: -5\n")
-    out = subprocess.run([sys.executable, "-m", "robotd.cli", "run", "--config", str(bad), "--replay", str(short_drive)],
-                         capture_output=True, text=True, timeout=60)  # fmt: skip
+    cmd = [sys.executable, "-m", "robotd.cli", "run", "--config", str(bad), "--replay", str(short_drive)]
+    out = subprocess.run(cmd, capture_output=True, text=True, timeout=60)
     assert out.returncode == 78
     assert "camera.fps" in out.stderr and "Traceback" not in out.stderr
 
@@ -112,3 +115,85 @@ def test_fleet_two_daemons_through_a_router(short_drive, tmp_path):
         router.close()
     assert both, [d.stderr.read() for d in daemons]
     assert all(d.returncode == 0 for d in daemons)
+
+
+def child_pids(pid: int) -> list[int]:
+    out = []
+    for entry in os.listdir("/proc"):
+        if entry.isdigit():
+            try:
+                with open(f"/proc/{entry}/stat") as f:
+                    fields = f.read().rsplit(")", 1)[1].split()
+            except OSError:
+                continue
+            if int(fields[1]) == pid:
+                out.append(int(entry))
+    return out
+
+
+def flow_worker_pid(daemon_pid: int) -> int | None:
+    for child in child_pids(daemon_pid):
+        with open(f"/proc/{child}/cmdline", "rb") as f:
+            if b"spawn_main" in f.read():  # not the resource tracker, which is a child too
+                return child
+    return None
+
+
+def test_a_killed_worker_is_restarted_and_the_pose_goes_on(circle_drive, tmp_path):
+    port = free_port()
+    cfg = write_config(tmp_path / "robotd.yaml", "crash", loopback_config(listen=port))
+    daemon = start_daemon(cfg, circle_drive)
+    try:
+        with open_session(loopback_config(connect=port)) as session:
+            col = Collector(session, "robotd/crash/**")
+            assert col.wait_for(lambda s: len(s["robotd/crash/pose"]) > 100, 60), daemon.stderr.read()
+            worker = flow_worker_pid(daemon.pid)
+            assert worker is not None
+            before = len(col.samples["robotd/crash/pose"])
+            os.kill(worker, signal.SIGKILL)
+            restarted = col.wait_for(
+                lambda s: any(h["worker_restarts"] >= 1 for h in s["robotd/crash/health"])
+                and len(s["robotd/crash/pose"]) > before + 100,
+                30,
+            )
+            daemon.send_signal(signal.SIGTERM)
+            daemon.wait(timeout=10)
+    finally:
+        if daemon.poll() is None:
+            daemon.kill()
+    assert restarted
+    poses = [Pose.model_validate(p) for p in col.samples["robotd/crash/pose"]]
+    # No jump across the restart larger than the robot can move in the gap (0.2 m/s here, well under 1 s).
+    steps = [((b.x_m - a.x_m) ** 2 + (b.y_m - a.y_m) ** 2) ** 0.5 for a, b in itertools.pairwise(poses)]
+    gaps = [(b.t_ns - a.t_ns) / 1e9 for a, b in itertools.pairwise(poses)]
+    assert all(d <= 0.5 * g + 0.002 for d, g in zip(steps, gaps, strict=True))
+    assert daemon.returncode == 0
+
+
+def test_daemon_tells_systemd_ready_and_feeds_the_watchdog(short_drive, tmp_path):
+    import socket as so
+
+    path = str(tmp_path / "notify.sock")
+    server = so.socket(so.AF_UNIX, so.SOCK_DGRAM)
+    server.bind(path)
+    server.settimeout(60)
+    cfg = write_config(tmp_path / "robotd.yaml", "sd", loopback_config())
+    env = {**os.environ, "NOTIFY_SOCKET": path, "WATCHDOG_USEC": "400000"}
+    daemon = subprocess.Popen([sys.executable, "-m", "robotd.cli", "run", "--config", str(cfg), "--replay",
+                               str(short_drive)], env=env, stderr=subprocess.PIPE, text=True)  # fmt: skip
+    messages = []
+    try:
+        while "READY=1" not in messages or messages.count("WATCHDOG=1") < 3:
+            messages.append(server.recv(256).decode())
+        daemon.send_signal(signal.SIGTERM)
+        daemon.wait(timeout=10)
+        server.settimeout(2)
+        with contextlib.suppress(TimeoutError):
+            while True:
+                messages.append(server.recv(256).decode())
+    finally:
+        if daemon.poll() is None:
+            daemon.kill()
+        server.close()
+    assert messages.count("READY=1") == 1 and "STOPPING=1" in messages
+    assert messages.index("STOPPING=1") > messages.index("READY=1")

@@ -1,0 +1,131 @@
+"""`robotd bench --daemon`: the whole daemon on a real-time replay, measured from outside.
+
+A drive is simulated, `robotd run --replay` plays it in real time with a Zenoh subscriber on loopback, and
+/proc is sampled twice a second for the CPU time and resident memory of the daemon and its flow worker.
+Dropped frames and latency come from the daemon's own health messages.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import socket
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import yaml
+
+from robotd.messages import Health
+from robotd.sim.simulate import SimSpec, simulate
+
+CLK_TCK = os.sysconf("SC_CLK_TCK")
+PAGE = os.sysconf("SC_PAGE_SIZE")
+
+
+def _tree(pid: int) -> list[int]:
+    pids, out = [pid], []
+    while pids:
+        p = pids.pop()
+        out.append(p)
+        try:
+            with open(f"/proc/{p}/task/{p}/children") as f:
+                pids.extend(int(c) for c in f.read().split())
+        except OSError:
+            pass
+    return out
+
+
+def _cpu_rss(pids: list[int]) -> tuple[float, int]:
+    cpu, rss = 0.0, 0
+    for p in pids:
+        try:
+            with open(f"/proc/{p}/stat") as f:
+                fields = f.read().rsplit(")", 1)[1].split()
+            cpu += (int(fields[11]) + int(fields[12])) / CLK_TCK
+            with open(f"/proc/{p}/statm") as f:
+                rss += int(f.read().split()[1]) * PAGE
+        except OSError:
+            pass
+    return cpu, rss
+
+
+def measure(rec: Path, workdir: Path) -> dict:
+    import zenoh
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    scouting = {"multicast": {"enabled": False}, "gossip": {"enabled": False}}
+    cfg = workdir / "bench.yaml"
+    cfg.write_text(yaml.safe_dump({"robot_id": "bench", "encoder": {"driver": "replay"},
+                                   "zenoh": {"mode": "peer", "connect": {"endpoints": [f"tcp/127.0.0.1:{port}"]},
+                                             "scouting": scouting}}))  # fmt: skip
+    health: list[Health] = []
+    poses = [0]
+    done = threading.Event()
+
+    def on_sample(sample) -> None:
+        if str(sample.key_expr).endswith("/pose"):
+            poses[0] += 1
+            return
+        h = Health.model_validate(json.loads(sample.payload.to_bytes()))
+        health.append(h)
+        if h.state == "stopped":
+            done.set()
+
+    listen = {"mode": "peer", "listen": {"endpoints": [f"tcp/127.0.0.1:{port}"]}, "scouting": scouting}
+    with zenoh.open(zenoh.Config.from_json5(json.dumps(listen))) as session:
+        session.declare_subscriber("robotd/bench/**", on_sample)
+        proc = subprocess.Popen([sys.executable, "-m", "robotd.cli", "run", "--config", str(cfg), "--replay", str(rec)])
+        samples = []
+        t_start = None
+        while proc.poll() is None:
+            if t_start is None and poses[0] > 0:
+                t_start = time.monotonic()
+                cpu0, _ = _cpu_rss(_tree(proc.pid))
+            if t_start is not None:
+                cpu, rss = _cpu_rss(_tree(proc.pid))
+                samples.append((time.monotonic(), cpu, rss))
+            time.sleep(0.5)
+        done.wait(5)
+    steady = [h for h in health if h.state != "stopped" and h.frames > 0]
+    t1, cpu1, _ = samples[-1]
+    rss = [r for _, _, r in samples]
+    return {
+        "recording": rec.name,
+        "frames_published": poses[0],
+        "frames_dropped": health[-1].frames_dropped if health else None,
+        "latency_ms_p50_median": sorted(h.latency_ms_p50 for h in steady)[len(steady) // 2],
+        "latency_ms_p99_worst": max(h.latency_ms_p99 for h in steady),
+        "cpu_share_of_one_core": round((cpu1 - cpu0) / (t1 - t_start), 3),
+        "rss_mb_peak": round(max(rss) / 2**20, 1),
+        "rss_mb_first": round(rss[0] / 2**20, 1),
+        "rss_mb_last": round(rss[-1] / 2**20, 1),
+        "exit_code": proc.returncode,
+    }
+
+
+def main(workdir: str | None, specs: list[tuple[str, SimSpec]]) -> list[dict]:
+    with tempfile.TemporaryDirectory(prefix="robotd-bench-daemon-") as tmp:
+        root = Path(workdir or tmp)
+        root.mkdir(parents=True, exist_ok=True)
+        out = []
+        for name, spec in specs:
+            rec = root / name
+            if not (rec / "truth.tum").exists():
+                print(f"simulating {name} ...", file=sys.stderr, flush=True)
+                simulate(rec, spec)
+            print(f"running the daemon on {name} in real time ...", file=sys.stderr, flush=True)
+            out.append(measure(rec, root))
+            print(json.dumps(out[-1]), file=sys.stderr, flush=True)
+        return out
+
+
+DEFAULT_SPECS = [
+    ("patrol-320x240-120fps", SimSpec("patrol", 320, 240, 120.0, ("brick",), 7).with_all_effects()),
+    ("s-curve-640x480-90fps", SimSpec("s-curve", 640, 480, 90.0, ("camera",), 8).with_all_effects()),
+]
