@@ -1,21 +1,60 @@
 # robotd configuration: the working default for the robot. `robotd check-config config.yaml` validates it and
 # prints the effective configuration; unknown keys are errors (exit status 78, naming the key).
 
-robot_id: robot1            # Zenoh keys are robotd/<robot_id>/...
+robot_id: robot1              # Zenoh keys are robotd/<robot_id>/...
+
+camera:
+  driver: picamera2           # picamera2 (the robot) | replay (camera.recording) | sim (renders camera.sim live)
+  width: 320                  # output size: the Y plane of a YUV420 stream
+  height: 240
+  fps: 120.0                  # through FrameDurationLimits; the stock OV5647 driver tops out at 640x480 @ 58.9
+  sensor_size: [640, 480]     # the sensor mode to scale from
+  exposure_us: 2000           # fixed: the illuminator, not auto-exposure, sets the brightness
+  analogue_gain: 2.0
+  calibration:                # at the output size; OV5647 with the 3.6 mm lens (53.5° across)
+    intrinsics: {fx: 317.4, fy: 317.4, cx: 159.5, cy: 119.5}
+    distortion: [0.0, 0.0, 0.0, 0.0, 0.0]
+    mount: {x_m: 0.12, y_m: 0.0, height_m: 0.20, pitch_rad: 0.0, yaw_rad: 0.0}
+    readout_s: 0.0            # rolling-shutter readout, top row to bottom row
+  sim: {scenario: patrol, texture: gravel, seed: 0, speed_scale: 1.0, all_effects: true}
+
+encoder:
+  driver: gpio                # gpio (ACE-128 on 8 inputs) | serial (microcontroller) | replay | sim | none
+  pins: [5, 6, 12, 13, 16, 19, 20, 26]   # BCM numbers of contacts P1..P8 (pulled up, active-low)
+  poll_hz: 500
+  port: /dev/ttyACM0          # for driver: serial; any pyserial URL
+  baudrate: 115200
+  counts_per_rev: 128
+  wheel_diameter_m: 0.058     # 182.21 mm around: 1.42 mm a count
+
+illuminator:
+  pin: 18                     # BCM; the MOSFET's gate (hardware PWM on 12, 13, 18, 19)
+  band: [100.0, 140.0]        # mean grey level to hold
+  max_duty: 0.8               # heat ceiling for the 15 x 1 W LEDs
+  start_duty: 0.5
+  frequency_hz: 1000.0
+  mock: false                 # true: gpiozero's MockFactory instead of a real pin
+
+worker:
+  ring_slots: 8               # frames in the shared-memory ring
+
+health:
+  period_s: 1.0
 
 estimator:
-  name: keyframe            # keyframe (default) | ksigma (the ARES paper's method) | baseline (plain OpenCV)
-  keyframe:                 # every key is optional; these are the defaults the README's benchmarks measured
-    max_features: 64        # Shi-Tomasi features per keyframe
-    window_px: 9            # Lucas–Kanade window
-    fb_threshold_px: 0.3    # forward–backward disagreement that rejects a track
+  name: keyframe              # keyframe (default) | ksigma (the ARES paper's method) | baseline (plain OpenCV)
+  keyframe:                   # every key is optional; these are the defaults the README's benchmarks measured
+    max_features: 64          # Shi-Tomasi features per keyframe
+    window_px: 9              # Lucas–Kanade window
+    fb_threshold_px: 0.3      # forward–backward disagreement that rejects a track
     ransac_threshold_px: 0.8
-    renew_below: 0.5        # new keyframe when fewer than this share of its features are inliers...
-    max_travel_frac: 0.15   # ...or after this share of the image's short side of travel...
+    renew_below: 0.5          # new keyframe when fewer than this share of its features are inliers...
+    max_travel_frac: 0.15     # ...or after this share of the image's short side of travel...
     max_keyframe_yaw_rad: 0.15  # ...or this much rotation
-    footprint_ratio: 1.3    # detect where a pixel's floor footprint is at most this × the finest
-    flat_field: true        # divide out the LED hot spot and vignetting
+    footprint_ratio: 1.3      # detect where a pixel's floor footprint is at most this x the finest
+    flat_field: true          # divide out the LED hot spot and vignetting
 
-# Passed to zenoh unchanged as its own configuration (mode, endpoints, TLS, access control).
+# Passed to zenoh unchanged as its own configuration (mode, endpoints, TLS, access control). A peer with the
+# defaults finds the fleet's router or laptops by multicast scouting on the robot's network.
 zenoh:
   mode: peer

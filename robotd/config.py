@@ -6,7 +6,7 @@ from pathlib import Path
 from typing import Any, Literal
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from robotd.errors import ConfigError
 from robotd.flow.keyframe import KeyframeParams
@@ -71,8 +71,18 @@ class Calibration(_Strict):
     readout_s: float = Field(0.0, ge=0, lt=0.1)
 
 
+class SimSection(_Strict):
+    """The simulated drive behind the `sim` camera and encoder drivers."""
+
+    scenario: str = "patrol"
+    texture: str = "gravel"
+    seed: int = 0
+    speed_scale: float = Field(1.0, gt=0)
+    all_effects: bool = True
+
+
 class CameraSection(_Strict):
-    driver: Literal["picamera2", "replay"] = "picamera2"
+    driver: Literal["picamera2", "replay", "sim"] = "picamera2"
     width: int = Field(320, ge=16, le=4056)
     height: int = Field(240, ge=16, le=3040)
     fps: float = Field(120.0, gt=0, le=240)
@@ -81,11 +91,12 @@ class CameraSection(_Strict):
     exposure_us: int = Field(2000, ge=10, le=1_000_000)
     analogue_gain: float = Field(2.0, ge=1.0, le=16.0)
     recording: str | None = Field(None, description="for the replay driver")
+    sim: SimSection = SimSection()
     calibration: Calibration = Calibration()
 
 
 class EncoderSection(_Strict):
-    driver: Literal["gpio", "serial", "replay", "none"] = "gpio"
+    driver: Literal["gpio", "serial", "replay", "sim", "none"] = "gpio"
     pins: list[int] = Field(default_factory=lambda: [5, 6, 12, 13, 16, 19, 20, 26], min_length=8, max_length=8)
     poll_hz: float = Field(500.0, gt=0, le=5000)
     port: str = "/dev/ttyACM0"
@@ -122,6 +133,12 @@ class Config(_Strict):
     # Passed to zenoh unchanged as its own configuration (peer/client mode, endpoints, TLS, access control).
     zenoh: dict[str, Any] = Field(default_factory=dict)
 
+    @model_validator(mode="after")
+    def _sim_goes_together(self) -> Config:
+        if self.encoder.driver == "sim" and self.camera.driver != "sim":
+            raise ValueError("encoder.driver 'sim' needs camera.driver 'sim': they share one simulated drive")
+        return self
+
 
 def _where(loc: tuple) -> str:
     return ".".join(str(p) for p in loc) or "(top level)"
@@ -137,6 +154,8 @@ def parse(doc: Any, source: str = "config") -> Config:
         return Config.model_validate(doc)
     except ValidationError as e:
         err = e.errors()[0]
+        if not err["loc"]:  # a rule across sections
+            raise ConfigError(f"{source}: {err['msg'].removeprefix('Value error, ')}") from None
         key = _where(err["loc"])
         if err["type"] == "extra_forbidden":
             raise ConfigError(f"{source}: unknown key '{key}'; check its spelling against config.yaml") from None

@@ -49,3 +49,27 @@ def test_a_replay_run_lights_the_led_and_leaves_it_off(short_drive):
     pin = svc.pin_factory.pin(cfg.illuminator.pin)
     assert pin.state == 0.0
     assert svc._health is not None and svc._health.state == "stopped"
+
+
+def test_the_sim_drivers_drive_the_daemon_live():
+    cfg = parse({"robot_id": "sim", "illuminator": {"mock": True},
+                 "camera": {"driver": "sim", "fps": 60,
+                            "sim": {"scenario": "straight-1m", "speed_scale": 2.0, "all_effects": False}},
+                 "encoder": {"driver": "sim", "poll_hz": 200},
+                 "zenoh": {"mode": "peer", "scouting": {"multicast": {"enabled": False}}}})  # fmt: skip
+    svc = Service(cfg)
+    assert asyncio.run(svc.run()) == 0
+    assert svc.exit_reason == "end of recording"
+    assert svc.counters.frames_processed > 60
+    x, y, _ = svc._last_pose
+    assert abs(x - 1.0) < 0.03 and abs(y) < 0.03  # the drive is 1 m straight ahead
+    assert abs(svc._odometer.distance_m - 1.0) < 0.01  # and the wheel saw it too
+
+
+def test_sim_encoder_without_sim_camera_is_a_config_error():
+    import pytest
+
+    from robotd.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="share one simulated drive"):
+        parse({"encoder": {"driver": "sim"}})

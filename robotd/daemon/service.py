@@ -25,6 +25,7 @@ from robotd.daemon.notify import Notifier
 from robotd.daemon.publisher import Publisher
 from robotd.daemon.ring import FrameRing
 from robotd.daemon.worker import RESULT_DROPPED, RESULT_POSE, RESULT_READY, WorkerProcess, WorkerSpec
+from robotd.errors import ConfigError
 from robotd.geometry import CameraModel, Intrinsics, Mount, compose
 from robotd.hardware.camera import Camera, Picamera2Camera, ReplayCamera
 from robotd.hardware.encoder import EncoderOdometer, EncoderSample, GpioAce128, ReplayEncoder, SerialAce128
@@ -132,6 +133,15 @@ class Service:
             self._recording = rec
             return ReplayCamera(rec.frames, rec.t_ns)
         c = self.cfg.camera
+        if c.driver == "sim":
+            from robotd.hardware.sim import SimRig
+            from robotd.sim.simulate import SimSpec
+
+            s = c.sim
+            spec = SimSpec(s.scenario, c.width, c.height, c.fps, (s.texture,), s.seed, s.speed_scale)
+            self._rig = SimRig(spec.with_all_effects() if s.all_effects else spec)
+            self.camera_model = self._rig.camera_model  # the simulator's exact calibration
+            return self._rig.camera()
         return Picamera2Camera(c.width, c.height, c.fps, exposure_us=c.exposure_us, analogue_gain=c.analogue_gain,
                                sensor_size=c.sensor_size)  # fmt: skip
 
@@ -143,6 +153,11 @@ class Service:
                 return None
             return ReplayEncoder(rec.encoder.t_ns, rec.encoder.position, rec_t0_ns=int(rec.t_ns[0]),
                                  mono_t0_ns=camera.mono_t0_ns)  # type: ignore[attr-defined]  # fmt: skip
+        if e.driver == "sim":
+            rig = getattr(self, "_rig", None)
+            if rig is None:
+                raise ConfigError("encoder.driver: 'sim' needs camera.driver: 'sim' (they share one drive)")
+            return rig.encoder(e.poll_hz)
         if e.driver == "gpio":
             return GpioAce128(e.pins, poll_hz=e.poll_hz)
         if e.driver == "serial":
