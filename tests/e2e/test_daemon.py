@@ -31,6 +31,20 @@ def start_daemon(cfg: Path, rec: Path) -> subprocess.Popen:
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)  # fmt: skip
 
 
+@contextlib.contextmanager
+def daemon_and_subscriber(tmp_path: Path, robot_id: str, rec: Path):
+    """A daemon replaying rec and a subscriber on robotd/<id>/**; the daemon is killed if a test leaves it."""
+    port = free_port()
+    cfg = write_config(tmp_path / "robotd.yaml", robot_id, loopback_config(listen=port))
+    daemon = start_daemon(cfg, rec)
+    try:
+        with open_session(loopback_config(connect=port)) as session:
+            yield daemon, Collector(session, f"robotd/{robot_id}/**")
+    finally:
+        if daemon.poll() is None:
+            daemon.kill()
+
+
 def test_daemon_publishes_the_replay_trajectory_and_stops_cleanly(short_drive, tmp_path):
     port = free_port()
     # The subscriber listens and the daemon connects: the link is up before the first frame.
@@ -63,21 +77,13 @@ def test_daemon_publishes_the_replay_trajectory_and_stops_cleanly(short_drive, t
 
 
 def test_sigterm_stops_within_two_seconds_with_a_last_health(short_drive, tmp_path):
-    port = free_port()
-    cfg = write_config(tmp_path / "robotd.yaml", "term", loopback_config(listen=port))
-    daemon = start_daemon(cfg, short_drive)
-    try:
-        with open_session(loopback_config(connect=port)) as session:
-            col = Collector(session, "robotd/term/**")
-            assert col.wait_for(lambda s: len(s["robotd/term/pose"]) > 20, 60), daemon.stderr.read()
-            t0 = time.monotonic()
-            daemon.send_signal(signal.SIGTERM)
-            daemon.wait(timeout=10)
-            elapsed = time.monotonic() - t0
-            col.wait_for(lambda s: any(h["state"] == "stopped" for h in s["robotd/term/health"]), 2)
-    finally:
-        if daemon.poll() is None:
-            daemon.kill()
+    with daemon_and_subscriber(tmp_path, "term", short_drive) as (daemon, col):
+        assert col.wait_for(lambda s: len(s["robotd/term/pose"]) > 20, 60), daemon.stderr.read()
+        t0 = time.monotonic()
+        daemon.send_signal(signal.SIGTERM)
+        daemon.wait(timeout=10)
+        elapsed = time.monotonic() - t0
+        col.wait_for(lambda s: any(h["state"] == "stopped" for h in s["robotd/term/health"]), 2)
     assert daemon.returncode == 0
     assert elapsed < 2.0
     last = Health.model_validate(col.samples["robotd/term/health"][-1])
@@ -140,27 +146,19 @@ def flow_worker_pid(daemon_pid: int) -> int | None:
 
 
 def test_a_killed_worker_is_restarted_and_the_pose_goes_on(circle_drive, tmp_path):
-    port = free_port()
-    cfg = write_config(tmp_path / "robotd.yaml", "crash", loopback_config(listen=port))
-    daemon = start_daemon(cfg, circle_drive)
-    try:
-        with open_session(loopback_config(connect=port)) as session:
-            col = Collector(session, "robotd/crash/**")
-            assert col.wait_for(lambda s: len(s["robotd/crash/pose"]) > 100, 60), daemon.stderr.read()
-            worker = flow_worker_pid(daemon.pid)
-            assert worker is not None
-            before = len(col.samples["robotd/crash/pose"])
-            os.kill(worker, signal.SIGKILL)
-            restarted = col.wait_for(
-                lambda s: any(h["worker_restarts"] >= 1 for h in s["robotd/crash/health"])
-                and len(s["robotd/crash/pose"]) > before + 100,
-                30,
-            )
-            daemon.send_signal(signal.SIGTERM)
-            daemon.wait(timeout=10)
-    finally:
-        if daemon.poll() is None:
-            daemon.kill()
+    with daemon_and_subscriber(tmp_path, "crash", circle_drive) as (daemon, col):
+        assert col.wait_for(lambda s: len(s["robotd/crash/pose"]) > 100, 60), daemon.stderr.read()
+        worker = flow_worker_pid(daemon.pid)
+        assert worker is not None
+        before = len(col.samples["robotd/crash/pose"])
+        os.kill(worker, signal.SIGKILL)
+        restarted = col.wait_for(
+            lambda s: any(h["worker_restarts"] >= 1 for h in s["robotd/crash/health"])
+            and len(s["robotd/crash/pose"]) > before + 100,
+            30,
+        )
+        daemon.send_signal(signal.SIGTERM)
+        daemon.wait(timeout=10)
     assert restarted
     poses = [Pose.model_validate(p) for p in col.samples["robotd/crash/pose"]]
     # No jump across the restart larger than the robot can move in the gap (0.2 m/s here, well under 1 s).
