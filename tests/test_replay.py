@@ -35,6 +35,17 @@ def test_simulate_then_replay_through_the_cli(tmp_path):
     assert summary["end_err_pct"] < 0.5 and abs(summary["yaw_err_deg"]) < 0.5
 
 
+def test_replay_takes_the_estimator_section_of_a_config(short_drive, tmp_path):
+    cfg = tmp_path / "cfg.yaml"
+    cfg.write_text("estimator:\n  name: ksigma\n")
+    out = run_cli("replay", str(short_drive), "--out", str(tmp_path / "e.tum"), "--config", str(cfg))
+    assert out.returncode == 0, out.stderr
+    assert json.loads(out.stdout)["estimator"] == "ksigma"
+    cfg.write_text("estimator:\n  keyframe:\n    window: 9\n")
+    bad = run_cli("replay", str(short_drive), "--out", str(tmp_path / "e.tum"), "--config", str(cfg))
+    assert bad.returncode == 78 and "estimator.keyframe.window" in bad.stderr
+
+
 def test_replay_does_not_import_hardware_or_network_modules(short_drive, tmp_path):
     code = (
         "import sys, robotd.cli as c; c.main(['replay', sys.argv[1], '--out', sys.argv[2]]);"

@@ -40,10 +40,17 @@ ILLUMINATOR_EVERY = 8  # frames between steps of the LED loop: slower than the c
 class Counters:
     frames_captured: int = 0
     frames_processed: int = 0
-    frames_dropped: int = 0
+    # Each counter has one writer: the capture thread counts frames it could not hand over, the loop the
+    # frames the worker lost (overwritten in the ring, or in flight when it died).
+    dropped_at_capture: int = 0
+    dropped_in_worker: int = 0
     worker_restarts: int = 0
     encoder_samples: int = 0
     started_ns: int = field(default_factory=time.monotonic_ns)
+
+    @property
+    def frames_dropped(self) -> int:
+        return self.dropped_at_capture + self.dropped_in_worker
 
 
 def camera_model_from_config(cfg: Config) -> CameraModel:
@@ -121,6 +128,7 @@ class Service:
         self._odometer = EncoderOdometer(cfg.encoder.counts_per_rev, cfg.encoder.wheel_diameter_m)
         self._encoder = None
         self.camera_model = camera_model_from_config(cfg)
+        self._nominal_fps = cfg.camera.fps
         self.exit_reason = ""
 
     # -- drivers, chosen once from the config -----------------------------------------------------------------
@@ -130,6 +138,7 @@ class Service:
 
             rec = recording.load(self.replay or self.cfg.camera.recording or "")
             self.camera_model = rec.camera  # the recording's calibration, as `robotd replay` uses it
+            self._nominal_fps = rec.fps
             self._recording = rec
             return ReplayCamera(rec.frames, rec.t_ns)
         c = self.cfg.camera
@@ -184,7 +193,7 @@ class Service:
         if sent:
             self._last_seq_sent = seq
         else:
-            self.counters.frames_dropped += 1
+            self.counters.dropped_at_capture += 1
 
     def capture_finished(self) -> None:
         if self._loop is not None:
@@ -231,7 +240,7 @@ class Service:
         self.counters.worker_restarts += 1
         self._offset = self._last_pose
         self._last_worker_pose = (0.0, 0.0, 0.0)
-        self.counters.frames_dropped += max(0, self._last_seq_sent - self._last_seq_done)
+        self.counters.dropped_in_worker += max(0, self._last_seq_sent - self._last_seq_done)
         self._last_seq_done = self._last_seq_sent
         self._start_worker()
         self._maybe_finish()
@@ -244,7 +253,7 @@ class Service:
                 if msg[0] == RESULT_POSE:
                     self._publish_pose(msg)
                 elif msg[0] == RESULT_DROPPED:
-                    self.counters.frames_dropped += 1
+                    self.counters.dropped_in_worker += 1
                 elif msg[0] == RESULT_READY:
                     self._worker_ready.set()
                     continue
@@ -285,7 +294,7 @@ class Service:
             state = "ok"
             if self._capture_error is not None:
                 state = "failed"
-            elif fps < 0.5 * self.cfg.camera.fps and not self._capture_done:
+            elif fps < 0.5 * self._nominal_fps and not self._capture_done:
                 state = "degraded"
         enc = self._encoder.stats if self._encoder is not None else None
         return Health(
