@@ -70,6 +70,11 @@ class MeanFlow:
         self._vel = (0.0, 0.0, 0.0)
         self.pixels = np.zeros(2)  # summed mean displacement (image x, image y), as the paper's Table 4
 
+    @property
+    def position_m(self) -> tuple[float, float]:
+        """Where the summed displacements put the robot (x, y), metres."""
+        return self._x, self._y
+
     def step(self, frame: np.ndarray, t_ns: int) -> FlowStep:
         prev, t_prev = self._prev, self._t_ns
         self._prev, self._t_ns = frame.copy(), t_ns

@@ -195,3 +195,24 @@ def test_daemon_tells_systemd_ready_and_feeds_the_watchdog(short_drive, tmp_path
         server.close()
     assert messages.count("READY=1") == 1 and "STOPPING=1" in messages
     assert messages.index("STOPPING=1") > messages.index("READY=1")
+
+
+def test_publishing_resumes_when_a_subscriber_comes_back(circle_drive, tmp_path):
+    port = free_port()
+    cfg = write_config(tmp_path / "robotd.yaml", "peers", loopback_config(listen=port))
+    daemon = start_daemon(cfg, circle_drive)
+    try:
+        with open_session(loopback_config(connect=port)) as session:
+            first = Collector(session, "robotd/peers/pose")
+            assert first.wait_for(lambda s: len(s["robotd/peers/pose"]) > 50, 60), daemon.stderr.read()
+        assert daemon.poll() is None  # the peer went away; the daemon did not mind
+        with open_session(loopback_config(connect=port)) as session:
+            second = Collector(session, "robotd/peers/pose")
+            assert second.wait_for(lambda s: len(s["robotd/peers/pose"]) > 50, 30)
+        later = [p["seq"] for p in second.samples["robotd/peers/pose"]]
+        assert min(later) > max(p["seq"] for p in first.samples["robotd/peers/pose"])
+        daemon.send_signal(signal.SIGTERM)
+        assert daemon.wait(timeout=10) == 0
+    finally:
+        if daemon.poll() is None:
+            daemon.kill()
