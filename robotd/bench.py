@@ -186,8 +186,14 @@ def _table4_drive(args: tuple[str, int, Path]) -> dict:
         paper.step(np.array(rec.frames[i]), int(rec.t_ns[i]))
     ours = replay(out, root / f"t4_{scenario}_{seed}.tum")
     # Image down is forward and image right is the robot's right: the paper's X is along the drive.
-    return {"scenario": scenario, "x_px": float(paper.pixels[1]), "y_px": float(-paper.pixels[0]),
-            "path_m": ours["path_m"], "ksigma_x_m": paper.position_m[0], "ours_err_pct": ours["end_err_pct"]}  # fmt: skip
+    return {
+        "scenario": scenario,
+        "x_px": float(paper.pixels[1]),
+        "y_px": float(-paper.pixels[0]),
+        "path_m": ours["path_m"],
+        "ksigma_x_m": paper.position_m[0],
+        "ours_err_pct": ours["end_err_pct"],
+    }
 
 
 def table4(reps: int, workdir: Path) -> str:
