@@ -132,6 +132,20 @@ def cmd_check_config(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def cmd_calibrate(args: argparse.Namespace) -> int:
+    from robotd.calibrate import calibrate, write_into_config
+
+    if (args.distance is None) == (not args.encoder):
+        print("robotd calibrate: give exactly one of --distance M and --encoder", file=sys.stderr)
+        return EXIT_USAGE
+    result = calibrate(Path(args.recording), distance_m=args.distance, use_encoder=args.encoder)
+    if args.write:
+        write_into_config(Path(args.write), result["height_m"], result["mount_yaw_rad"])
+        result["written_to"] = args.write
+    print(json.dumps(result))
+    return EXIT_OK
+
+
 def cmd_bench(args: argparse.Namespace) -> int:
     from robotd.bench import main as bench_main
 
@@ -192,6 +206,13 @@ def build_parser() -> argparse.ArgumentParser:
     c = sub.add_parser("check-config", help="validate a config file and print the effective configuration")
     c.add_argument("config", metavar="FILE")
     c.set_defaults(func=cmd_check_config)
+
+    k = sub.add_parser("calibrate", help="camera height and mount yaw from a straight drive")
+    k.add_argument("recording", metavar="REC", help="a recording of a straight drive")
+    k.add_argument("--distance", type=float, metavar="M", help="the drive's true length in metres")
+    k.add_argument("--encoder", action="store_true", help="take the length from the wheel encoder")
+    k.add_argument("--write", metavar="CONFIG", help="write height and mount yaw into this config, keeping comments")
+    k.set_defaults(func=cmd_calibrate)
 
     b = sub.add_parser("bench", help="speed and accuracy of the estimators on simulated drives")
     b.add_argument("--quick", action="store_true", help="fewer, shorter drives (a smoke run)")
