@@ -90,7 +90,7 @@ def run(quick: bool, workdir: Path) -> dict:
     rows = []
     for case in todo:
         for name in ESTIMATORS:
-            s = replay(workdir / case.key, workdir / f"{case.key}.{name}.tum", estimator=name)
+            s = replay(workdir / case.key, workdir / f"{case.key}.{name}.tum", estimator=name, fusion=False)
             rows.append({"case": case.key, "scenario": case.scenario, "texture": case.texture,
                          "resolution": f"{case.width}x{case.height}", "estimator": name, **s})  # fmt: skip
             print(f"{case.key:42s} {name:9s} {s['ms_per_frame']:7.3f} ms/frame  end {s['end_err_pct']:8.3f} %"

@@ -41,7 +41,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
         print(f"robotd replay: cannot write {out}: directory {out.parent} does not exist", file=sys.stderr)
         return EXIT_CANTCREAT
     summary = replay(Path(args.recording), out, estimator=estimator or "keyframe", params=params,
-                     progress=_progress("frame"))  # fmt: skip
+                     fusion=not args.no_fusion, progress=_progress("frame"))  # fmt: skip
     print(json.dumps(summary))
     return EXIT_OK
 
@@ -163,7 +163,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("recording", metavar="REC", help="a robotd-recording/1 directory")
     r.add_argument("--out", required=True, metavar="EST.tum", help="where to write the estimated trajectory")
     r.add_argument("--config", metavar="CFG", help="config.yaml whose estimator section to use")
-    r.add_argument("--no-fusion", action="store_true", help="flow alone (the only mode until fusion lands)")
+    r.add_argument("--no-fusion", action="store_true", help="flow alone, without the wheel encoder")
     r.add_argument("--estimator", choices=("keyframe", "ksigma", "baseline"), default=None,
                    help="keyframe (default), ksigma (the ARES paper's method) or baseline (plain OpenCV)")  # fmt: skip
     r.set_defaults(func=cmd_replay)

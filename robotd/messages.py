@@ -36,6 +36,7 @@ class Pose(_Message):
     cov: list[float] = Field(min_length=9, max_length=9, description="row-major 3×3 covariance of x, y, yaw")
     quality: float = Field(ge=0.0, le=1.0)
     source: Literal["flow", "fused", "encoder"]
+    slip: bool = Field(False, description="the wheel disagrees with the floor and is not believed")
 
 
 class Health(_Message):
@@ -51,6 +52,7 @@ class Health(_Message):
     uptime_s: float
     frames: int = 0
     encoder_samples: int = 0
+    slip_events: int = 0
     grey_level: float = 0.0
     reason: str = ""
 

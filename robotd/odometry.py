@@ -1,17 +1,21 @@
 """Odometry: the one object that the daemon, `robotd replay`, the benchmarks and the tests all drive.
 
-It owns a flow estimator for one camera and turns each frame into a pose. Fusion with the wheel encoder joins
-it here (issue 4), so every caller gets it at once; until then `source` is always "flow".
+It owns a flow estimator for one camera and, when the wheel encoder is there, the EKF that fuses the two
+(robotd/fusion.py). step(frame, t_ns, encoder_samples) → pose; nothing else goes in or out.
 """
 
 from __future__ import annotations
 
+from collections import deque
+from collections.abc import Iterable
 from dataclasses import dataclass
 
 import numpy as np
 
 from robotd.flow import FlowEstimator, FlowStep, KeyframeParams, make_estimator
+from robotd.fusion import LAG_S, Ekf, FusionParams
 from robotd.geometry import CameraModel
+from robotd.hardware.encoder import EncoderOdometer
 
 
 @dataclass(frozen=True)
@@ -26,21 +30,87 @@ class OdometryPose:
     quality: float
     source: str  # "flow" | "fused" | "encoder"
     flow: FlowStep
+    slip: bool = False
 
 
 class Odometry:
-    """Pure: step(frame, t_ns) → OdometryPose. No hardware, threads, network or clocks inside."""
+    """Pure: step(frame, t_ns, encoder_samples) → OdometryPose. No hardware, threads, network or clocks inside.
+
+    encoder_samples are (t_ns, absolute position) pairs as read, in time order, each given once (with the
+    frame it arrived before). With `fusion` on (there is a wheel) the EKF runs from the first frame.
+    """
 
     def __init__(
-        self, camera: CameraModel, *, estimator: str = "keyframe", params: KeyframeParams | None = None
+        self,
+        camera: CameraModel,
+        *,
+        estimator: str = "keyframe",
+        params: KeyframeParams | None = None,
+        fusion: bool = True,
+        counts_per_rev: int = 128,
+        wheel_diameter_m: float = 0.058,
+        fusion_params: FusionParams | None = None,
     ) -> None:
         self.camera = camera
         self.estimator: FlowEstimator = make_estimator(estimator, camera, params)
+        self.fusion = fusion
+        self._counts = (counts_per_rev, wheel_diameter_m)
+        self._fusion_params = fusion_params
+        self.reset()
 
     def reset(self) -> None:
         self.estimator.reset()
+        self._ekf: Ekf | None = None
+        self._odometer = EncoderOdometer(*self._counts)
+        self._pending: deque[tuple[int, int]] = deque()
+        self._t_ns: int | None = None
+        self._seed = (0.0, 0.0)
 
-    def step(self, frame: np.ndarray, t_ns: int) -> OdometryPose:
+    @property
+    def slip_events(self) -> int:
+        return self._ekf.slip_events if self._ekf is not None else 0
+
+    def seed_velocity(self, vx: float, yaw_rate: float) -> None:
+        """Starts from a known motion instead of standing still: used when the daemon restarts a worker."""
+        if hasattr(self.estimator, "seed_velocity"):
+            self.estimator.seed_velocity(vx, 0.0, yaw_rate)
+        self._seed = (vx, yaw_rate)
+
+    def step(self, frame: np.ndarray, t_ns: int, encoder_samples: Iterable[tuple[int, int]] = ()) -> OdometryPose:
         f = self.estimator.step(frame, t_ns)
-        x, y, yaw = f.pose
-        return OdometryPose(t_ns, x, y, yaw, f.velocity[0], f.velocity[2], f.cov, f.quality, "flow", f)
+        if self.fusion:
+            self._pending.extend(encoder_samples)
+        # Translation-only estimators (ksigma, baseline) have no measurement to fuse: flow alone.
+        if not self.fusion or (f.rel_cov is None and f.valid):
+            x, y, yaw = f.pose
+            return OdometryPose(t_ns, x, y, yaw, f.velocity[0], f.velocity[2], f.cov, f.quality, "flow", f)
+        if self._ekf is None:
+            self._ekf = Ekf(self._fusion_params or FusionParams(count_m=self._odometer.metres_per_count))
+            self._ekf.x[3], self._ekf.x[4] = self._seed
+        ekf = self._ekf
+        if self._t_ns is not None:
+            ekf.predict((t_ns - self._t_ns) * 1e-9)
+        self._t_ns = t_ns
+        flow_ok = f.valid and f.rel_cov is not None and f.quality >= ekf.p.min_flow_quality
+        if flow_ok:
+            ekf.update_flow(f.rel, f.rel_cov)
+        wheel_ok = self._use_encoder(ekf, t_ns)
+        if f.keyframe:
+            ekf.clone()
+        source = "fused" if flow_ok and wheel_ok else ("flow" if flow_ok else "encoder")
+        x, y, yaw = ekf.pose
+        quality = f.quality if flow_ok else 0.0
+        return OdometryPose(t_ns, x, y, yaw, float(ekf.x[3]), float(ekf.x[4]), ekf.pose_cov, quality, source, f,
+                            ekf.slip)  # fmt: skip
+
+    def _use_encoder(self, ekf: Ekf, t_ns: int) -> bool:
+        """Feeds the samples old enough to be certain to have arrived; True if the wheel was believed."""
+        horizon = t_ns - int(LAG_S * 1e9)
+        last_t = None
+        while self._pending and self._pending[0][0] <= horizon:
+            t, pos = self._pending.popleft()
+            self._odometer.update(pos)
+            last_t = t
+        if last_t is None:
+            return False
+        return ekf.update_encoder(self._odometer.distance_m, (t_ns - last_t) * 1e-9, t_ns * 1e-9)

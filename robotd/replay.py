@@ -22,12 +22,23 @@ def replay(
     *,
     estimator: str = "keyframe",
     params: KeyframeParams | None = None,
+    fusion: bool = True,
     progress: Callable[[int, int], None] | None = None,
 ) -> dict:
-    """Runs the estimator over a recording, writes one pose per frame to `out`, returns the summary."""
+    """Runs the odometry over a recording, writes one pose per frame to `out`, returns the summary.
+
+    Fused with the wheel when the recording has an encoder and fusion is on; flow alone otherwise."""
     cv2.setNumThreads(1)  # one core, as on the robot's worker; OpenCV's pool only adds jitter at this size
     rec = recording.load(rec_path)
-    odo = Odometry(rec.camera, estimator=estimator, params=params)
+    fused = fusion and rec.encoder is not None and estimator == "keyframe"
+    enc_kw = {}
+    if rec.encoder is not None:
+        info = rec.encoder.info
+        enc_kw = {"counts_per_rev": info.counts_per_rev, "wheel_diameter_m": info.wheel_diameter_m}
+    odo = Odometry(rec.camera, estimator=estimator, params=params, fusion=fused, **enc_kw)
+    enc_t = rec.encoder.t_ns.tolist() if fused else []
+    enc_p = rec.encoder.position.tolist() if fused else []
+    j = 0
     n = len(rec)
     xy = np.empty((n, 2))
     yaw = np.empty(n)
@@ -40,8 +51,12 @@ def replay(
         for i in range(n):
             # Read the frame off the disk before the clock starts: on the robot frames arrive in memory.
             frame = np.array(frames[i])
+            k = j
+            while j < len(enc_t) and enc_t[j] <= stamps[i]:
+                j += 1
+            samples = list(zip(enc_t[k:j], enc_p[k:j], strict=True))
             t0 = time.perf_counter()
-            pose = odo.step(frame, stamps[i])
+            pose = odo.step(frame, stamps[i], samples)
             spent += time.perf_counter() - t0
             tum.write(stamps[i], pose.x_m, pose.y_m, pose.yaw_rad)
             xy[i] = pose.x_m, pose.y_m
@@ -54,12 +69,13 @@ def replay(
     summary: dict = {
         "recording": str(rec_path),
         "estimator": estimator,
-        "fusion": False,
+        "fusion": fused,
         "frames": n,
         "ms_per_frame": round(1e3 * spent / n, 4),
         "quality_mean": round(float(quality.mean()), 4),
         "frames_without_flow": invalid,
         "keyframes": keyframes,
+        "slip_events": odo.slip_events,
     }
     if rec.truth is not None:
         summary.update(compare(Trajectory(rec.t_ns, xy, yaw), rec.truth))

@@ -121,6 +121,7 @@ class Service:
         self._capture_done = False
         self._offset = (0.0, 0.0, 0.0)  # pose the current worker starts from (after a restart)
         self._last_pose = (0.0, 0.0, 0.0)
+        self._last_velocity = (0.0, 0.0)
         self._last_worker_pose = (0.0, 0.0, 0.0)
         self._ready = False
         self._grey = 0.0
@@ -129,6 +130,7 @@ class Service:
         self._encoder = None
         self.camera_model = camera_model_from_config(cfg)
         self._nominal_fps = cfg.camera.fps
+        self._slip_events = self._slip_events_before = 0
         self.exit_reason = ""
 
     # -- drivers, chosen once from the config -----------------------------------------------------------------
@@ -173,6 +175,12 @@ class Service:
             return SerialAce128(e.port, baudrate=e.baudrate)
         return None
 
+    def _encoder_expected(self) -> bool:
+        """Whether wheel samples will come (so the worker fuses): decided before the worker starts."""
+        if self.replay is not None or self.cfg.encoder.driver == "replay":
+            return self._recording.encoder is not None
+        return self.cfg.encoder.driver != "none"
+
     def _make_illuminator(self) -> Illuminator:
         i = self.cfg.illuminator
         factory = None
@@ -200,9 +208,12 @@ class Service:
             self._loop.call_soon_threadsafe(self._on_capture_finished)
 
     def _on_encoder(self, sample: EncoderSample) -> None:
-        """Encoder thread: fusion will consume these (issue 4); today they feed the odometer and health."""
+        """Encoder thread: every sample goes to the worker's fusion, and to the odometer in health."""
         self.counters.encoder_samples += 1
         self._odometer.update(sample.position)
+        with self._worker_lock:
+            if self._worker is not None:
+                self._worker.send_encoder(sample.t_ns, sample.position)
 
     # -- event loop -----------------------------------------------------------------------------------------
     def _on_capture_finished(self) -> None:
@@ -216,8 +227,11 @@ class Service:
             self._stop.set()
 
     def _start_worker(self) -> None:
+        e = self.cfg.encoder
         spec = WorkerSpec(self._ring.name, self._ring.slots, self.camera_model, self.cfg.estimator.name,
-                          self.cfg.estimator.keyframe.params())  # fmt: skip
+                          self.cfg.estimator.keyframe.params(), fusion=self._has_encoder,
+                          initial_velocity=self._last_velocity, counts_per_rev=e.counts_per_rev,
+                          wheel_diameter_m=e.wheel_diameter_m)  # fmt: skip
         worker = WorkerProcess(spec)
         with self._worker_lock:
             self._worker = worker
@@ -238,6 +252,7 @@ class Service:
             self._worker = None
         worker.close(timeout_s=0.2)
         self.counters.worker_restarts += 1
+        self._slip_events_before = self._slip_events
         self._offset = self._last_pose
         self._last_worker_pose = (0.0, 0.0, 0.0)
         self.counters.dropped_in_worker += max(0, self._last_seq_sent - self._last_seq_done)
@@ -263,12 +278,14 @@ class Service:
         self._maybe_finish()
 
     def _publish_pose(self, msg: tuple) -> None:
-        _, seq, t_ns, arrival_ns, x, y, yaw, vx, wz, cov, quality, source, grey = msg
+        _, seq, t_ns, arrival_ns, x, y, yaw, vx, wz, cov, quality, source, grey, slip, slip_events = msg
+        self._slip_events = self._slip_events_before + slip_events
         self._last_worker_pose = (x, y, yaw)
         px, py, pyaw = compose(self._offset, (x, y, yaw)) if self._offset != (0.0, 0.0, 0.0) else (x, y, yaw)
         self._last_pose = (px, py, pyaw)
+        self._last_velocity = (vx, wz)
         pose = Pose(t_ns=t_ns, seq=seq, x_m=px, y_m=py, yaw_rad=pyaw, vx_mps=vx, yaw_rate_rps=wz, cov=cov,
-                    quality=min(1.0, max(0.0, quality)), source=source)  # fmt: skip
+                    quality=min(1.0, max(0.0, quality)), source=source, slip=slip)  # fmt: skip
         self._publisher.publish_pose(pose.model_dump_json())
         now = time.monotonic_ns()
         self._latencies.append((now, (now - arrival_ns) / 1e6))
@@ -310,6 +327,7 @@ class Service:
             uptime_s=round((now - self.counters.started_ns) / 1e9, 3),
             frames=self.counters.frames_processed,
             encoder_samples=self.counters.encoder_samples,
+            slip_events=self._slip_events,
             grey_level=round(self._grey, 2),
             reason=str(self._capture_error or ""),
         )
@@ -354,6 +372,7 @@ class Service:
                 cam = self.camera_model
                 self._ring = stack.enter_context(FrameRing(None, self.cfg.worker.ring_slots, cam.height, cam.width,
                                                            create=True))  # fmt: skip
+                self._has_encoder = self._encoder_expected()
                 self._start_worker()
                 stack.callback(self._stop_worker)
                 # The spawned worker takes a moment to import OpenCV; frames before that would only be dropped.

@@ -28,6 +28,10 @@ class WorkerSpec:
     camera: CameraModel
     estimator: str
     params: KeyframeParams | None
+    fusion: bool = False
+    initial_velocity: tuple[float, float] = (0.0, 0.0)  # (vx, yaw rate) a restarted worker starts from
+    counts_per_rev: int = 128
+    wheel_diameter_m: float = 0.058
 
 
 def worker_main(spec: WorkerSpec, frames, results) -> None:
@@ -41,8 +45,11 @@ def worker_main(spec: WorkerSpec, frames, results) -> None:
     cv2.setNumThreads(1)
     cam = spec.camera
     ring = FrameRing(spec.ring_name, spec.slots, cam.height, cam.width, create=False)
-    odo = Odometry(cam, estimator=spec.estimator, params=spec.params)
+    odo = Odometry(cam, estimator=spec.estimator, params=spec.params, fusion=spec.fusion,
+                   counts_per_rev=spec.counts_per_rev, wheel_diameter_m=spec.wheel_diameter_m)  # fmt: skip
+    odo.seed_velocity(*spec.initial_velocity)
     buf = np.empty((cam.height, cam.width), np.uint8)
+    wheel: list[tuple[int, int]] = []
     results.send((RESULT_READY, -1))  # imports and set-up done: frames can come
     try:
         while True:
@@ -52,16 +59,20 @@ def worker_main(spec: WorkerSpec, frames, results) -> None:
                 return
             if seq is None:
                 return
+            if isinstance(seq, tuple):  # an encoder sample (t_ns, position), for fusion
+                wheel.append(seq)
+                continue
             got = ring.read(seq, buf)
             if got is None:
                 results.send((RESULT_DROPPED, seq))
                 continue
             t_ns, arrival_ns = got
-            p = odo.step(buf, t_ns)
+            p = odo.step(buf, t_ns, wheel)
+            wheel = []
             grey = cv2.mean(buf)[0]
             results.send(
                 (RESULT_POSE, seq, t_ns, arrival_ns, p.x_m, p.y_m, p.yaw_rad, p.vx_mps, p.yaw_rate_rps,
-                 p.cov.ravel().tolist(), p.quality, p.source, grey)
+                 p.cov.ravel().tolist(), p.quality, p.source, grey, p.slip, odo.slip_events)
             )
     finally:
         ring.close()
@@ -85,8 +96,14 @@ class WorkerProcess:
 
     def send_frame(self, seq: int) -> bool:
         """Tells the worker a frame is ready; False if it cannot take it (far behind, or gone)."""
+        return self._send(seq)
+
+    def send_encoder(self, t_ns: int, position: int) -> bool:
+        return self._send((t_ns, position))
+
+    def _send(self, msg) -> bool:
         try:
-            self.frames.send(seq)
+            self.frames.send(msg)
             return True
         except (BlockingIOError, BrokenPipeError, OSError):
             return False

@@ -24,7 +24,11 @@ class FlowStep:
     valid: bool  # False when this frame gave no flow measurement and the pose was predicted
     tracked: int = 0
     inliers: int = 0
-    keyframe: bool = False
+    keyframe: bool = False  # this frame is the keyframe of the frames that follow
+    # The measurement itself: the pose relative to the keyframe it was made against, and its covariance
+    # (None when the estimator has no such measurement, as the translation-only ones).
+    rel: Pose2 = (0.0, 0.0, 0.0)
+    rel_cov: np.ndarray | None = None
 
 
 class FlowEstimator(Protocol):

@@ -102,6 +102,10 @@ class KeyframeFlow:
         self.reset()
 
     # ---------------------------------------------------------------------------------------------------------
+    def seed_velocity(self, vx: float, vy: float, yaw_rate: float) -> None:
+        """Starts from a known motion (a restarted worker) so the first frames are tracked, not lost."""
+        self._vel = (vx, vy, yaw_rate)
+
     def reset(self) -> None:
         self._kf_img: np.ndarray | None = None
         self._kf_pts = np.empty((0, 2), np.float32)
@@ -245,7 +249,8 @@ class KeyframeFlow:
         if self._kf_img is None or self._t_ns is None:
             self._t_ns = t_ns
             self._new_keyframe(frame)
-            return FlowStep(t_ns, self._pose, ZERO3.copy(), (0.0, 0.0, 0.0), ZERO3.copy(), self._vel, 0.0, False)
+            return FlowStep(t_ns, self._pose, ZERO3.copy(), (0.0, 0.0, 0.0), ZERO3.copy(), self._vel, 0.0, False,
+                            keyframe=True)
         dt = (t_ns - self._t_ns) * 1e-9
         self._t_ns = t_ns
         p = self.p
@@ -282,6 +287,7 @@ class KeyframeFlow:
                 a * wz + (1 - a) * delta[2] / dt,
             )
 
+        measured_rel, measured_cov = self._rel, (self._rel_cov if valid else None)
         renew = (
             not valid
             or inliers < max(p.renew_min, p.renew_below * len(self._kf_pts))
@@ -296,7 +302,8 @@ class KeyframeFlow:
                 self._new_keyframe(frame)
                 became_keyframe = True
         return FlowStep(
-            t_ns, self._pose, self._cov, delta, delta_cov, self._vel, quality, valid, tracked, inliers, became_keyframe
+            t_ns, self._pose, self._cov, delta, delta_cov, self._vel, quality, valid, tracked, inliers, became_keyframe,
+            measured_rel, measured_cov,
         )
 
     def _measure(self, frame: np.ndarray, dt: float, predicted: Pose2):

@@ -1,0 +1,181 @@
+"""EKF fusion of the floor flow and the wheel encoder on SE(2), for an automobile-type chassis.
+
+State: pose (x, y, yaw) of the rear-axle centre, forward speed v, yaw rate ω, the distance s the wheel should
+have rolled, and a clone of the pose at the flow's current keyframe (stochastic cloning). The chassis model
+predicts: the rear-axle centre moves along its heading.
+
+- Flow: each frame's motion since its keyframe is a measurement of between(clone, pose), with the
+  estimator's covariance. Because it is measured against the clone, the keyframe-anchored flow keeps its
+  property that error grows per keyframe, not per frame; a new keyframe re-clones the pose.
+- Encoder: the odometer distance at the latest sample time t_e is a measurement of s - v·(t - t_e), with the
+  quantisation of the ACE-128 (1.42 mm a count: σ = 1.42/√12 mm). It only uses samples at least LAG_S old, so
+  the daemon, whose samples arrive a little after their time, and `robotd replay`, which has them all, use the
+  same ones and publish the same trajectory.
+- Slip and skid: an encoder innovation outside the chi-square gate means the wheel claims more (or less) than
+  the floor moved. The sample is rejected, the pose is flagged `slip`, and s is re-anchored to the wheel, so
+  the slip does not pull the estimate; the flag holds while the wheel keeps disagreeing.
+- Flow dropout (featureless floor, quality under a threshold): no flow update; the encoder's distance and the
+  last yaw rate carry the pose on with growing covariance. When the flow returns it starts a new keyframe,
+  which is cloned from the fused pose: no jump.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from robotd.geometry import between, wrap_angle
+
+X, Y, TH, V, W, S, XK, YK, THK = range(9)
+N = 9
+LAG_S = 0.02  # encoder samples are used once they are this old (see the module docstring)
+
+
+@dataclass(frozen=True)
+class FusionParams:
+    accel_sigma: float = 1.0  # m/s², forward acceleration as process noise
+    yaw_accel_sigma: float = 0.1  # rad/s²
+    lateral_sigma: float = 0.003  # m/√s: how far the chassis model may be off sideways (tyre scrub)
+    yaw_sigma: float = 0.003  # rad/√s
+    count_m: float = math.pi * 0.058 / 128  # one encoder count
+    slip_gate: float = 25.0  # chi-square, one degree of freedom: 5σ
+    slip_hold_s: float = 0.25  # the slip flag stays this long after the last disagreement
+    min_flow_quality: float = 0.3  # below this a flow step is treated as a dropout
+    flow_gate: float = 16.3  # chi-square, three degrees of freedom: 99.9 %
+    flow_gate_patience: int = 5  # after this many rejections in a row the flow is believed again
+    flow_cov_floor_m: float = 20e-6  # the smallest per-axis flow standard deviation believed
+
+
+class Ekf:
+    def __init__(self, params: FusionParams | None = None) -> None:
+        self.p = params or FusionParams()
+        self.x = np.zeros(N)
+        self.P = np.zeros((N, N))
+        self.P[V, V] = 0.01
+        self.P[W, W] = 0.01
+        self._s_anchored = False
+        self._flow_rejected = 0
+        self.flow_rejections = 0
+        self.slip = False
+        self.slip_events = 0
+        self._last_slip_t = -1e18
+
+    # -- model ----------------------------------------------------------------------------------------------
+    def predict(self, dt: float) -> None:
+        if dt <= 0:
+            return
+        x, p = self.x, self.p
+        th, v, w = x[TH], x[V], x[W]
+        c, s = math.cos(th), math.sin(th)
+        x[X] += v * c * dt
+        x[Y] += v * s * dt
+        x[TH] = wrap_angle(th + w * dt)
+        x[S] += v * dt
+        f = np.eye(N)
+        f[X, TH], f[X, V] = -v * s * dt, c * dt
+        f[Y, TH], f[Y, V] = v * c * dt, s * dt
+        f[TH, W] = dt
+        f[S, V] = dt
+        q = np.zeros(N)
+        q[V] = p.accel_sigma**2 * dt
+        q[W] = p.yaw_accel_sigma**2 * dt
+        q[TH] = p.yaw_sigma**2 * dt
+        # Sideways model error: across the heading only.
+        lat = p.lateral_sigma**2 * dt
+        qm = np.diag(q)
+        qm[X, X] += lat * s * s
+        qm[Y, Y] += lat * c * c
+        qm[X, Y] = qm[Y, X] = -lat * s * c
+        self.P = f @ self.P @ f.T + qm
+
+    def _update(self, innov: np.ndarray, h: np.ndarray, r: np.ndarray) -> float:
+        """Kalman update; returns the innovation's NIS."""
+        pht = self.P @ h.T
+        s = h @ pht + r
+        si = np.linalg.inv(s)
+        k = pht @ si
+        self.x += k @ innov
+        self.x[TH] = wrap_angle(self.x[TH])
+        self.x[THK] = wrap_angle(self.x[THK])
+        ikh = np.eye(N) - k @ h
+        self.P = ikh @ self.P @ ikh.T + k @ r @ k.T  # Joseph form: stays symmetric positive definite
+        return float(innov @ si @ innov)
+
+    # -- flow -----------------------------------------------------------------------------------------------
+    def clone(self) -> None:
+        """The current pose becomes the keyframe pose the next flow measurements refer to."""
+        self.x[XK:THK + 1] = self.x[X:TH + 1]
+        P = self.P
+        P[XK:THK + 1, :] = P[X:TH + 1, :]
+        P[:, XK:THK + 1] = P[:, X:TH + 1]
+        P[XK:THK + 1, XK:THK + 1] = P[X:TH + 1, X:TH + 1]
+
+    def update_flow(self, rel: tuple[float, float, float], cov: np.ndarray) -> float:
+        x = self.x
+        kf = (x[XK], x[YK], x[THK])
+        pred = between(kf, (x[X], x[Y], x[TH]))
+        dx, dy = x[X] - x[XK], x[Y] - x[YK]
+        c, s = math.cos(x[THK]), math.sin(x[THK])
+        h = np.zeros((3, N))
+        h[0, X], h[0, Y], h[0, XK], h[0, YK], h[0, THK] = c, s, -c, -s, -s * dx + c * dy
+        h[1, X], h[1, Y], h[1, XK], h[1, YK], h[1, THK] = -s, c, s, -c, -c * dx - s * dy
+        h[2, TH], h[2, THK] = 1.0, -1.0
+        innov = np.array([rel[0] - pred[0], rel[1] - pred[1], wrap_angle(rel[2] - pred[2])])
+        floor = self.p.flow_cov_floor_m**2
+        r = np.array(cov, dtype=np.float64) + np.diag([floor, floor, (floor / 0.05**2)])
+        nis = float(innov @ np.linalg.solve(h @ self.P @ h.T + r, innov))
+        if nis > self.p.flow_gate and self._flow_rejected < self.p.flow_gate_patience:
+            # A motion the chassis cannot make (sideways, say) from a weak fit: one bad frame, not the truth.
+            self._flow_rejected += 1
+            self.flow_rejections += 1
+            return nis
+        self._flow_rejected = 0
+        return self._update(innov, h, r)
+
+    # -- encoder --------------------------------------------------------------------------------------------
+    def update_encoder(self, distance_m: float, age_s: float, t_s: float) -> bool:
+        """The wheel's odometer distance, measured age_s before now; returns False when gated as slip."""
+        p = self.p
+        r = np.array([[p.count_m**2 / 12.0]])
+        if not self._s_anchored:
+            self._anchor(distance_m, age_s, r)
+            return True
+        h = np.zeros((1, N))
+        h[0, S], h[0, V] = 1.0, -age_s
+        innov = np.array([distance_m - (self.x[S] - self.x[V] * age_s)])
+        nis = float(innov @ np.linalg.inv(h @ self.P @ h.T + r) @ innov)
+        if nis > p.slip_gate:
+            # The wheel and the floor disagree: trust the floor, and take the wheel's new reading as its zero.
+            if not self.slip:
+                self.slip_events += 1
+            self._last_slip_t = t_s
+            self.slip = True
+            self._anchor(distance_m, age_s, r)
+            return False
+        if self.slip:
+            if t_s - self._last_slip_t <= p.slip_hold_s:
+                # Still distrusted: the disagreement builds up from the last anchor, so a slip that goes on
+                # trips the gate again, and none of it reaches the estimate.
+                return False
+            self.slip = False
+            self._anchor(distance_m, age_s, r)  # agreed long enough: start afresh from the wheel
+            return True
+        self._update(innov, h, r)
+        return True
+
+    def _anchor(self, distance_m: float, age_s: float, r: np.ndarray) -> None:
+        self.x[S] = distance_m + self.x[V] * age_s
+        self.P[S, :] = 0.0
+        self.P[:, S] = 0.0
+        self.P[S, S] = float(r[0, 0])
+        self._s_anchored = True
+
+    @property
+    def pose(self) -> tuple[float, float, float]:
+        return float(self.x[X]), float(self.x[Y]), float(self.x[TH])
+
+    @property
+    def pose_cov(self) -> np.ndarray:
+        return self.P[X:TH + 1, X:TH + 1].copy()
