@@ -227,6 +227,11 @@ def table4(reps: int, workdir: Path) -> str:
 
 
 def main(args: argparse.Namespace) -> int:
+    if args.fusion:
+        from robotd import bench_fusion
+
+        print(bench_fusion.main(Path(args.workdir or tempfile.mkdtemp(prefix="robotd-bench-fusion-"))))
+        return 0
     if args.daemon:
         from robotd import bench_daemon
 

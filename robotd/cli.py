@@ -219,6 +219,7 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--workdir", default=None, help="keep the simulated recordings here (default: a temp dir)")
     b.add_argument("--markdown", action="store_true", help="print the table as Markdown")
     b.add_argument("--table4", action="store_true", help="repeat the ARES paper's Table 4 (1, 3, 5 m drives)")
+    b.add_argument("--fusion", action="store_true", help="fused against flow alone, slips, dropouts, consistency")
     b.add_argument("--daemon", action="store_true", help="the daemon on real-time replays: drops, latency, CPU, memory")
     b.add_argument("--reps", type=int, default=30, help="drives per length for --table4 (the paper made 30)")
     b.set_defaults(func=cmd_bench)

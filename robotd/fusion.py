@@ -22,6 +22,7 @@ predicts: the rear-axle centre moves along its heading.
 from __future__ import annotations
 
 import math
+from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
@@ -39,11 +40,16 @@ class FusionParams:
     yaw_accel_sigma: float = 0.1  # rad/s²
     lateral_sigma: float = 0.003  # m/√s: how far the chassis model may be off sideways (tyre scrub)
     yaw_sigma: float = 0.003  # rad/√s
+    wheel_sigma: float = 0.001  # m/√s: how far the wheel's distance may creep from the floor's (tyres, small slip)
     count_m: float = math.pi * 0.058 / 128  # one encoder count
-    slip_gate: float = 25.0  # chi-square, one degree of freedom: 5σ
-    slip_hold_s: float = 0.25  # the slip flag stays this long after the last disagreement
+    slip_gate: float = 25.0  # chi-square, one degree of freedom: 5σ (a backstop; the window below comes first)
+    slip_window_s: float = 0.15  # wheel and floor distances are compared over this much time…
+    slip_tol_m: float = 0.004  # …and may differ by this (two counts and a half)…
+    slip_tol_frac: float = 0.1  # …plus this share of the distance, before it is a slip
+    slip_hold_s: float = 0.25  # the wheel stays distrusted this long after the last disagreement
     min_flow_quality: float = 0.3  # below this a flow step is treated as a dropout
-    flow_gate: float = 16.3  # chi-square, three degrees of freedom: 99.9 %
+    flow_gate: float = 16.3  # chi-square, three degrees of freedom: 99.9 %; applied to weak fits only
+    flow_gate_below_quality: float = 0.6  # a strong fit is the floor's word; the wheel is what gets gated
     flow_gate_patience: int = 5  # after this many rejections in a row the flow is believed again
     flow_cov_floor_m: float = 20e-6  # the smallest per-axis flow standard deviation believed
 
@@ -58,6 +64,7 @@ class Ekf:
         self._s_anchored = False
         self._flow_rejected = 0
         self.flow_rejections = 0
+        self._window: deque[tuple[float, float, float]] = deque()
         self.slip = False
         self.slip_events = 0
         self._last_slip_t = -1e18
@@ -82,6 +89,7 @@ class Ekf:
         q[V] = p.accel_sigma**2 * dt
         q[W] = p.yaw_accel_sigma**2 * dt
         q[TH] = p.yaw_sigma**2 * dt
+        q[S] = p.wheel_sigma**2 * dt
         # Sideways model error: across the heading only.
         lat = p.lateral_sigma**2 * dt
         qm = np.diag(q)
@@ -112,7 +120,7 @@ class Ekf:
         P[:, XK:THK + 1] = P[:, X:TH + 1]
         P[XK:THK + 1, XK:THK + 1] = P[X:TH + 1, X:TH + 1]
 
-    def update_flow(self, rel: tuple[float, float, float], cov: np.ndarray) -> float:
+    def update_flow(self, rel: tuple[float, float, float], cov: np.ndarray, quality: float = 1.0) -> float:
         x = self.x
         kf = (x[XK], x[YK], x[THK])
         pred = between(kf, (x[X], x[Y], x[TH]))
@@ -126,7 +134,8 @@ class Ekf:
         floor = self.p.flow_cov_floor_m**2
         r = np.array(cov, dtype=np.float64) + np.diag([floor, floor, (floor / 0.05**2)])
         nis = float(innov @ np.linalg.solve(h @ self.P @ h.T + r, innov))
-        if nis > self.p.flow_gate and self._flow_rejected < self.p.flow_gate_patience:
+        weak = quality < self.p.flow_gate_below_quality
+        if weak and nis > self.p.flow_gate and self._flow_rejected < self.p.flow_gate_patience:
             # A motion the chassis cannot make (sideways, say) from a weak fit: one bad frame, not the truth.
             self._flow_rejected += 1
             self.flow_rejections += 1
@@ -135,35 +144,52 @@ class Ekf:
         return self._update(innov, h, r)
 
     # -- encoder --------------------------------------------------------------------------------------------
-    def update_encoder(self, distance_m: float, age_s: float, t_s: float) -> bool:
-        """The wheel's odometer distance, measured age_s before now; returns False when gated as slip."""
+    def update_encoder(self, distance_m: float, age_s: float, t_s: float, floor_path_m: float | None = None) -> bool:
+        """The wheel's odometer distance, measured age_s before now; False when it is not believed (slip).
+
+        floor_path_m is the distance the flow alone says the robot has covered (None without flow): over a
+        short window the two must agree, or the wheel is slipping or skidding.
+        """
         p = self.p
         r = np.array([[p.count_m**2 / 12.0]])
         if not self._s_anchored:
             self._anchor(distance_m, age_s, r)
             return True
+        if floor_path_m is None:
+            self._window.clear()  # no floor to compare with: believe the wheel
+        else:
+            self._window.append((t_s, distance_m, floor_path_m))
+            while self._window[0][0] < t_s - p.slip_window_s:
+                self._window.popleft()
+            t0, w0, f0 = self._window[0]
+            if t_s - t0 >= 0.5 * p.slip_window_s:
+                dw, df = distance_m - w0, floor_path_m - f0
+                if abs(dw - df) > p.slip_tol_m + p.slip_tol_frac * abs(df):
+                    return self._slipping(distance_m, age_s, t_s, r)
         h = np.zeros((1, N))
         h[0, S], h[0, V] = 1.0, -age_s
         innov = np.array([distance_m - (self.x[S] - self.x[V] * age_s)])
         nis = float(innov @ np.linalg.inv(h @ self.P @ h.T + r) @ innov)
         if nis > p.slip_gate:
-            # The wheel and the floor disagree: trust the floor, and take the wheel's new reading as its zero.
-            if not self.slip:
-                self.slip_events += 1
-            self._last_slip_t = t_s
-            self.slip = True
-            self._anchor(distance_m, age_s, r)
-            return False
+            return self._slipping(distance_m, age_s, t_s, r)
         if self.slip:
             if t_s - self._last_slip_t <= p.slip_hold_s:
-                # Still distrusted: the disagreement builds up from the last anchor, so a slip that goes on
-                # trips the gate again, and none of it reaches the estimate.
+                self._anchor(distance_m, age_s, r)  # still distrusted: follow the wheel's zero, not its word
                 return False
             self.slip = False
             self._anchor(distance_m, age_s, r)  # agreed long enough: start afresh from the wheel
             return True
         self._update(innov, h, r)
         return True
+
+    def _slipping(self, distance_m: float, age_s: float, t_s: float, r: np.ndarray) -> bool:
+        # The wheel and the floor disagree: trust the floor, and take the wheel's new reading as its zero.
+        if not self.slip:
+            self.slip_events += 1
+        self._last_slip_t = t_s
+        self.slip = True
+        self._anchor(distance_m, age_s, r)
+        return False
 
     def _anchor(self, distance_m: float, age_s: float, r: np.ndarray) -> None:
         self.x[S] = distance_m + self.x[V] * age_s

@@ -6,6 +6,7 @@ It owns a flow estimator for one camera and, when the wheel encoder is there, th
 
 from __future__ import annotations
 
+import math
 from collections import deque
 from collections.abc import Iterable
 from dataclasses import dataclass
@@ -65,6 +66,8 @@ class Odometry:
         self._pending: deque[tuple[int, int]] = deque()
         self._t_ns: int | None = None
         self._seed = (0.0, 0.0)
+        self._floor_path = 0.0
+        self._last_flow_pose: tuple[float, float, float] | None = None
 
     @property
     def slip_events(self) -> int:
@@ -93,8 +96,13 @@ class Odometry:
         self._t_ns = t_ns
         flow_ok = f.valid and f.rel_cov is not None and f.quality >= ekf.p.min_flow_quality
         if flow_ok:
-            ekf.update_flow(f.rel, f.rel_cov)
-        wheel_ok = self._use_encoder(ekf, t_ns)
+            ekf.update_flow(f.rel, f.rel_cov, f.quality)
+        if flow_ok and self._last_flow_pose is not None:
+            # Distance along the heading by the flow alone: the floor's word, for the slip check.
+            (x0, y0, _), (x1, y1, th) = self._last_flow_pose, f.pose
+            self._floor_path += (x1 - x0) * math.cos(th) + (y1 - y0) * math.sin(th)
+        self._last_flow_pose = f.pose if flow_ok else None
+        wheel_ok = self._use_encoder(ekf, t_ns, self._floor_path if flow_ok else None)
         if f.keyframe:
             ekf.clone()
         source = "fused" if flow_ok and wheel_ok else ("flow" if flow_ok else "encoder")
@@ -103,7 +111,7 @@ class Odometry:
         return OdometryPose(t_ns, x, y, yaw, float(ekf.x[3]), float(ekf.x[4]), ekf.pose_cov, quality, source, f,
                             ekf.slip)  # fmt: skip
 
-    def _use_encoder(self, ekf: Ekf, t_ns: int) -> bool:
+    def _use_encoder(self, ekf: Ekf, t_ns: int, floor_path_m: float | None) -> bool:
         """Feeds the samples old enough to be certain to have arrived; True if the wheel was believed."""
         horizon = t_ns - int(LAG_S * 1e9)
         last_t = None
@@ -113,4 +121,4 @@ class Odometry:
             last_t = t
         if last_t is None:
             return False
-        return ekf.update_encoder(self._odometer.distance_m, (t_ns - last_t) * 1e-9, t_ns * 1e-9)
+        return ekf.update_encoder(self._odometer.distance_m, (t_ns - last_t) * 1e-9, t_ns * 1e-9, floor_path_m)

@@ -1,0 +1,99 @@
+"""`robotd bench --fusion`: fused against flow alone on simulated drives, and the filter's consistency.
+
+Hard drives have a featureless stretch of 0.6 m and a wheel slip of 12 cm; clean drives have neither. Every
+effect is on and the textures are ones the estimator was not tuned on. Consistency is the normalised
+estimation error squared (NEES) of the pose against truth, position and yaw (3 degrees of freedom), counted
+inside its two-sided 95 % band.
+"""
+
+from __future__ import annotations
+
+import statistics
+import sys
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+
+import numpy as np
+
+from robotd import recording
+from robotd.evaluate import compare, relative_to_start, truth_at
+from robotd.geometry import wrap_angle
+from robotd.odometry import Odometry
+from robotd.sim.floor import Band
+from robotd.sim.simulate import SimSpec, Slip, simulate
+from robotd.tum import Trajectory
+
+NEES_BAND = (0.216, 9.348)  # chi-square, 3 dof, 2.5 % and 97.5 %
+HARD = [("straight-3m", "brick"), ("straight-5m", "moon"), ("s-curve", "camera"), ("there-and-back", "coffee"),
+        ("straight-3m", "astronaut"), ("s-curve", "rocket")]  # fmt: skip
+CLEAN = [("straight-3m", "moon"), ("circle", "rocket"), ("s-curve", "brick"), ("square", "hubble_deep_field")]
+
+
+def _spec(scenario: str, texture: str, seed: int, hard: bool) -> SimSpec:
+    spec = SimSpec(scenario, textures=(texture,), seed=seed)
+    if hard:
+        spec = SimSpec(scenario, textures=(texture,), seed=seed, featureless=(Band(1.0, 1.6),),
+                       slips=(Slip(1.8, 2.2, 0.12),))  # fmt: skip
+    return spec.with_all_effects()
+
+
+def _run(rec_path: Path, fusion: bool) -> tuple[dict, float]:
+    rec = recording.load(rec_path)
+    odo = Odometry(rec.camera, fusion=fusion)
+    et, ep = rec.encoder.t_ns.tolist(), rec.encoder.position.tolist()
+    ref = relative_to_start(truth_at(rec.truth, rec.t_ns))
+    xy, yaw, inside, counted = np.empty((len(rec), 2)), np.empty(len(rec)), 0, 0
+    j = 0
+    for i in range(len(rec)):
+        k = j
+        while j < len(et) and et[j] <= rec.t_ns[i]:
+            j += 1
+        p = odo.step(np.array(rec.frames[i]), int(rec.t_ns[i]), list(zip(et[k:j], ep[k:j], strict=True)))
+        xy[i], yaw[i] = (p.x_m, p.y_m), p.yaw_rad
+        if fusion and i > 10:
+            e = np.array([p.x_m - ref.xy[i, 0], p.y_m - ref.xy[i, 1], wrap_angle(p.yaw_rad - ref.yaw[i])])
+            try:
+                nees = float(e @ np.linalg.solve(p.cov, e))
+            except np.linalg.LinAlgError:
+                continue
+            counted += 1
+            inside += NEES_BAND[0] <= nees <= NEES_BAND[1]
+    res = compare(Trajectory(rec.t_ns, xy, yaw), rec.truth)
+    res["slip_events"] = odo.slip_events
+    return res, (inside / counted if counted else float("nan"))
+
+
+def _case(args: tuple[str, str, int, bool, Path]) -> dict:
+    scenario, texture, seed, hard, root = args
+    out = root / f"{'hard' if hard else 'clean'}_{scenario}_{texture}_{seed}"
+    if not (out / "truth.tum").exists():
+        simulate(out, _spec(scenario, texture, seed, hard))
+    fused, share = _run(out, True)
+    flow, _ = _run(out, False)
+    return {"drive": out.name, "hard": hard, "fused_pct": fused["end_err_pct"], "flow_pct": flow["end_err_pct"],
+            "fused_yaw": fused["yaw_err_deg"], "flow_yaw": flow["yaw_err_deg"], "slips": fused["slip_events"],
+            "nees_in_band": round(share, 3)}  # fmt: skip
+
+
+def main(workdir: Path) -> str:
+    workdir.mkdir(parents=True, exist_ok=True)
+    jobs = [(s, t, 300 + i, True, workdir) for i, (s, t) in enumerate(HARD)]
+    jobs += [(s, t, 400 + i, False, workdir) for i, (s, t) in enumerate(CLEAN)]
+    with ProcessPoolExecutor(2) as pool:
+        rows = []
+        for r in pool.map(_case, jobs):
+            rows.append(r)
+            print(r, file=sys.stderr, flush=True)
+    lines = ["| drive | fused end error % | flow alone % | fused yaw error ° | flow alone ° | slip events |"
+             " NEES inside its 95 % band |", "|---|---|---|---|---|---|---|"]  # fmt: skip
+    for r in rows:
+        lines.append(f"| {r['drive']} | {r['fused_pct']} | {r['flow_pct']} | {r['fused_yaw']} | {r['flow_yaw']} |"
+                     f" {r['slips']} | {100 * r['nees_in_band']:.0f} % |")  # fmt: skip
+    hard = [r for r in rows if r["hard"]]
+    clean = [r for r in rows if not r["hard"]]
+    lines += ["", f"Hard drives: fused median {statistics.median(r['fused_pct'] for r in hard):.3f} %, worst "
+              f"{max(r['fused_pct'] for r in hard):.3f} %; flow alone median "
+              f"{statistics.median(r['flow_pct'] for r in hard):.3f} %. Clean drives: fused ≤ flow alone on "
+              f"{sum(r['fused_pct'] <= r['flow_pct'] for r in clean)} of {len(clean)}. NEES inside its band on "
+              f"{100 * statistics.mean(r['nees_in_band'] for r in rows):.0f} % of steps on average."]  # fmt: skip
+    return "\n".join(lines)
