@@ -100,6 +100,7 @@ def measure(rec: Path, workdir: Path) -> dict:
         "frames_published": poses[0],
         "frames_dropped": health[-1].frames_dropped if health else None,
         "latency_ms_p50_median": sorted(h.latency_ms_p50 for h in steady)[len(steady) // 2],
+        "latency_ms_p99_median": sorted(h.latency_ms_p99 for h in steady)[len(steady) // 2],
         "latency_ms_p99_worst": max(h.latency_ms_p99 for h in steady),
         "cpu_share_of_one_core": round((cpu1 - cpu0) / (t1 - t_start), 3),
         "rss_mb_peak": round(max(rss) / 2**20, 1),

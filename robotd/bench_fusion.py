@@ -40,15 +40,10 @@ def _spec(scenario: str, texture: str, seed: int, hard: bool) -> SimSpec:
 def _run(rec_path: Path, fusion: bool) -> tuple[dict, float]:
     rec = recording.load(rec_path)
     odo = Odometry(rec.camera, fusion=fusion)
-    et, ep = rec.encoder.t_ns.tolist(), rec.encoder.position.tolist()
     ref = relative_to_start(truth_at(rec.truth, rec.t_ns))
     xy, yaw, inside, counted = np.empty((len(rec), 2)), np.empty(len(rec)), 0, 0
-    j = 0
-    for i in range(len(rec)):
-        k = j
-        while j < len(et) and et[j] <= rec.t_ns[i]:
-            j += 1
-        p = odo.step(np.array(rec.frames[i]), int(rec.t_ns[i]), list(zip(et[k:j], ep[k:j], strict=True)))
+    for i, samples in enumerate(rec.wheel_by_frame()):
+        p = odo.step(np.array(rec.frames[i]), int(rec.t_ns[i]), samples)
         xy[i], yaw[i] = (p.x_m, p.y_m), p.yaw_rad
         if fusion and i > 10:
             e = np.array([p.x_m - ref.xy[i, 0], p.y_m - ref.xy[i, 1], wrap_angle(p.yaw_rad - ref.yaw[i])])

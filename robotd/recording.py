@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import math
 import os
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -66,6 +67,18 @@ class Recording:
 
     def __len__(self) -> int:
         return len(self.t_ns)
+
+    def wheel_by_frame(self) -> Iterator[list[tuple[int, int]]]:
+        """For each frame in turn, the encoder samples (t_ns, position) taken since the previous frame and up
+        to its own time: what a live daemon would have handed the odometry with that frame."""
+        t = self.encoder.t_ns.tolist() if self.encoder is not None else []
+        p = self.encoder.position.tolist() if self.encoder is not None else []
+        j = 0
+        for frame_t in self.t_ns.tolist():
+            k = j
+            while j < len(t) and t[j] <= frame_t:
+                j += 1
+            yield list(zip(t[k:j], p[k:j], strict=True))
 
 
 # ---------------------------------------------------------------------------------------------------------------

@@ -36,9 +36,7 @@ def replay(
         info = rec.encoder.info
         enc_kw = {"counts_per_rev": info.counts_per_rev, "wheel_diameter_m": info.wheel_diameter_m}
     odo = Odometry(rec.camera, estimator=estimator, params=params, fusion=fused, **enc_kw)
-    enc_t = rec.encoder.t_ns.tolist() if fused else []
-    enc_p = rec.encoder.position.tolist() if fused else []
-    j = 0
+    wheel = rec.wheel_by_frame()
     n = len(rec)
     xy = np.empty((n, 2))
     yaw = np.empty(n)
@@ -51,10 +49,7 @@ def replay(
         for i in range(n):
             # Read the frame off the disk before the clock starts: on the robot frames arrive in memory.
             frame = np.array(frames[i])
-            k = j
-            while j < len(enc_t) and enc_t[j] <= stamps[i]:
-                j += 1
-            samples = list(zip(enc_t[k:j], enc_p[k:j], strict=True))
+            samples = next(wheel) if fused else ()
             t0 = time.perf_counter()
             pose = odo.step(frame, stamps[i], samples)
             spent += time.perf_counter() - t0

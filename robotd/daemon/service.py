@@ -122,6 +122,7 @@ class Service:
         self._offset = (0.0, 0.0, 0.0)  # pose the current worker starts from (after a restart)
         self._last_pose = (0.0, 0.0, 0.0)
         self._last_velocity = (0.0, 0.0)
+        self._wheel: deque[tuple[int, int]] = deque()
         self._last_worker_pose = (0.0, 0.0, 0.0)
         self._ready = False
         self._grey = 0.0
@@ -196,8 +197,11 @@ class Service:
     def frame_captured(self, seq: int) -> None:
         """Capture thread: a frame is in the ring."""
         self.counters.frames_captured += 1
+        wheel = []
+        while self._wheel:  # deque.popleft is thread-safe against the encoder thread's append
+            wheel.append(self._wheel.popleft())
         with self._worker_lock:
-            sent = self._worker is not None and self._worker.send_frame(seq)
+            sent = self._worker is not None and self._worker.send_frame(seq, wheel)
         if sent:
             self._last_seq_sent = seq
         else:
@@ -211,9 +215,7 @@ class Service:
         """Encoder thread: every sample goes to the worker's fusion, and to the odometer in health."""
         self.counters.encoder_samples += 1
         self._odometer.update(sample.position)
-        with self._worker_lock:
-            if self._worker is not None:
-                self._worker.send_encoder(sample.t_ns, sample.position)
+        self._wheel.append((sample.t_ns, sample.position))  # they travel to the worker with the next frame
 
     # -- event loop -----------------------------------------------------------------------------------------
     def _on_capture_finished(self) -> None:

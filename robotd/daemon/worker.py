@@ -49,7 +49,7 @@ def worker_main(spec: WorkerSpec, frames, results) -> None:
                    counts_per_rev=spec.counts_per_rev, wheel_diameter_m=spec.wheel_diameter_m)  # fmt: skip
     odo.seed_velocity(*spec.initial_velocity)
     buf = np.empty((cam.height, cam.width), np.uint8)
-    wheel: list[tuple[int, int]] = []
+    wheel: list[tuple[int, int]] = []  # samples of dropped frames are kept for the next one
     results.send((RESULT_READY, -1))  # imports and set-up done: frames can come
     try:
         while True:
@@ -59,9 +59,8 @@ def worker_main(spec: WorkerSpec, frames, results) -> None:
                 return
             if seq is None:
                 return
-            if isinstance(seq, tuple):  # an encoder sample (t_ns, position), for fusion
-                wheel.append(seq)
-                continue
+            seq, samples = seq  # a frame's number and the wheel samples that came since the last frame
+            wheel.extend(samples)
             got = ring.read(seq, buf)
             if got is None:
                 results.send((RESULT_DROPPED, seq))
@@ -94,16 +93,11 @@ class WorkerProcess:
         os.set_blocking(self.frames.fileno(), False)
         self.closed = False
 
-    def send_frame(self, seq: int) -> bool:
-        """Tells the worker a frame is ready; False if it cannot take it (far behind, or gone)."""
-        return self._send(seq)
-
-    def send_encoder(self, t_ns: int, position: int) -> bool:
-        return self._send((t_ns, position))
-
-    def _send(self, msg) -> bool:
+    def send_frame(self, seq: int, wheel: list[tuple[int, int]]) -> bool:
+        """Tells the worker a frame is ready, with the wheel samples since the last one; False if it cannot
+        take it (far behind, or gone)."""
         try:
-            self.frames.send(msg)
+            self.frames.send((seq, wheel))
             return True
         except (BlockingIOError, BrokenPipeError, OSError):
             return False
