@@ -6,6 +6,7 @@ odometry and sends a small result tuple back on another. The parent restarts it 
 
 from __future__ import annotations
 
+import contextlib
 import multiprocessing as mp
 import os
 import signal
@@ -77,6 +78,24 @@ def worker_main(spec: WorkerSpec, frames, results) -> None:
         ring.close()
 
 
+@contextlib.contextmanager
+def _single_threaded_math():
+    """The worker's environment: one BLAS/OpenMP thread. The filter's matrices are 9×9; a BLAS thread pool
+    could only compete with the capture thread and the event loop for the Pi's cores. (A precaution: on this
+    machine it made no measurable difference to the daemon's CPU share or latency.)"""
+    names = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
+    saved = {n: os.environ.get(n) for n in names}
+    os.environ.update(dict.fromkeys(names, "1"))
+    try:
+        yield
+    finally:
+        for n, v in saved.items():
+            if v is None:
+                os.environ.pop(n, None)
+            else:
+                os.environ[n] = v
+
+
 class WorkerProcess:
     """One worker process and its two pipes; close() stops it (politely, then by force) and is idempotent."""
 
@@ -86,7 +105,8 @@ class WorkerProcess:
         self.results, results_tx = ctx.Pipe(duplex=False)
         self.process = ctx.Process(target=worker_main, args=(spec, frames_rx, results_tx), name="robotd-flow")
         self.process.daemon = True
-        self.process.start()
+        with _single_threaded_math():
+            self.process.start()
         frames_rx.close()
         results_tx.close()
         # The capture thread must never wait on the worker: a full pipe means the worker is far behind.
