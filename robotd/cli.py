@@ -113,13 +113,14 @@ def cmd_run(args: argparse.Namespace) -> int:
     from robotd.config import load
 
     cfg = load(args.config)
+    rec = None
     if args.replay is not None:
         from robotd import recording
 
-        recording.load(args.replay)  # a bad recording is reported before anything starts
+        rec = recording.load(args.replay)  # a bad recording is reported before anything starts
     from robotd.daemon.service import run
 
-    return run(cfg, Path(args.replay) if args.replay else None)
+    return run(cfg, rec)
 
 
 def cmd_check_config(args: argparse.Namespace) -> int:

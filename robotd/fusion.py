@@ -63,7 +63,6 @@ class Ekf:
         self.P[W, W] = 0.01
         self._s_anchored = False
         self._flow_rejected = 0
-        self.flow_rejections = 0
         self._window: deque[tuple[float, float, float]] = deque()
         self.slip = False
         self.slip_events = 0
@@ -138,7 +137,6 @@ class Ekf:
         if weak and nis > self.p.flow_gate and self._flow_rejected < self.p.flow_gate_patience:
             # A motion the chassis cannot make (sideways, say) from a weak fit: one bad frame, not the truth.
             self._flow_rejected += 1
-            self.flow_rejections += 1
             return nis
         self._flow_rejected = 0
         return self._update(innov, h, r)

@@ -25,6 +25,11 @@ FORMAT = "robotd-recording/1"
 NPY_HEADER_BYTES = 128  # fixed, so the frame count can be rewritten in place while appending
 
 
+def shortest_step(step, counts_per_rev: int):
+    """An absolute encoder's change of position taken the short way round (ints or arrays)."""
+    return (step + counts_per_rev // 2) % counts_per_rev - counts_per_rev // 2
+
+
 @dataclass(frozen=True)
 class EncoderInfo:
     counts_per_rev: int = 128
@@ -45,9 +50,7 @@ class EncoderStream:
 
     def unwrapped_counts(self) -> np.ndarray:
         """Signed cumulative counts from the first sample; steps are taken the short way round."""
-        cpr = self.info.counts_per_rev
-        step = np.diff(self.position)
-        step = (step + cpr // 2) % cpr - cpr // 2
+        step = shortest_step(np.diff(self.position), self.info.counts_per_rev)
         return np.concatenate([[0], np.cumsum(step)])
 
     def distance_m(self) -> np.ndarray:

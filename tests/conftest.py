@@ -12,18 +12,19 @@ from robotd.sim.simulate import SimSpec, simulate
 cv2.setNumThreads(1)
 
 
+def _rendered(factory: pytest.TempPathFactory, name: str, spec: SimSpec) -> Path:
+    out = factory.mktemp("rec") / name
+    simulate(out, spec.with_all_effects())
+    return out
+
+
 @pytest.fixture(scope="session")
 def short_drive(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A short, fast straight drive at 320×240 with every effect on."""
-    out = tmp_path_factory.mktemp("rec") / "short"
-    spec = SimSpec("straight-1m", textures=("brick",), seed=5, speed_scale=2.0)
-    simulate(out, spec.with_all_effects())
-    return out
+    return _rendered(tmp_path_factory, "short", SimSpec("straight-1m", textures=("brick",), seed=5, speed_scale=2.0))
 
 
 @pytest.fixture(scope="session")
 def circle_drive(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    out = tmp_path_factory.mktemp("rec") / "circle"
-    spec = SimSpec("circle", textures=("moon",), seed=6, speed_scale=2.0)
-    simulate(out, spec.with_all_effects())
-    return out
+    """The paper's hard case, a 0.4 m circle, twice as fast, every effect on."""
+    return _rendered(tmp_path_factory, "circle", SimSpec("circle", textures=("moon",), seed=6, speed_scale=2.0))

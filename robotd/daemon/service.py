@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from robotd import __version__
+from robotd import __version__, recording
 from robotd.config import Config
 from robotd.daemon.notify import Notifier
 from robotd.daemon.publisher import Publisher
@@ -31,6 +31,7 @@ from robotd.hardware.camera import Camera, Picamera2Camera, ReplayCamera
 from robotd.hardware.encoder import EncoderOdometer, EncoderSample, GpioAce128, ReplayEncoder, SerialAce128
 from robotd.hardware.illuminator import Illuminator
 from robotd.messages import Health, Pose, Status
+from robotd.recording import Recording
 
 WORKER_START_TIMEOUT_S = 60.0  # a Pi 2 importing OpenCV from an SD card is slow
 ILLUMINATOR_EVERY = 8  # frames between steps of the LED loop: slower than the camera's exposure settles
@@ -104,9 +105,20 @@ class Capture:
 
 
 class Service:
-    def __init__(self, cfg: Config, *, replay: Path | None = None, notifier: Notifier | None = None) -> None:
+    def __init__(
+        self, cfg: Config, *, replay: Path | Recording | None = None, notifier: Notifier | None = None
+    ) -> None:
         self.cfg = cfg
         self.replay = replay
+        # The recording --replay names (or camera.driver: replay), loaded once and validated before anything starts.
+        self._recording: Recording | None = None
+        source = replay if replay is not None else (cfg.camera.recording if cfg.camera.driver == "replay" else None)
+        if cfg.camera.driver == "replay" and source is None:
+            raise ConfigError("camera.recording: the replay camera driver needs a recording (or use --replay)")
+        if isinstance(source, Recording):
+            self._recording = source
+        elif source is not None:
+            self._recording = recording.load(source)
         self.notifier = notifier or Notifier()
         self.counters = Counters()
         self._loop: asyncio.AbstractEventLoop | None = None
@@ -123,7 +135,6 @@ class Service:
         self._last_pose = (0.0, 0.0, 0.0)
         self._last_velocity = (0.0, 0.0)
         self._wheel: deque[tuple[int, int]] = deque()
-        self._last_worker_pose = (0.0, 0.0, 0.0)
         self._ready = False
         self._grey = 0.0
         self._health: Health | None = None
@@ -136,10 +147,8 @@ class Service:
 
     # -- drivers, chosen once from the config -----------------------------------------------------------------
     def _make_camera(self) -> Camera:
-        if self.replay is not None or self.cfg.camera.driver == "replay":
-            from robotd import recording
-
-            rec = recording.load(self.replay or self.cfg.camera.recording or "")
+        if self._recording is not None:
+            rec = self._recording
             self.camera_model = rec.camera  # the recording's calibration, as `robotd replay` uses it
             self._nominal_fps = rec.fps
             self._recording = rec
@@ -159,7 +168,7 @@ class Service:
 
     def _make_encoder(self, camera: Camera):
         e = self.cfg.encoder
-        if self.replay is not None or e.driver == "replay":
+        if self._recording is not None:
             rec = self._recording
             if rec.encoder is None:
                 return None
@@ -178,7 +187,7 @@ class Service:
 
     def _encoder_expected(self) -> bool:
         """Whether wheel samples will come (so the worker fuses): decided before the worker starts."""
-        if self.replay is not None or self.cfg.encoder.driver == "replay":
+        if self._recording is not None:
             return self._recording.encoder is not None
         return self.cfg.encoder.driver != "none"
 
@@ -256,7 +265,6 @@ class Service:
         self.counters.worker_restarts += 1
         self._slip_events_before = self._slip_events
         self._offset = self._last_pose
-        self._last_worker_pose = (0.0, 0.0, 0.0)
         self.counters.dropped_in_worker += max(0, self._last_seq_sent - self._last_seq_done)
         self._last_seq_done = self._last_seq_sent
         self._start_worker()
@@ -282,7 +290,6 @@ class Service:
     def _publish_pose(self, msg: tuple) -> None:
         _, seq, t_ns, arrival_ns, x, y, yaw, vx, wz, cov, quality, source, grey, slip, slip_events = msg
         self._slip_events = self._slip_events_before + slip_events
-        self._last_worker_pose = (x, y, yaw)
         px, py, pyaw = compose(self._offset, (x, y, yaw)) if self._offset != (0.0, 0.0, 0.0) else (x, y, yaw)
         self._last_pose = (px, py, pyaw)
         self._last_velocity = (vx, wz)
@@ -417,5 +424,5 @@ class Service:
             worker.close()
 
 
-def run(cfg: Config, replay: Path | None) -> int:
+def run(cfg: Config, replay: Path | Recording | None) -> int:
     return asyncio.run(Service(cfg, replay=replay).run())

@@ -18,13 +18,13 @@ back-off.
 from __future__ import annotations
 
 import contextlib
-import math
 import threading
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 from robotd.hardware import ace128
+from robotd.recording import EncoderInfo, shortest_step
 
 
 @dataclass(frozen=True)
@@ -259,14 +259,13 @@ class EncoderOdometer:
 
     def __init__(self, counts_per_rev: int = 128, wheel_diameter_m: float = 0.058) -> None:
         self.cpr = counts_per_rev
-        self.metres_per_count = math.pi * wheel_diameter_m / counts_per_rev
+        self.metres_per_count = EncoderInfo(counts_per_rev, wheel_diameter_m).metres_per_count
         self.count = 0
         self._last: int | None = None
 
     def update(self, position: int) -> int:
         if self._last is not None:
-            step = (position - self._last + self.cpr // 2) % self.cpr - self.cpr // 2
-            self.count += step
+            self.count += shortest_step(position - self._last, self.cpr)
         self._last = position
         return self.count
 

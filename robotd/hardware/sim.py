@@ -7,29 +7,20 @@ stamped with its true capture time, as a slow camera would.
 
 from __future__ import annotations
 
-import math
 import time
 
 import numpy as np
 
 from robotd.hardware.encoder import _Threaded
-from robotd.sim.simulate import SimSpec, wheel_distance
+from robotd.sim.simulate import SimSpec, build, encoder_positions
 
 
 class SimRig:
     """One simulated drive shared by the camera and the encoder; the drive starts when the camera opens."""
 
     def __init__(self, spec: SimSpec) -> None:
-        from robotd.sim.floor import Floor
-        from robotd.sim.render import Renderer
-        from robotd.sim.trajectory import make_drive
-
         self.spec = spec
-        self.drive = make_drive(spec.scenario, speed_scale=spec.speed_scale)
-        lens = spec.lens()
-        floor = Floor(spec.textures, repetitive=spec.repetitive, featureless=spec.featureless,
-                      pixel_m=spec.camera_height_m / lens.fx, seed=spec.seed)  # fmt: skip
-        self.renderer = Renderer(lens, spec.placement(), floor, self.drive, spec.effects, seed=spec.seed + 1)
+        self.drive, self.renderer = build(spec)
         self.camera_model = spec.camera_model()
         self.mono_t0_ns = 0
 
@@ -83,7 +74,6 @@ class SimEncoder(_Threaded):
         super().__init__()
         self.rig = rig
         self._period = 1.0 / rate_hz
-        self._metres_per_rev = math.pi * 0.058
 
     def _run(self) -> None:
         rig = self.rig
@@ -92,5 +82,4 @@ class SimEncoder(_Threaded):
             t = (now - rig.mono_t0_ns) / 1e9
             if t > rig.drive.duration_s:
                 return
-            turns = float(wheel_distance(rig.drive, np.array([t]), rig.spec.slips)[0]) / self._metres_per_rev
-            self._emit(now, math.floor(turns * 128) % 128)
+            self._emit(now, int(encoder_positions(rig.drive, np.array([t]), rig.spec)[0]))

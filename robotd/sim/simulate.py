@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import math
-import sys
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -19,6 +18,7 @@ from robotd.tum import write_tum
 
 HFOV_DEG = 53.5  # OV5647 with the 3.6 mm lens
 TYPICAL_DISTORTION = (-0.28, 0.10, 0.0005, -0.0003, 0.0)  # a cheap wide lens: ~10 % barrel in the corners
+SIM_ENCODER = EncoderInfo(128, 0.058)  # the ACE-128 on the 58 mm rear wheel
 
 
 @dataclass(frozen=True)
@@ -101,11 +101,18 @@ def wheel_distance(drive: Drive, t: np.ndarray, slips: tuple[Slip, ...]) -> np.n
     return s
 
 
-def simulate(out: Path, spec: SimSpec, progress: Callable[[int, int], None] | None = None) -> dict:
-    """Renders the drive into a recording at `out`; returns a summary."""
-    rng = np.random.default_rng(spec.seed)
+def encoder_positions(drive: Drive, t: np.ndarray, spec: SimSpec, phase: float = 0.0) -> np.ndarray:
+    """The absolute positions the rear-wheel encoder reads at times t (phase: its angle at the start, turns)."""
+    info = SIM_ENCODER
+    turns = wheel_distance(drive, t, spec.slips) / (math.pi * info.wheel_diameter_m)
+    cpr = info.counts_per_rev
+    return np.floor(turns * cpr + phase * cpr).astype(np.int64) % cpr
+
+
+def build(spec: SimSpec) -> tuple[Drive, Renderer]:
+    """The drive and the renderer of a simulation, as the recorder and the live sim drivers both use them."""
     drive = make_drive(spec.scenario, speed_scale=spec.speed_scale)
-    lens, place = spec.lens(), spec.placement()
+    lens = spec.lens()
     floor = Floor(
         spec.textures,
         repetitive=spec.repetitive,
@@ -113,7 +120,13 @@ def simulate(out: Path, spec: SimSpec, progress: Callable[[int, int], None] | No
         pixel_m=spec.camera_height_m / lens.fx,
         seed=spec.seed,
     )
-    renderer = Renderer(lens, place, floor, drive, spec.effects, seed=spec.seed + 1)
+    return drive, Renderer(lens, spec.placement(), floor, drive, spec.effects, seed=spec.seed + 1)
+
+
+def simulate(out: Path, spec: SimSpec, progress: Callable[[int, int], None] | None = None) -> dict:
+    """Renders the drive into a recording at `out`; returns a summary."""
+    rng = np.random.default_rng(spec.seed)
+    drive, renderer = build(spec)
 
     period = 1.0 / spec.fps
     n = int(drive.duration_s / period)
@@ -125,7 +138,7 @@ def simulate(out: Path, spec: SimSpec, progress: Callable[[int, int], None] | No
     stamp_ns = t0_ns + np.round((true_t + rng.normal(0.0, spec.jitter_s, len(true_t))) * 1e9).astype(np.int64)
     stamp_ns = np.maximum.accumulate(stamp_ns + np.arange(len(stamp_ns)))  # strictly increasing, as the format needs
 
-    info = EncoderInfo(128, 0.058) if spec.encoder else None
+    info = SIM_ENCODER if spec.encoder else None
     meta = {
         "simulation": {
             "scenario": spec.scenario,
@@ -148,10 +161,7 @@ def simulate(out: Path, spec: SimSpec, progress: Callable[[int, int], None] | No
         if info is not None:
             te = np.arange(0.0, drive.duration_s, 1.0 / spec.encoder_rate_hz)
             te = te + rng.uniform(0.0, 20e-6, len(te))
-            turns = wheel_distance(drive, te, spec.slips) / (math.pi * info.wheel_diameter_m)
-            phase = rng.uniform(0.0, 1.0)
-            pos = np.floor(turns * info.counts_per_rev + phase * info.counts_per_rev).astype(np.int64)
-            pos %= info.counts_per_rev
+            pos = encoder_positions(drive, te, spec, phase=rng.uniform(0.0, 1.0))
             te_ns = t0_ns + np.round(te * 1e9).astype(np.int64)
             for t, p in zip(te_ns, pos, strict=True):
                 rec.add_encoder(int(t), int(p))
@@ -164,6 +174,3 @@ def simulate(out: Path, spec: SimSpec, progress: Callable[[int, int], None] | No
         "path_m": round(drive.path_length(), 4),
     }
 
-
-def print_progress(done: int, total: int) -> None:
-    print(f"\rrendering frame {done}/{total}", end="" if done < total else "\n", file=sys.stderr, flush=True)
