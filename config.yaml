@@ -54,6 +54,11 @@ estimator:
     footprint_ratio: 1.3      # detect where a pixel's floor footprint is at most this x the finest
     flat_field: true          # divide out the LED hot spot and vignetting
 
+control:
+  # Local Unix socket for `robotd record` (never the network); made by systemd's RuntimeDirectory=robotd.
+  # null: no socket.
+  socket: /run/robotd/control.sock
+
 # Passed to zenoh unchanged as its own configuration (mode, endpoints, TLS, access control). A peer with the
 # defaults finds the fleet's router or laptops by multicast scouting on the robot's network.
 zenoh:

@@ -63,7 +63,8 @@ def measure(rec: Path, workdir: Path) -> dict:
     cfg = workdir / "bench.yaml"
     cfg.write_text(yaml.safe_dump({"robot_id": "bench", "encoder": {"driver": "replay"},
                                    "zenoh": {"mode": "peer", "connect": {"endpoints": [f"tcp/127.0.0.1:{port}"]},
-                                             "scouting": scouting}}))  # fmt: skip
+                                             "scouting": scouting},
+                                   "control": {"socket": None}}))  # fmt: skip
     health: list[Health] = []
     poses = [0]
     done = threading.Event()

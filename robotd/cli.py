@@ -147,6 +147,67 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def cmd_record(args: argparse.Namespace) -> int:
+    from robotd.record import record, show_progress
+
+    socket_path = args.socket
+    if socket_path is None:
+        from robotd.config import ControlSection, load
+
+        socket_path = (load(args.config).control if args.config else ControlSection()).socket
+        if socket_path is None:
+            print(f"robotd record: {args.config} turns the control socket off (control.socket: null)", file=sys.stderr)
+            return EXIT_USAGE
+    summary = record(Path(args.out), args.duration, Path(socket_path), progress=show_progress)
+    if sys.stderr.isatty():
+        print(file=sys.stderr)
+    print(json.dumps(summary))
+    return EXIT_OK
+
+
+def cmd_plot(args: argparse.Namespace) -> int:
+    from robotd.plot import plot
+    from robotd.tum import read_tum
+
+    est_path = Path(args.est)
+    est = read_tum(est_path)
+    truth = read_tum(Path(args.truth)) if args.truth else None
+    out = Path(args.out) if args.out else est_path.with_suffix(".png")
+    if not out.parent.is_dir():
+        print(f"robotd plot: cannot write {out}: directory {out.parent} does not exist", file=sys.stderr)
+        return EXIT_CANTCREAT
+    plot(out, {est_path.stem: est}, truth, title=f"{est_path.name}" + (" against truth" if truth else ""))
+    print(out)
+    return EXIT_OK
+
+
+def cmd_listen(args: argparse.Namespace) -> int:
+    from robotd.listen import listen
+
+    for what, path in (("--tum", args.tum), ("--csv", args.csv), ("--plot", args.plot)):
+        if path is not None and not Path(path).absolute().parent.is_dir():
+            print(f"robotd listen: cannot write {what} {path}: its directory does not exist", file=sys.stderr)
+            return EXIT_CANTCREAT
+    summary = listen(robot=args.robot, connect=args.connect, zenoh_file=Path(args.zenoh) if args.zenoh else None,
+                     tum=Path(args.tum) if args.tum else None, csv_path=Path(args.csv) if args.csv else None,
+                     duration_s=args.duration, plot_path=Path(args.plot) if args.plot else None)  # fmt: skip
+    print(json.dumps(summary))
+    return EXIT_OK
+
+
+def cmd_export_mcap(args: argparse.Namespace) -> int:
+    from robotd.export_mcap import export
+
+    out = Path(args.out)
+    if not out.absolute().parent.is_dir():
+        print(f"robotd export-mcap: cannot write {out}: its directory does not exist", file=sys.stderr)
+        return EXIT_CANTCREAT
+    summary = export(Path(args.recording), out, Path(args.est) if args.est else None, fusion=not args.no_fusion,
+                     progress=_progress("frame"))  # fmt: skip
+    print(json.dumps(summary))
+    return EXIT_OK
+
+
 def cmd_bench(args: argparse.Namespace) -> int:
     from robotd.bench import main as bench_main
 
@@ -214,6 +275,40 @@ def build_parser() -> argparse.ArgumentParser:
     k.add_argument("--encoder", action="store_true", help="take the length from the wheel encoder")
     k.add_argument("--write", metavar="CONFIG", help="write height and mount yaw into this config, keeping comments")
     k.set_defaults(func=cmd_calibrate)
+
+    rc = sub.add_parser("record", help="on the robot: have the running daemon record camera and encoder into OUT")
+    rc.add_argument("out", metavar="OUT", help="a new directory (robotd-recording/1) the daemon may write")
+    rc.add_argument("--duration", type=float, metavar="S", help="seconds of frames; default: until Ctrl-C")
+    rc.add_argument("--socket", metavar="PATH", help="the daemon's control socket (default: from --config, "
+                    "else /run/robotd/control.sock)")  # fmt: skip
+    rc.add_argument("--config", metavar="FILE", help="the daemon's config.yaml, for control.socket")
+    rc.set_defaults(func=cmd_record)
+
+    li = sub.add_parser("listen", help="live view of one robot or a fleet over Zenoh; TUM/CSV/plot as it goes")
+    li.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
+                    help="a zenoh endpoint such as tcp/192.168.1.20:7447 (repeatable); default: zenoh discovery")
+    li.add_argument("--robot", default="*", metavar="ID", help="robot_id to follow (default: all, '*')")
+    li.add_argument("--tum", metavar="FILE", help="write poses as TUM, flushed as they come (one file per robot "
+                    "when --robot is a wildcard: FILE's name with .<id> before the suffix)")
+    li.add_argument("--csv", metavar="FILE", help="write every pose, all robots, as CSV")
+    li.add_argument("--duration", type=float, metavar="S", help="stop after S seconds (default: Ctrl-C)")
+    li.add_argument("--plot", metavar="PNG", help="refresh this trajectory picture every 2 s while listening")
+    li.add_argument("--zenoh", metavar="FILE", help="zenoh's own JSON5 config (TLS, access control); "
+                    "--connect endpoints are added to it")  # fmt: skip
+    li.set_defaults(func=cmd_listen)
+
+    pl = sub.add_parser("plot", help="picture of a trajectory (against truth): floor path, error, yaw")
+    pl.add_argument("est", metavar="EST.tum", help="the estimated trajectory")
+    pl.add_argument("--truth", metavar="TRUTH.tum", help="ground truth to compare with (e.g. a recording's truth.tum)")
+    pl.add_argument("-o", "--out", metavar="OUT.png", help="default: EST with .png")
+    pl.set_defaults(func=cmd_plot)
+
+    x = sub.add_parser("export-mcap", help="a recording (and its trajectory) as an MCAP file Foxglove opens")
+    x.add_argument("recording", metavar="REC", help="a robotd-recording/1 directory")
+    x.add_argument("--est", metavar="EST.tum", help="poses to show (default: run the estimator here)")
+    x.add_argument("-o", "--out", required=True, metavar="OUT.mcap")
+    x.add_argument("--no-fusion", action="store_true", help="without --est: flow alone, without the wheel")
+    x.set_defaults(func=cmd_export_mcap)
 
     b = sub.add_parser("bench", help="speed and accuracy of the estimators on simulated drives")
     b.add_argument("--quick", action="store_true", help="fewer, shorter drives (a smoke run)")

@@ -122,6 +122,12 @@ class HealthSection(_Strict):
     period_s: float = Field(1.0, gt=0, le=60)
 
 
+class ControlSection(_Strict):
+    # A local Unix socket (never the network) through which `robotd record` asks the daemon to record.
+    # systemd's RuntimeDirectory=robotd makes /run/robotd; null turns the socket off.
+    socket: str | None = "/run/robotd/control.sock"
+
+
 class Config(_Strict):
     robot_id: str = Field("robot1", pattern=r"^[A-Za-z0-9_-]+$", description="used in the Zenoh key robotd/<id>/…")
     camera: CameraSection = CameraSection()
@@ -130,6 +136,7 @@ class Config(_Strict):
     worker: WorkerSection = WorkerSection()
     health: HealthSection = HealthSection()
     estimator: EstimatorSection = EstimatorSection()
+    control: ControlSection = ControlSection()
     # Passed to zenoh unchanged as its own configuration (peer/client mode, endpoints, TLS, access control).
     zenoh: dict[str, Any] = Field(default_factory=dict)
 

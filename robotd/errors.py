@@ -7,6 +7,7 @@ EXIT_OK = 0
 EXIT_USAGE = 64  # EX_USAGE: the command line is wrong
 EXIT_DATAERR = 65  # EX_DATAERR: an input file (recording, trajectory) is malformed
 EXIT_NOINPUT = 66  # EX_NOINPUT: an input file or directory does not exist
+EXIT_UNAVAILABLE = 69  # EX_UNAVAILABLE: the daemon (or a library the command needs) is not there
 EXIT_CANTCREAT = 73  # EX_CANTCREAT: an output cannot be written
 EXIT_CONFIG = 78  # EX_CONFIG: the configuration is invalid
 
@@ -39,3 +40,15 @@ class ConfigError(RobotdError, ValueError):
     """The configuration file is missing or invalid."""
 
     exit_code = EXIT_CONFIG
+
+
+class Unavailable(RobotdError):
+    """Something the command needs is not there: a running daemon, an optional package."""
+
+    exit_code = EXIT_UNAVAILABLE
+
+
+class OutputError(RobotdError):
+    """An output cannot be written (or the daemon refused to write it)."""
+
+    exit_code = EXIT_CANTCREAT

@@ -152,12 +152,15 @@ def camera_from_yaml(path: Path, cam: dict) -> tuple[CameraModel, float]:
     return model, fps
 
 
-def _read_int_csv(path: Path, header: list[str]) -> np.ndarray:
-    """Integer CSV with an exact header; (rows, len(header)) int64."""
+def _read_int_csv(path: Path, header: list[str], *, interrupted: bool = False) -> np.ndarray:
+    """Integer CSV with an exact header; (rows, len(header)) int64. In an interrupted recording a last line
+    without its newline was cut off mid-write and is not read."""
     try:
-        text = path.read_text(encoding="utf-8")
+        text = path.read_text(encoding="utf-8", errors="strict")
     except UnicodeDecodeError:
         raise _fail(path, "is not UTF-8 text") from None
+    if interrupted and not text.endswith("\n"):
+        text = text[: text.rfind("\n") + 1]
     lines = text.splitlines()
     if not lines or [h.strip() for h in lines[0].split(",")] != header:
         got = lines[0] if lines else "nothing"
@@ -203,16 +206,21 @@ def load(path: str | os.PathLike, *, with_truth: bool = True) -> Recording:
         raise _fail(meta_path, f"format must be '{FORMAT}', found {doc.get('format')!r}")
     camera, fps = camera_from_yaml(meta_path, _mapping(meta_path, doc, "camera", ""))
 
+    # A recording being written (or cut off by a crash or power loss) says `complete: false`: it is read up to
+    # its last complete frame. Every other recording must be exactly consistent.
+    interrupted = doc.get("complete", True) is False
     frames_path = root / "frames.npy"
     if not frames_path.is_file():
         raise RecordingMissing(f"{frames_path}: missing")
     try:
         frames = np.load(frames_path, mmap_mode="r", allow_pickle=False)
     except (ValueError, OSError, EOFError) as e:
-        raise _fail(frames_path, f"is not a readable .npy array, truncated or corrupt ({e})") from None
-    if frames.dtype != np.uint8 or frames.ndim != 3:
+        if not interrupted:
+            raise _fail(frames_path, f"is not a readable .npy array, truncated or corrupt ({e})") from None
+        frames = None
+    if frames is not None and (frames.dtype != np.uint8 or frames.ndim != 3):
         raise _fail(frames_path, f"must be uint8 of shape (N, height, width), is {frames.dtype} {frames.shape}")
-    if frames.shape[1:] != (camera.height, camera.width):
+    if frames is not None and frames.shape[1:] != (camera.height, camera.width):
         raise _fail(
             frames_path,
             f"frames are {frames.shape[2]}×{frames.shape[1]} but recording.yaml says {camera.width}×{camera.height}",
@@ -221,7 +229,9 @@ def load(path: str | os.PathLike, *, with_truth: bool = True) -> Recording:
     times_path = root / "frames.csv"
     if not times_path.is_file():
         raise RecordingMissing(f"{times_path}: missing")
-    t_ns = _read_int_csv(times_path, ["t_ns"])[:, 0]
+    t_ns = _read_int_csv(times_path, ["t_ns"], interrupted=interrupted)[:, 0]
+    if interrupted:
+        frames, t_ns = _complete_frames(frames_path, camera, t_ns)
     if len(t_ns) != len(frames):
         raise _fail(times_path, f"has {len(t_ns)} timestamps but frames.npy holds {len(frames)} frames")
     if len(t_ns) == 0:
@@ -239,7 +249,7 @@ def load(path: str | os.PathLike, *, with_truth: bool = True) -> Recording:
         if cpr != int(cpr) or cpr < 2 or diameter <= 0:
             raise _fail(meta_path, "encoder.counts_per_rev must be a whole number ≥ 2 and wheel_diameter_m > 0")
         info = EncoderInfo(int(cpr), diameter)
-        rows = _read_int_csv(enc_path, ["t_ns", "position"])
+        rows = _read_int_csv(enc_path, ["t_ns", "position"], interrupted=interrupted)
         _strictly_increasing(enc_path, rows[:, 0], "t_ns")
         bad = np.flatnonzero((rows[:, 1] < 0) | (rows[:, 1] >= info.counts_per_rev))
         if bad.size:
@@ -252,6 +262,18 @@ def load(path: str | os.PathLike, *, with_truth: bool = True) -> Recording:
     if with_truth and truth_path.exists():
         truth = read_tum(truth_path)
     return Recording(root, camera, fps, frames, t_ns, encoder, truth, doc)
+
+
+def _complete_frames(frames_path: Path, camera: CameraModel, t_ns: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """An interrupted recording's frames: as many as both frames.npy's bytes and frames.csv's rows hold whole,
+    whatever the (possibly stale) frame count in the .npy header says."""
+    frame_bytes = camera.height * camera.width
+    whole = max(0, (frames_path.stat().st_size - NPY_HEADER_BYTES) // frame_bytes)
+    n = min(whole, len(t_ns))
+    if n == 0:
+        return np.zeros((0, camera.height, camera.width), np.uint8), t_ns[:0]
+    frames = np.memmap(frames_path, np.uint8, "r", offset=NPY_HEADER_BYTES, shape=(n, camera.height, camera.width))
+    return frames, t_ns[:n]
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -301,11 +323,12 @@ class RecordingWriter:
         self.count = 0
         self._last_t: int | None = None
         self._last_enc_t: int | None = None
-        doc: dict[str, Any] = {"format": FORMAT, "camera": camera_to_yaml(camera, fps)}
+        doc: dict[str, Any] = {"format": FORMAT, "complete": False, "camera": camera_to_yaml(camera, fps)}
         if encoder is not None:
             doc["encoder"] = {"counts_per_rev": encoder.counts_per_rev, "wheel_diameter_m": encoder.wheel_diameter_m}
         doc.update(metadata or {})
-        (self.path / "recording.yaml").write_text(yaml.safe_dump(doc, sort_keys=False), encoding="utf-8")
+        self._doc = doc
+        self._write_meta()
         self._frames = open(self.path / "frames.npy", "wb")  # noqa: SIM115 - closed in close()
         self._frames.write(_npy_header(0, camera.height, camera.width))
         self._times = open(self.path / "frames.csv", "w", encoding="utf-8")  # noqa: SIM115
@@ -327,6 +350,10 @@ class RecordingWriter:
         self._last_t = int(t_ns)
         self.count += 1
 
+    @property
+    def has_encoder(self) -> bool:
+        return self._encoder is not None
+
     def add_encoder(self, t_ns: int, position: int) -> None:
         if self._encoder is None:
             raise ValueError("this recording was opened without an encoder section")
@@ -347,6 +374,12 @@ class RecordingWriter:
         if self._encoder is not None:
             self._encoder.flush()
 
+    def _write_meta(self) -> None:
+        # Written aside and renamed, so recording.yaml is never half written.
+        tmp = self.path / "recording.yaml.tmp"
+        tmp.write_text(yaml.safe_dump(self._doc, sort_keys=False), encoding="utf-8")
+        os.replace(tmp, self.path / "recording.yaml")
+
     def close(self) -> None:
         if self.closed:
             return
@@ -355,6 +388,8 @@ class RecordingWriter:
         self._times.close()
         if self._encoder is not None:
             self._encoder.close()
+        self._doc["complete"] = True
+        self._write_meta()
         self.closed = True
 
     def __enter__(self) -> RecordingWriter:

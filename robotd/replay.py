@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import cv2
@@ -12,8 +12,36 @@ import numpy as np
 from robotd import recording
 from robotd.evaluate import compare
 from robotd.flow import KeyframeParams
-from robotd.odometry import Odometry
+from robotd.odometry import Odometry, OdometryPose
 from robotd.tum import Trajectory, TumWriter
+
+
+def run_odometry(rec: recording.Recording, *, estimator: str = "keyframe", params: KeyframeParams | None = None,
+                 fusion: bool = True) -> tuple[bool, Odometry, Iterator[tuple[int, OdometryPose, float]]]:  # fmt: skip
+    """The Odometry object over a recording's frames in order, as replay and export-mcap drive it.
+
+    Returns whether it fuses (the recording has an encoder and fusion is on), the odometry, and an iterator of
+    (frame index, pose, seconds the step took)."""
+    cv2.setNumThreads(1)  # one core, as on the robot's worker; OpenCV's pool only adds jitter at this size
+    fused = fusion and rec.encoder is not None and estimator == "keyframe"
+    enc_kw = {}
+    if rec.encoder is not None:
+        info = rec.encoder.info
+        enc_kw = {"counts_per_rev": info.counts_per_rev, "wheel_diameter_m": info.wheel_diameter_m}
+    odo = Odometry(rec.camera, estimator=estimator, params=params, fusion=fused, **enc_kw)
+
+    def steps() -> Iterator[tuple[int, OdometryPose, float]]:
+        wheel = rec.wheel_by_frame()
+        frames, stamps = rec.frames, rec.t_ns.tolist()
+        for i in range(len(rec)):
+            # Read the frame off the disk before the clock starts: on the robot frames arrive in memory.
+            frame = np.array(frames[i])
+            samples = next(wheel) if fused else ()
+            t0 = time.perf_counter()
+            pose = odo.step(frame, stamps[i], samples)
+            yield i, pose, time.perf_counter() - t0
+
+    return fused, odo, steps()
 
 
 def replay(
@@ -28,32 +56,19 @@ def replay(
     """Runs the odometry over a recording, writes one pose per frame to `out`, returns the summary.
 
     Fused with the wheel when the recording has an encoder and fusion is on; flow alone otherwise."""
-    cv2.setNumThreads(1)  # one core, as on the robot's worker; OpenCV's pool only adds jitter at this size
     rec = recording.load(rec_path)
-    fused = fusion and rec.encoder is not None and estimator == "keyframe"
-    enc_kw = {}
-    if rec.encoder is not None:
-        info = rec.encoder.info
-        enc_kw = {"counts_per_rev": info.counts_per_rev, "wheel_diameter_m": info.wheel_diameter_m}
-    odo = Odometry(rec.camera, estimator=estimator, params=params, fusion=fused, **enc_kw)
-    wheel = rec.wheel_by_frame()
+    fused, odo, steps = run_odometry(rec, estimator=estimator, params=params, fusion=fusion)
     n = len(rec)
     xy = np.empty((n, 2))
     yaw = np.empty(n)
     quality = np.empty(n)
     invalid = keyframes = 0
     spent = 0.0
-    frames, stamps = rec.frames, rec.t_ns.tolist()
     with open(out, "w", encoding="utf-8") as f:
         tum = TumWriter(f)
-        for i in range(n):
-            # Read the frame off the disk before the clock starts: on the robot frames arrive in memory.
-            frame = np.array(frames[i])
-            samples = next(wheel) if fused else ()
-            t0 = time.perf_counter()
-            pose = odo.step(frame, stamps[i], samples)
-            spent += time.perf_counter() - t0
-            tum.write(stamps[i], pose.x_m, pose.y_m, pose.yaw_rad)
+        for i, pose, took in steps:
+            spent += took
+            tum.write(pose.t_ns, pose.x_m, pose.y_m, pose.yaw_rad)
             xy[i] = pose.x_m, pose.y_m
             yaw[i] = pose.yaw_rad
             quality[i] = pose.quality

@@ -40,6 +40,7 @@ def test_notifier_speaks_the_sd_notify_protocol(tmp_path):
 
 def test_a_replay_run_lights_the_led_and_leaves_it_off(short_drive):
     cfg = parse({"robot_id": "inproc", "encoder": {"driver": "none"}, "illuminator": {"mock": True},
+                 "control": {"socket": None},
                  "zenoh": {"mode": "peer", "scouting": {"multicast": {"enabled": False}}}})  # fmt: skip
     svc = Service(cfg, replay=short_drive)
     assert asyncio.run(svc.run()) == 0
@@ -52,7 +53,7 @@ def test_a_replay_run_lights_the_led_and_leaves_it_off(short_drive):
 
 
 def test_the_sim_drivers_drive_the_daemon_live():
-    cfg = parse({"robot_id": "sim", "illuminator": {"mock": True},
+    cfg = parse({"robot_id": "sim", "illuminator": {"mock": True}, "control": {"socket": None},
                  "camera": {"driver": "sim", "fps": 60,
                             "sim": {"scenario": "straight-1m", "speed_scale": 2.0, "all_effects": False}},
                  "encoder": {"driver": "sim", "poll_hz": 200},

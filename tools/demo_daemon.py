@@ -28,7 +28,8 @@ scouting = {"multicast": {"enabled": False}, "gossip": {"enabled": False}}
 # The subscriber listens and the daemon connects to it: the link is up before the daemon's first frame.
 daemon_zenoh = {"mode": "peer", "connect": {"endpoints": [f"tcp/127.0.0.1:{port}"]}, "scouting": scouting}
 cfg = work / "robotd.yaml"
-cfg.write_text(yaml.safe_dump({"robot_id": "demo", "encoder": {"driver": "replay"}, "zenoh": daemon_zenoh}))
+cfg.write_text(yaml.safe_dump({"robot_id": "demo", "encoder": {"driver": "replay"}, "zenoh": daemon_zenoh,
+                              "control": {"socket": None}}))
 
 poses: list[Pose] = []
 health: list[Health] = []

@@ -11,6 +11,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import signal
+import sys
 import threading
 import time
 from collections import deque
@@ -21,8 +22,10 @@ import numpy as np
 
 from robotd import __version__, recording
 from robotd.config import Config
+from robotd.daemon.control import ControlServer
 from robotd.daemon.notify import Notifier
 from robotd.daemon.publisher import Publisher
+from robotd.daemon.recorder import Recorder
 from robotd.daemon.ring import FrameRing
 from robotd.daemon.worker import RESULT_DROPPED, RESULT_POSE, RESULT_READY, WorkerProcess, WorkerSpec
 from robotd.errors import ConfigError
@@ -31,7 +34,7 @@ from robotd.hardware.camera import Camera, Picamera2Camera, ReplayCamera
 from robotd.hardware.encoder import EncoderOdometer, EncoderSample, GpioAce128, ReplayEncoder, SerialAce128
 from robotd.hardware.illuminator import Illuminator
 from robotd.messages import Health, Pose, Status
-from robotd.recording import Recording
+from robotd.recording import EncoderInfo, Recording
 
 WORKER_START_TIMEOUT_S = 60.0  # a Pi 2 importing OpenCV from an SD card is slow
 ILLUMINATOR_EVERY = 8  # frames between steps of the LED loop: slower than the camera's exposure settles
@@ -143,6 +146,7 @@ class Service:
         self.camera_model = camera_model_from_config(cfg)
         self._nominal_fps = cfg.camera.fps
         self._slip_events = self._slip_events_before = 0
+        self._recorder: Recorder | None = None
         self.exit_reason = ""
 
     # -- drivers, chosen once from the config -----------------------------------------------------------------
@@ -209,6 +213,9 @@ class Service:
         wheel = []
         while self._wheel:  # deque.popleft is thread-safe against the encoder thread's append
             wheel.append(self._wheel.popleft())
+        recorder = self._recorder  # one read: the loop may swap it meanwhile
+        if recorder is not None:
+            recorder.offer(seq, wheel)
         with self._worker_lock:
             sent = self._worker is not None and self._worker.send_frame(seq, wheel)
         if sent:
@@ -225,6 +232,36 @@ class Service:
         self.counters.encoder_samples += 1
         self._odometer.update(sample.position)
         self._wheel.append((sample.t_ns, sample.position))  # they travel to the worker with the next frame
+
+    # -- recordings (robotd record, through the control socket) ---------------------------------------------
+    def start_recording(self, path: Path, duration_s: float | None) -> Recorder:
+        if path.exists() and (not path.is_dir() or any(path.iterdir())):
+            raise FileExistsError(f"{path} exists and is not an empty directory")
+        e = self.cfg.encoder
+        meta = {"robot_id": self.cfg.robot_id, "robotd_version": __version__, "recorded_by": "robotd record",
+                "started_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}  # fmt: skip
+        recorder = Recorder(path, self._ring, self.camera_model, self._nominal_fps,
+                            encoder=EncoderInfo(e.counts_per_rev, e.wheel_diameter_m) if self._has_encoder else None,
+                            duration_s=duration_s, metadata=meta)  # fmt: skip
+        self._recorder = recorder
+        return recorder
+
+    def stop_recording(self, recorder: Recorder) -> None:
+        if self._recorder is recorder:
+            self._recorder = None
+        recorder.stop()
+
+    async def _start_control(self, stack: contextlib.AsyncExitStack) -> None:
+        where = self.cfg.control.socket
+        if where is None:
+            return
+        control = ControlServer(Path(where), self.start_recording, self.stop_recording)
+        try:
+            await control.start()
+        except OSError as e:  # e.g. run by hand where /run/robotd does not exist: everything else still works
+            print(f"robotd: control socket {where} not available ({e}); `robotd record` is off", file=sys.stderr)
+            return
+        stack.push_async_callback(control.close)
 
     # -- event loop -----------------------------------------------------------------------------------------
     def _on_capture_finished(self) -> None:
@@ -390,6 +427,7 @@ class Service:
                 self._illuminator.on()
                 self._capture.start()
                 stack.callback(self._capture.close)
+                await self._start_control(stack)  # closed before the capture: a recording ends with its frames
                 self._encoder = self._make_encoder(camera)
                 if self._encoder is not None:
                     self._encoder.start(self._on_encoder)

@@ -22,7 +22,8 @@ pytestmark = pytest.mark.e2e
 
 
 def write_config(path: Path, robot_id: str, zenoh_cfg: dict) -> Path:
-    path.write_text(yaml.safe_dump({"robot_id": robot_id, "encoder": {"driver": "none"}, "zenoh": zenoh_cfg}))
+    path.write_text(yaml.safe_dump({"robot_id": robot_id, "encoder": {"driver": "none"}, "zenoh": zenoh_cfg,
+                                   "control": {"socket": None}}))
     return path
 
 

@@ -1,0 +1,213 @@
+"""`robotd export-mcap REC [--est EST.tum] -o OUT.mcap`: a recording as Foxglove opens it.
+
+Topics (Foxglove's own schemas, protobuf-encoded, through foxglove-sdk):
+  /camera/image        foxglove.RawImage (mono8), every frame
+  /camera/calibration  foxglove.CameraCalibration (plumb_bob), once a second
+  /tf                  foxglove.FrameTransform: odom → base_link every pose, base_link → camera (the mount)
+  /odometry/pose       foxglove.PoseInFrame in "odom": the estimate
+  /truth/pose          foxglove.PoseInFrame in "odom": truth.tum, when the recording has one
+and, in JSON with the JSON schema of robotd's shared message models (robotd.messages):
+  /robotd/pose         robotd Pose (quality, source, slip, covariance), every frame
+  /robotd/health       robotd Health, once a second
+  /encoder             the wheel: t_ns, position, distance_m
+
+With --est the poses are that file's; without it the estimator runs here over the recording (fused when it
+has an encoder), which also yields /robotd/pose and /robotd/health — health as this replay measured it.
+Times are the recording's own clock (CLOCK_MONOTONIC on the robot), the same as in its TUM files.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+
+from robotd import recording
+from robotd.errors import OutputError, TrajectoryError, Unavailable
+from robotd.evaluate import relative_to_start, truth_at
+from robotd.geometry import CameraModel, mount_rotation, yaw_to_quaternion
+from robotd.messages import Health, Pose
+from robotd.tum import read_tum
+
+ODOM, BASE, CAMERA = "odom", "base_link", "camera"
+
+
+def _quaternion(r: np.ndarray) -> tuple[float, float, float, float]:
+    """(x, y, z, w) of a rotation matrix (Shepperd's method: stable for every rotation)."""
+    t = np.trace(r)
+    if t > 0:
+        s = 2.0 * math.sqrt(1.0 + t)
+        return ((r[2, 1] - r[1, 2]) / s, (r[0, 2] - r[2, 0]) / s, (r[1, 0] - r[0, 1]) / s, 0.25 * s)
+    i = int(np.argmax(np.diag(r)))
+    j, k = (i + 1) % 3, (i + 2) % 3
+    s = 2.0 * math.sqrt(1.0 + r[i, i] - r[j, j] - r[k, k])
+    q = [0.0, 0.0, 0.0, (r[k, j] - r[j, k]) / s]
+    q[i] = 0.25 * s
+    q[j] = (r[j, i] + r[i, j]) / s
+    q[k] = (r[k, i] + r[i, k]) / s
+    return q[0], q[1], q[2], q[3]
+
+
+class _Channels:
+    def __init__(self, ctx, has_truth: bool, has_encoder: bool, has_robotd: bool) -> None:
+        import foxglove
+        from foxglove import channels as ch
+
+        self.image = ch.RawImageChannel("/camera/image", context=ctx)
+        self.calibration = ch.CameraCalibrationChannel("/camera/calibration", context=ctx)
+        self.tf = ch.FrameTransformChannel("/tf", context=ctx)
+        self.pose = ch.PoseInFrameChannel("/odometry/pose", context=ctx)
+        self.truth = ch.PoseInFrameChannel("/truth/pose", context=ctx) if has_truth else None
+        self.encoder = None
+        if has_encoder:
+            schema = {"type": "object", "title": "robotd.Encoder",
+                      "properties": {"t_ns": {"type": "integer"}, "position": {"type": "integer"},
+                                     "distance_m": {"type": "number"}}}  # fmt: skip
+            self.encoder = foxglove.Channel("/encoder", schema=schema, context=ctx)
+        self.robotd_pose = self.robotd_health = None
+        if has_robotd:
+            self.robotd_pose = foxglove.Channel("/robotd/pose", schema=_titled(Pose), context=ctx)
+            self.robotd_health = foxglove.Channel("/robotd/health", schema=_titled(Health), context=ctx)
+
+
+def _titled(model) -> dict:
+    schema = model.model_json_schema()
+    schema["title"] = f"robotd.{model.__name__}"
+    return schema
+
+
+def _stamp(t_ns: int):
+    from foxglove.messages import Timestamp
+
+    return Timestamp(sec=t_ns // 1_000_000_000, nsec=t_ns % 1_000_000_000)
+
+
+def _pose_in_frame(t_ns: int, x: float, y: float, yaw: float):
+    from foxglove.messages import Pose as FgPose
+    from foxglove.messages import PoseInFrame, Quaternion, Vector3
+
+    qx, qy, qz, qw = yaw_to_quaternion(yaw)
+    pose = FgPose(position=Vector3(x=x, y=y, z=0.0), orientation=Quaternion(x=qx, y=qy, z=qz, w=qw))
+    return PoseInFrame(timestamp=_stamp(t_ns), frame_id=ODOM, pose=pose)
+
+
+def _transform(t_ns: int, parent: str, child: str, xyz, q):
+    from foxglove.messages import FrameTransform, Quaternion, Vector3
+
+    return FrameTransform(timestamp=_stamp(t_ns), parent_frame_id=parent, child_frame_id=child,
+                          translation=Vector3(x=float(xyz[0]), y=float(xyz[1]), z=float(xyz[2])),
+                          rotation=Quaternion(x=q[0], y=q[1], z=q[2], w=q[3]))  # fmt: skip
+
+
+def _calibration(t_ns: int, cam: CameraModel):
+    from foxglove.messages import CameraCalibration
+
+    i = cam.intrinsics
+    d = list(cam.distortion) + [0.0] * max(0, 5 - len(cam.distortion))
+    return CameraCalibration(timestamp=_stamp(t_ns), frame_id=CAMERA, width=cam.width, height=cam.height,
+                             distortion_model="plumb_bob", D=d[:5], K=[i.fx, 0.0, i.cx, 0.0, i.fy, i.cy, 0.0, 0.0, 1.0],
+                             R=[1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0],
+                             P=[i.fx, 0.0, i.cx, 0.0, 0.0, i.fy, i.cy, 0.0, 0.0, 0.0, 1.0, 0.0])  # fmt: skip
+
+
+def export(rec_path: Path, out: Path, est_path: Path | None = None, *, fusion: bool = True,
+           progress: Callable[[int, int], None] | None = None) -> dict:  # fmt: skip
+    try:
+        import foxglove
+        from foxglove.messages import RawImage
+    except ImportError:
+        raise Unavailable("export-mcap needs foxglove-sdk: pip install 'robotd[laptop]'") from None
+
+    rec = recording.load(rec_path)
+    n = len(rec)
+    est = read_tum(est_path) if est_path is not None else None
+    est_at: dict[int, int] = {}
+    if est is not None:
+        est_at = {int(t): k for k, t in enumerate(est.t_ns.tolist())}
+        if not est_at.keys() & set(rec.t_ns.tolist()):
+            raise TrajectoryError(f"{est_path}: none of its timestamps is a frame of {rec_path}; "
+                                  "is it the trajectory of this recording?")  # fmt: skip
+    steps = None
+    if est is None:
+        from robotd.replay import run_odometry
+
+        _, odo, steps = run_odometry(rec, fusion=fusion)
+    truth = relative_to_start(truth_at(rec.truth, rec.t_ns)) if rec.truth is not None else None
+
+    ctx = foxglove.Context()
+    try:
+        writer = foxglove.open_mcap(out, allow_overwrite=True, context=ctx)
+    except Exception as e:
+        raise OutputError(f"cannot write {out}: {e}") from None
+    c = _Channels(ctx, truth is not None, rec.encoder is not None, est is None)
+    cam = rec.camera
+    m = cam.mount
+    mount_q = _quaternion(mount_rotation(m))
+    stamps = rec.t_ns.tolist()
+    enc_t = rec.encoder.t_ns.tolist() if rec.encoder is not None else []
+    enc_pos = rec.encoder.position.tolist() if rec.encoder is not None else []
+    enc_dist = rec.encoder.distance_m().tolist() if rec.encoder is not None else []
+    j = 0
+    counts = {"frames": 0, "poses": 0, "health": 0, "encoder": 0}
+    second: list[tuple[float, float, str]] = []  # (step ms, quality, source) in the current second
+    second_start = next_calibration = stamps[0]
+    slips = 0
+    try:
+        for i in range(n):
+            t = stamps[i]
+            while j < len(enc_t) and enc_t[j] <= t:
+                c.encoder.log({"t_ns": enc_t[j], "position": enc_pos[j], "distance_m": enc_dist[j]}, log_time=enc_t[j])
+                counts["encoder"] += 1
+                j += 1
+            frame = np.ascontiguousarray(rec.frames[i])
+            c.image.log(RawImage(timestamp=_stamp(t), frame_id=CAMERA, width=cam.width, height=cam.height,
+                                 encoding="mono8", step=cam.width, data=frame.tobytes()), log_time=t)  # fmt: skip
+            counts["frames"] += 1
+            if t >= next_calibration:
+                next_calibration = t + 1_000_000_000
+                c.calibration.log(_calibration(t, cam), log_time=t)
+                c.tf.log(_transform(t, BASE, CAMERA, (m.x_m, m.y_m, m.height_m), mount_q), log_time=t)
+            pose_xyyaw = None
+            if steps is not None:
+                _, p, took = next(steps)
+                pose_xyyaw = (p.x_m, p.y_m, p.yaw_rad)
+                slips += p.slip
+                c.robotd_pose.log(Pose(t_ns=t, seq=i, x_m=p.x_m, y_m=p.y_m, yaw_rad=p.yaw_rad, vx_mps=p.vx_mps,
+                                       yaw_rate_rps=p.yaw_rate_rps, cov=p.cov.ravel().tolist(),
+                                       quality=min(1.0, max(0.0, p.quality)), source=p.source,
+                                       slip=p.slip).model_dump(mode="json"), log_time=t)  # fmt: skip
+                second.append((1e3 * took, p.quality, p.source))
+                if t - second_start >= 1_000_000_000 or i == n - 1:
+                    _log_health(c, t, second, (t - stamps[0]) / 1e9, i + 1, j, odo.slip_events)
+                    counts["health"] += 1
+                    second, second_start = [], t
+            elif t in est_at:
+                k = est_at[t]
+                pose_xyyaw = (float(est.xy[k, 0]), float(est.xy[k, 1]), float(est.yaw[k]))
+            if pose_xyyaw is not None:
+                x, y, yaw = pose_xyyaw
+                c.pose.log(_pose_in_frame(t, x, y, yaw), log_time=t)
+                c.tf.log(_transform(t, ODOM, BASE, (x, y, 0.0), yaw_to_quaternion(yaw)), log_time=t)
+                counts["poses"] += 1
+            if truth is not None:
+                c.truth.log(_pose_in_frame(t, float(truth.xy[i, 0]), float(truth.xy[i, 1]), float(truth.yaw[i])),
+                            log_time=t)  # fmt: skip
+            if progress is not None and (i % 500 == 0 or i == n - 1):
+                progress(i + 1, n)
+    finally:
+        writer.close()
+    return {"mcap": str(out), "recording": str(rec_path), "poses_from": str(est_path) if est_path else "estimator",
+            **counts, "truth": truth is not None}  # fmt: skip
+
+
+def _log_health(c: _Channels, t: int, second: list, uptime_s: float, frames: int, enc: int, slips: int) -> None:
+    ms = np.array([s[0] for s in second]) if second else np.zeros(1)
+    h = Health(state="ok", t_ns=t, fps=float(len(second)), frames_dropped=0, worker_restarts=0,
+               latency_ms_p50=round(float(np.percentile(ms, 50)), 3),
+               latency_ms_p99=round(float(np.percentile(ms, 99)), 3), led_duty=0.0, encoder_invalid=0,
+               uptime_s=round(uptime_s, 3), frames=frames, encoder_samples=enc, slip_events=slips,
+               reason="replayed by robotd export-mcap")  # fmt: skip
+    c.robotd_health.log(h.model_dump(mode="json"), log_time=t)
+
