@@ -58,7 +58,7 @@ def zenoh_config(connect: list[str], config_file: Path | None):
     return conf
 
 
-@dataclass
+@dataclass(eq=False)  # identity: kept in sets
 class RobotView:
     robot_id: str
     poses: int = 0

@@ -46,6 +46,10 @@ class Publisher:
     def publish_pose(self, payload: str) -> None:
         self._pose.put(payload)
 
+    def has_pose_subscribers(self) -> bool:
+        """Whether anyone on the network subscribes to this robot's poses now."""
+        return bool(self._pose.matching_status.matching)
+
     def publish_health(self, payload: str) -> None:
         self._health.put(payload)
 
