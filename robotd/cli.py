@@ -169,14 +169,15 @@ def cmd_plot(args: argparse.Namespace) -> int:
     from robotd.plot import plot
     from robotd.tum import read_tum
 
-    est_path = Path(args.est)
-    est = read_tum(est_path)
+    paths = [Path(e) for e in args.est]
+    tracks = {p.stem: read_tum(p) for p in paths}
     truth = read_tum(Path(args.truth)) if args.truth else None
-    out = Path(args.out) if args.out else est_path.with_suffix(".png")
-    if not out.parent.is_dir():
+    out = Path(args.out) if args.out else paths[0].with_suffix(".png")
+    if not out.absolute().parent.is_dir():
         print(f"robotd plot: cannot write {out}: directory {out.parent} does not exist", file=sys.stderr)
         return EXIT_CANTCREAT
-    plot(out, {est_path.stem: est}, truth, title=f"{est_path.name}" + (" against truth" if truth else ""))
+    title = ", ".join(p.name for p in paths) + (" against truth" if truth else "")
+    plot(out, tracks, truth, title=title)
     print(out)
     return EXIT_OK
 
@@ -298,7 +299,7 @@ def build_parser() -> argparse.ArgumentParser:
     li.set_defaults(func=cmd_listen)
 
     pl = sub.add_parser("plot", help="picture of a trajectory (against truth): floor path, error, yaw")
-    pl.add_argument("est", metavar="EST.tum", help="the estimated trajectory")
+    pl.add_argument("est", metavar="EST.tum", nargs="+", help="the estimated trajectory (more: drawn together)")
     pl.add_argument("--truth", metavar="TRUTH.tum", help="ground truth to compare with (e.g. a recording's truth.tum)")
     pl.add_argument("-o", "--out", metavar="OUT.png", help="default: EST with .png")
     pl.set_defaults(func=cmd_plot)

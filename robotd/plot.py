@@ -40,6 +40,7 @@ def plot(out: Path, tracks: dict[str, Trajectory], truth: Trajectory | None = No
     floor, top, bottom = fig.add_subplot(grid[:, 0]), fig.add_subplot(grid[0, 1]), fig.add_subplot(grid[1, 1])
     colours = plt.rcParams["axes.prop_cycle"].by_key()["color"]
     t0 = min(int(tr.t_ns[0]) for tr in tracks.values())
+    worst, best = 0.0, math.inf
     for i, (name, tr) in enumerate(tracks.items()):
         c = colours[i % len(colours)]
         t = (tr.t_ns - t0) / 1e9
@@ -52,7 +53,9 @@ def plot(out: Path, tracks: dict[str, Trajectory], truth: Trajectory | None = No
             err = np.linalg.norm(tr.xy - ref.xy, axis=1)
             travelled = _distance(ref.xy)
             pct = 100.0 * err[-1] / travelled[-1] if travelled[-1] > 0 else math.nan
-            top.plot(travelled, 1000.0 * err, color=c, lw=1.4,
+            worst = max(worst, float(err.max()))
+            best = min(best, float(err[len(err) // 10 :].max()))
+            top.plot(travelled, np.maximum(1000.0 * err, 1e-3), color=c, lw=1.4,
                      label=f"{name}: end {1000 * err[-1]:.1f} mm = {pct:.2f} % of {travelled[-1]:.2f} m")  # fmt: skip
         else:
             top.plot(t, _distance(tr.xy), color=c, lw=1.4, label=name)
@@ -62,6 +65,8 @@ def plot(out: Path, tracks: dict[str, Trajectory], truth: Trajectory | None = No
         floor.plot(ref.xy[:, 0], ref.xy[:, 1], "k--", lw=1.0, label="truth")
         bottom.plot((first.t_ns - t0) / 1e9, np.degrees(ref.yaw), "k--", lw=1.0, label="truth")
         top.set(xlabel="distance travelled [m]", ylabel="position error [mm]", title="error over distance")
+        if worst > 30 * best > 0:  # estimators far apart: a log axis keeps the good one readable
+            top.set_yscale("log")
     else:
         top.set(xlabel="time [s]", ylabel="distance travelled [m]", title="distance travelled")
     floor.set(xlabel="x [m] (start heading)", ylabel="y [m] (left)", title=title or "trajectory on the floor")
