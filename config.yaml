@@ -17,6 +17,8 @@ camera:
     mount: {x_m: 0.12, y_m: 0.0, height_m: 0.20, pitch_rad: 0.0, yaw_rad: 0.0}
     readout_s: 0.0            # rolling-shutter readout, top row to bottom row
   sim: {scenario: patrol, texture: gravel, seed: 0, speed_scale: 1.0, all_effects: true}
+  recording: null             # the replay driver's robotd-recording/1 directory...
+  replay_loops: 1             # ...played this many times over (soak tests)
 
 encoder:
   driver: gpio                # gpio (ACE-128 on 8 inputs) | serial (microcontroller) | replay | sim | none

@@ -232,6 +232,15 @@ def main(args: argparse.Namespace) -> int:
 
         print(bench_fusion.main(Path(args.workdir or tempfile.mkdtemp(prefix="robotd-bench-fusion-"))))
         return 0
+    if args.soak:
+        from robotd import bench_daemon
+
+        # The 61 s patrol at 320×240 and 120 fps, played over and over for the minutes asked.
+        spec = bench_daemon.DEFAULT_SPECS[0]
+        loops = max(2, round(args.soak * 60 / 61))
+        for row in bench_daemon.main(args.workdir, [spec], loops=loops):
+            print(json.dumps(row))
+        return 0
     if args.daemon:
         from robotd import bench_daemon
 

@@ -53,7 +53,7 @@ def _cpu_rss(pids: list[int]) -> tuple[float, int]:
     return cpu, rss
 
 
-def measure(rec: Path, workdir: Path) -> dict:
+def measure(rec: Path, workdir: Path, loops: int = 1) -> dict:
     import zenoh
 
     with socket.socket() as s:
@@ -62,6 +62,7 @@ def measure(rec: Path, workdir: Path) -> dict:
     scouting = {"multicast": {"enabled": False}, "gossip": {"enabled": False}}
     cfg = workdir / "bench.yaml"
     cfg.write_text(yaml.safe_dump({"robot_id": "bench", "encoder": {"driver": "replay"},
+                                   "camera": {"replay_loops": loops},
                                    "zenoh": {"mode": "peer", "connect": {"endpoints": [f"tcp/127.0.0.1:{port}"]},
                                              "scouting": scouting},
                                    "control": {"socket": None}}))  # fmt: skip
@@ -108,10 +109,31 @@ def measure(rec: Path, workdir: Path) -> dict:
         "rss_mb_first": round(rss[0] / 2**20, 1),
         "rss_mb_last": round(rss[-1] / 2**20, 1),
         "exit_code": proc.returncode,
+        **(_soak(samples, steady) if loops > 1 else {}),
     }
 
 
-def main(workdir: str | None, specs: list[tuple[str, SimSpec]]) -> list[dict]:
+def _soak(samples: list[tuple[float, float, int]], steady: list[Health]) -> dict:
+    """Minute by minute: resident memory and the latency p99 of the 1 s windows (median and worst)."""
+    t0 = samples[0][0]
+    minutes = []
+    for m in range(int((samples[-1][0] - t0) // 60) + 1):
+        rss = [r for t, _, r in samples if m * 60 <= t - t0 < (m + 1) * 60]
+        p99 = sorted(h.latency_ms_p99 for h in steady if m * 60 <= h.uptime_s - steady[0].uptime_s < (m + 1) * 60)
+        if rss and p99:
+            minutes.append({"minute": m, "rss_mb": round(max(rss) / 2**20, 1),
+                            "p99_median_ms": p99[len(p99) // 2], "p99_worst_ms": p99[-1]})  # fmt: skip
+    after_warmup = [r for t, _, r in samples if t - t0 >= 60]
+    return {
+        "duration_s": round(samples[-1][0] - t0, 1),
+        "rss_growth_mb": round((samples[-1][2] - samples[0][2]) / 2**20, 1),
+        "rss_growth_after_first_minute_mb": round((after_warmup[-1] - after_warmup[0]) / 2**20, 1)
+        if after_warmup else None,
+        "minutes": minutes,
+    }
+
+
+def main(workdir: str | None, specs: list[tuple[str, SimSpec]], loops: int = 1) -> list[dict]:
     with tempfile.TemporaryDirectory(prefix="robotd-bench-daemon-") as tmp:
         root = Path(workdir or tmp)
         root.mkdir(parents=True, exist_ok=True)
@@ -122,7 +144,7 @@ def main(workdir: str | None, specs: list[tuple[str, SimSpec]]) -> list[dict]:
                 print(f"simulating {name} ...", file=sys.stderr, flush=True)
                 simulate(rec, spec)
             print(f"running the daemon on {name} in real time ...", file=sys.stderr, flush=True)
-            out.append(measure(rec, root))
+            out.append(measure(rec, root, loops))
             print(json.dumps(out[-1]), file=sys.stderr, flush=True)
         return out
 

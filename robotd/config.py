@@ -91,6 +91,7 @@ class CameraSection(_Strict):
     exposure_us: int = Field(2000, ge=10, le=1_000_000)
     analogue_gain: float = Field(2.0, ge=1.0, le=16.0)
     recording: str | None = Field(None, description="for the replay driver")
+    replay_loops: int = Field(1, ge=1, description="the replay driver plays the recording this many times (soak)")
     sim: SimSection = SimSection()
     calibration: Calibration = Calibration()
 

@@ -1,8 +1,11 @@
 """EKF fusion of the floor flow and the wheel encoder on SE(2), for an automobile-type chassis.
 
-State: pose (x, y, yaw) of the rear-axle centre, forward speed v, yaw rate ω, the distance s the wheel should
-have rolled, and a clone of the pose at the flow's current keyframe (stochastic cloning). The chassis model
-predicts: the rear-axle centre moves along its heading.
+State: pose (x, y, yaw) of the rear-axle centre, forward speed v, path curvature κ, the distance s the wheel
+should have rolled, and a clone of the pose at the flow's current keyframe (stochastic cloning). The chassis
+model predicts: the rear-axle centre moves along its heading and turns at v·κ — an automobile-type chassis
+cannot turn on the spot, so a robot standing still keeps its heading even with no flow at all, and the
+steering (κ) is what persists through a dropout, not the yaw rate. κ changes as a random walk per metre
+driven.
 
 - Flow: each frame's motion since its keyframe is a measurement of between(clone, pose), with the
   estimator's covariance. Because it is measured against the clone, the keyframe-anchored flow keeps its
@@ -29,7 +32,7 @@ import numpy as np
 
 from robotd.geometry import between, wrap_angle
 
-X, Y, TH, V, W, S, XK, YK, THK = range(9)
+X, Y, TH, V, K, S, XK, YK, THK = range(9)
 N = 9
 LAG_S = 0.02  # encoder samples are used once they are this old (see the module docstring)
 
@@ -37,9 +40,12 @@ LAG_S = 0.02  # encoder samples are used once they are this old (see the module 
 @dataclass(frozen=True)
 class FusionParams:
     accel_sigma: float = 1.0  # m/s², forward acceleration as process noise
-    yaw_accel_sigma: float = 0.1  # rad/s²
-    lateral_sigma: float = 0.003  # m/√s: how far the chassis model may be off sideways (tyre scrub)
-    yaw_sigma: float = 0.003  # rad/√s
+    curvature_sigma: float = 0.5  # 1/m per √m driven: how fast the steering may change while the flow sees it
+    dropout_curvature_sigma: float = 0.15  # ... and while it does not: the steering is held, loosely
+    # The chassis model's own errors (tyre scrub sideways, heading): small, because the keyframe-anchored flow
+    # measures every motion; larger values made the covariance several times the actual error.
+    lateral_sigma: float = 0.0005  # m/√s
+    yaw_sigma: float = 0.0005  # rad/√s
     wheel_sigma: float = 0.001  # m/√s: how far the wheel's distance may creep from the floor's (tyres, small slip)
     count_m: float = math.pi * 0.058 / 128  # one encoder count
     slip_gate: float = 25.0  # chi-square, one degree of freedom: 5σ (a backstop; the window below comes first)
@@ -60,33 +66,35 @@ class Ekf:
         self.x = np.zeros(N)
         self.P = np.zeros((N, N))
         self.P[V, V] = 0.01
-        self.P[W, W] = 0.01
+        self.P[K, K] = 1.0  # (1/m)²: up to a 1 m turning radius at one sigma
         self._s_anchored = False
         self._flow_rejected = 0
         self._window: deque[tuple[float, float, float]] = deque()
         self.slip = False
         self.slip_events = 0
         self._last_slip_t = -1e18
+        self.in_dropout = False
 
     # -- model ----------------------------------------------------------------------------------------------
     def predict(self, dt: float) -> None:
         if dt <= 0:
             return
         x, p = self.x, self.p
-        th, v, w = x[TH], x[V], x[W]
+        th, v, k = x[TH], x[V], x[K]
         c, s = math.cos(th), math.sin(th)
         x[X] += v * c * dt
         x[Y] += v * s * dt
-        x[TH] = wrap_angle(th + w * dt)
+        x[TH] = wrap_angle(th + v * k * dt)
         x[S] += v * dt
         f = np.eye(N)
         f[X, TH], f[X, V] = -v * s * dt, c * dt
         f[Y, TH], f[Y, V] = v * c * dt, s * dt
-        f[TH, W] = dt
+        f[TH, V], f[TH, K] = k * dt, v * dt
         f[S, V] = dt
         q = np.zeros(N)
         q[V] = p.accel_sigma**2 * dt
-        q[W] = p.yaw_accel_sigma**2 * dt
+        sigma_k = p.dropout_curvature_sigma if self.in_dropout else p.curvature_sigma
+        q[K] = sigma_k**2 * abs(v) * dt
         q[TH] = p.yaw_sigma**2 * dt
         q[S] = p.wheel_sigma**2 * dt
         # Sideways model error: across the heading only.
@@ -140,6 +148,13 @@ class Ekf:
             return nis
         self._flow_rejected = 0
         return self._update(innov, h, r)
+
+    def flow_lost(self) -> None:
+        """No flow this frame: the steering is held, and may wander only as a held steering wheel does."""
+        self.in_dropout = True
+
+    def flow_seen(self) -> None:
+        self.in_dropout = False
 
     # -- encoder --------------------------------------------------------------------------------------------
     def update_encoder(self, distance_m: float, age_s: float, t_s: float, floor_path_m: float | None = None) -> bool:
@@ -195,6 +210,15 @@ class Ekf:
         self.P[:, S] = 0.0
         self.P[S, S] = float(r[0, 0])
         self._s_anchored = True
+
+    @property
+    def yaw_rate(self) -> float:
+        return float(self.x[V] * self.x[K])
+
+    def seed(self, v: float, yaw_rate: float) -> None:
+        """Starts from a known motion (a restarted worker continues the drive)."""
+        self.x[V] = v
+        self.x[K] = yaw_rate / v if abs(v) > 0.02 else 0.0
 
     @property
     def pose(self) -> tuple[float, float, float]:

@@ -89,12 +89,17 @@ class Odometry:
             return OdometryPose(t_ns, x, y, yaw, f.velocity[0], f.velocity[2], f.cov, f.quality, "flow", f)
         if self._ekf is None:
             self._ekf = Ekf(self._fusion_params or FusionParams(count_m=self._odometer.metres_per_count))
-            self._ekf.x[3], self._ekf.x[4] = self._seed
+            self._ekf.seed(*self._seed)
         ekf = self._ekf
+        flow_ok = f.valid and f.rel_cov is not None and f.quality >= ekf.p.min_flow_quality
+        # Told before the prediction: this frame's motion is predicted with the steering held or tracked.
+        if flow_ok:
+            ekf.flow_seen()
+        else:
+            ekf.flow_lost()
         if self._t_ns is not None:
             ekf.predict((t_ns - self._t_ns) * 1e-9)
         self._t_ns = t_ns
-        flow_ok = f.valid and f.rel_cov is not None and f.quality >= ekf.p.min_flow_quality
         if flow_ok:
             ekf.update_flow(f.rel, f.rel_cov, f.quality)
         if flow_ok and self._last_flow_pose is not None:
@@ -108,7 +113,7 @@ class Odometry:
         source = "fused" if flow_ok and wheel_ok else ("flow" if flow_ok else "encoder")
         x, y, yaw = ekf.pose
         quality = f.quality if flow_ok else 0.0
-        return OdometryPose(t_ns, x, y, yaw, float(ekf.x[3]), float(ekf.x[4]), ekf.pose_cov, quality, source, f,
+        return OdometryPose(t_ns, x, y, yaw, float(ekf.x[3]), ekf.yaw_rate, ekf.pose_cov, quality, source, f,
                             ekf.slip)  # fmt: skip
 
     def _use_encoder(self, ekf: Ekf, t_ns: int, floor_path_m: float | None) -> bool:

@@ -156,7 +156,7 @@ class Service:
             self.camera_model = rec.camera  # the recording's calibration, as `robotd replay` uses it
             self._nominal_fps = rec.fps
             self._recording = rec
-            return ReplayCamera(rec.frames, rec.t_ns)
+            return ReplayCamera(rec.frames, rec.t_ns, loops=self.cfg.camera.replay_loops)
         c = self.cfg.camera
         if c.driver == "sim":
             from robotd.hardware.sim import SimRig
@@ -177,7 +177,8 @@ class Service:
             if rec.encoder is None:
                 return None
             return ReplayEncoder(rec.encoder.t_ns, rec.encoder.position, rec_t0_ns=int(rec.t_ns[0]),
-                                 mono_t0_ns=camera.mono_t0_ns)  # type: ignore[attr-defined]  # fmt: skip
+                                 mono_t0_ns=camera.mono_t0_ns, loops=camera.loops,  # type: ignore[attr-defined]
+                                 period_ns=camera.period_ns)  # type: ignore[attr-defined]  # fmt: skip
         if e.driver == "sim":
             rig = getattr(self, "_rig", None)
             if rig is None:

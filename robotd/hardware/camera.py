@@ -28,6 +28,13 @@ class CameraError(RuntimeError):
     """The camera cannot be opened or has stopped delivering frames."""
 
 
+def replay_period_ns(t_ns: list[int]) -> int:
+    """How long one pass of a looped replay lasts: the recording's span plus one frame interval."""
+    if len(t_ns) < 2:
+        return 1_000_000
+    return t_ns[-1] - t_ns[0] + (t_ns[-1] - t_ns[0]) // (len(t_ns) - 1)
+
+
 class ReplayCamera:
     """A recording's frames, paced in real time by their timestamps (from open() on).
 
@@ -36,10 +43,13 @@ class ReplayCamera:
     growing with every page of the recording it has touched.
     """
 
-    def __init__(self, frames: np.ndarray, t_ns: np.ndarray, *, realtime: bool = True) -> None:
+    def __init__(self, frames: np.ndarray, t_ns: np.ndarray, *, realtime: bool = True, loops: int = 1) -> None:
         self._frames, self._t = frames, [int(t) for t in t_ns]
         self.height, self.width = frames.shape[1:]
         self.realtime = realtime
+        # Played `loops` times (soak tests), each pass's times shifted by one period so they keep increasing.
+        self.loops = loops
+        self.period_ns = replay_period_ns(self._t)
         self._i = 0
         self.mono_t0_ns = 0
         self._file = None
@@ -53,20 +63,22 @@ class ReplayCamera:
             self._file = open(path, "rb", buffering=0)  # noqa: SIM115 - closed in close()
 
     def read_into(self, out: np.ndarray) -> int | None:
-        if self._i >= len(self._t):
+        n = len(self._t)
+        if self._i >= n * self.loops:
             return None
-        t = self._t[self._i]
+        i = self._i % n
+        t = self._t[i] + (self._i // n) * self.period_ns
         if self.realtime:
             delay = (self.mono_t0_ns + (t - self._t[0]) - time.monotonic_ns()) / 1e9
             if delay > 0:
                 time.sleep(delay)
         if self._file is not None and out.flags.c_contiguous:
             size = self.height * self.width
-            self._file.seek(self._frames.offset + self._i * size)
+            self._file.seek(self._frames.offset + i * size)
             if self._file.readinto(memoryview(out).cast("B")) != size:
-                raise CameraError(f"{self._file.name}: frame {self._i} is truncated")
+                raise CameraError(f"{self._file.name}: frame {i} is truncated")
         else:
-            np.copyto(out, self._frames[self._i])
+            np.copyto(out, self._frames[i])
         self._i += 1
         return t
 

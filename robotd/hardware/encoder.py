@@ -237,21 +237,27 @@ class ReplayEncoder(_Threaded):
 
     name = "encoder-replay"
 
-    def __init__(self, t_ns, positions, *, rec_t0_ns: int, mono_t0_ns: int) -> None:
+    def __init__(self, t_ns, positions, *, rec_t0_ns: int, mono_t0_ns: int, loops: int = 1,
+                 period_ns: int = 0) -> None:  # fmt: skip
         super().__init__()
         self._t = [int(t) for t in t_ns]
         self._p = [int(p) for p in positions]
         self._rec_t0, self._mono_t0 = rec_t0_ns, mono_t0_ns
+        self._loops, self._period = loops, period_ns  # as the replay camera's, so both stay in step
 
     def _run(self) -> None:
-        for t, p in zip(self._t, self._p, strict=True):
-            due = self._mono_t0 + (t - self._rec_t0)
-            delay = (due - time.monotonic_ns()) / 1e9
-            if delay > 0 and self._stop.wait(delay):
-                return
-            if self._stop.is_set():
-                return
-            self._emit(t, p)
+        for k in range(self._loops):
+            shift = k * self._period
+            for t, p in zip(self._t, self._p, strict=True):
+                if k < self._loops - 1 and t - self._rec_t0 >= self._period:
+                    break  # belongs after the pass's last frame: the next pass starts there
+                due = self._mono_t0 + (t + shift - self._rec_t0)
+                delay = (due - time.monotonic_ns()) / 1e9
+                if delay > 0 and self._stop.wait(delay):
+                    return
+                if self._stop.is_set():
+                    return
+                self._emit(t + shift, p)
 
 
 class EncoderOdometer:
