@@ -55,6 +55,7 @@ estimator:
     max_keyframe_yaw_rad: 0.15  # ...or this much rotation
     footprint_ratio: 1.3      # detect where a pixel's floor footprint is at most this x the finest
     flat_field: true          # divide out the LED hot spot and vignetting
+  online_scale: false         # correct the flow's scale by the wheel on straight stretches (health: flow_scale)
 
 control:
   # Local Unix socket for `robotd record` (never the network); made by systemd's RuntimeDirectory=robotd.

@@ -27,6 +27,8 @@ NEES_BAND = (0.216, 9.348)  # chi-square, 3 dof, 2.5 % and 97.5 %
 HARD = [("straight-3m", "brick"), ("straight-5m", "moon"), ("s-curve", "camera"), ("there-and-back", "coffee"),
         ("straight-3m", "astronaut"), ("s-curve", "rocket")]  # fmt: skip
 CLEAN = [("straight-3m", "moon"), ("circle", "rocket"), ("s-curve", "brick"), ("square", "hubble_deep_field")]
+# Online scale: clean drives whose recording claims 0.20 m while the camera sat higher or lower.
+MISCALIBRATED = [("straight-3m", "brick", 0.21), ("square", "moon", 0.19), ("there-and-back", "camera", 0.21)]
 
 
 def _spec(scenario: str, texture: str, seed: int, hard: bool) -> SimSpec:
@@ -37,9 +39,9 @@ def _spec(scenario: str, texture: str, seed: int, hard: bool) -> SimSpec:
     return spec.with_all_effects()
 
 
-def _run(rec_path: Path, fusion: bool) -> tuple[dict, float]:
+def _run(rec_path: Path, fusion: bool, online_scale: bool = False) -> tuple[dict, float]:
     rec = recording.load(rec_path)
-    odo = Odometry(rec.camera, fusion=fusion)
+    odo = Odometry(rec.camera, fusion=fusion, online_scale=online_scale)
     ref = relative_to_start(truth_at(rec.truth, rec.t_ns))
     xy, yaw, inside, counted = np.empty((len(rec), 2)), np.empty(len(rec)), 0, 0
     for i, samples in enumerate(rec.wheel_by_frame()):
@@ -55,6 +57,7 @@ def _run(rec_path: Path, fusion: bool) -> tuple[dict, float]:
             inside += NEES_BAND[0] <= nees <= NEES_BAND[1]
     res = compare(Trajectory(rec.t_ns, xy, yaw), rec.truth)
     res["slip_events"] = odo.slip_events
+    res["flow_scale"] = odo.flow_scale
     return res, (inside / counted if counted else float("nan"))
 
 
@@ -68,6 +71,22 @@ def _case(args: tuple[str, str, int, bool, Path]) -> dict:
     return {"drive": out.name, "hard": hard, "fused_pct": fused["end_err_pct"], "flow_pct": flow["end_err_pct"],
             "fused_yaw": fused["yaw_err_deg"], "flow_yaw": flow["yaw_err_deg"], "slips": fused["slip_events"],
             "nees_in_band": round(share, 3)}  # fmt: skip
+
+
+def _scale_case(args: tuple[str, str, int, float, Path]) -> dict:
+    import yaml
+
+    scenario, texture, seed, true_height, root = args
+    out = root / f"miscalibrated_{scenario}_{texture}_{seed}_h{true_height}"
+    if not (out / "truth.tum").exists():
+        simulate(out, SimSpec(scenario, textures=(texture,), seed=seed, camera_height_m=true_height).with_all_effects())
+        meta = yaml.safe_load((out / "recording.yaml").read_text())
+        meta["camera"]["mount"]["height_m"] = 0.20
+        (out / "recording.yaml").write_text(yaml.safe_dump(meta, sort_keys=False))
+    off, _ = _run(out, True)
+    on, _ = _run(out, True, online_scale=True)
+    return {"drive": out.name, "true_scale": round(true_height / 0.20, 4), "estimated": round(on["flow_scale"], 4),
+            "off_pct": off["end_err_pct"], "on_pct": on["end_err_pct"]}  # fmt: skip
 
 
 def main(workdir: Path) -> str:
@@ -91,4 +110,11 @@ def main(workdir: Path) -> str:
               f"{statistics.median(r['flow_pct'] for r in hard):.3f} %. Clean drives: fused ≤ flow alone on "
               f"{sum(r['fused_pct'] <= r['flow_pct'] for r in clean)} of {len(clean)}. NEES inside its band on "
               f"{100 * statistics.mean(r['nees_in_band'] for r in rows):.0f} % of steps on average."]  # fmt: skip
+    jobs = [(s, t, 500 + i, h, workdir) for i, (s, t, h) in enumerate(MISCALIBRATED)]
+    with ProcessPoolExecutor(2) as pool:
+        scale_rows = list(pool.map(_scale_case, jobs))
+    lines += ["", "| miscalibrated drive (claims 0.20 m) | true flow scale | estimated | fused end error %, scale"
+              " off | on |", "|---|---|---|---|---|"]  # fmt: skip
+    for r in scale_rows:
+        lines.append(f"| {r['drive']} | {r['true_scale']} | {r['estimated']} | {r['off_pct']} | {r['on_pct']} |")
     return "\n".join(lines)

@@ -30,18 +30,20 @@ def cmd_replay(args: argparse.Namespace) -> int:
 
     params = None
     estimator = args.estimator
+    online_scale = args.online_scale
     if args.config is not None:
         from robotd.config import load
 
         cfg = load(args.config)
         params = cfg.estimator.keyframe.params()
         estimator = estimator or cfg.estimator.name
+        online_scale = online_scale or cfg.estimator.online_scale
     out = Path(args.out)
     if not out.parent.is_dir():
         print(f"robotd replay: cannot write {out}: directory {out.parent} does not exist", file=sys.stderr)
         return EXIT_CANTCREAT
     summary = replay(Path(args.recording), out, estimator=estimator or "keyframe", params=params,
-                     fusion=not args.no_fusion, progress=_progress("frame"))  # fmt: skip
+                     fusion=not args.no_fusion, online_scale=online_scale, progress=_progress("frame"))  # fmt: skip
     print(json.dumps(summary))
     return EXIT_OK
 
@@ -227,6 +229,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--out", required=True, metavar="EST.tum", help="where to write the estimated trajectory")
     r.add_argument("--config", metavar="CFG", help="config.yaml whose estimator section to use")
     r.add_argument("--no-fusion", action="store_true", help="flow alone, without the wheel encoder")
+    r.add_argument("--online-scale", action="store_true", help="correct the flow's scale by the wheel (as "
+                   "estimator.online_scale)")  # fmt: skip
     r.add_argument("--estimator", choices=("keyframe", "ksigma", "baseline"), default=None,
                    help="keyframe (default), ksigma (the ARES paper's method) or baseline (plain OpenCV)")  # fmt: skip
     r.set_defaults(func=cmd_replay)

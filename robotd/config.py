@@ -45,6 +45,9 @@ class KeyframeSection(_Strict):
 class EstimatorSection(_Strict):
     name: Literal["keyframe", "ksigma", "baseline"] = "keyframe"
     keyframe: KeyframeSection = KeyframeSection()
+    # Multiply the flow's distances by the wheel's view of their scale (robotd/scale.py). Off until shown to
+    # help: it is always estimated and reported in health as flow_scale.
+    online_scale: bool = False
 
 
 class Intrinsics(_Strict):
@@ -81,6 +84,14 @@ class SimSection(_Strict):
     all_effects: bool = True
 
 
+class CameraFault(_Strict):
+    """A fault the camera driver plays on purpose (robotd/hardware/faults.py), for drills and tests."""
+
+    at_s: float = Field(ge=0, description="seconds after the camera first opened")
+    kind: Literal["stall", "fail"]
+    duration_s: float = Field(gt=0, description="stall: how long no frame comes; fail: how long it will not open")
+
+
 class CameraSection(_Strict):
     driver: Literal["picamera2", "replay", "sim"] = "picamera2"
     width: int = Field(320, ge=16, le=4056)
@@ -92,6 +103,8 @@ class CameraSection(_Strict):
     analogue_gain: float = Field(2.0, ge=1.0, le=16.0)
     recording: str | None = Field(None, description="for the replay driver")
     replay_loops: int = Field(1, ge=1, description="the replay driver plays the recording this many times (soak)")
+    stall_timeout_s: float = Field(0.25, gt=0, le=10, description="no frame this long: the camera is restarted")
+    faults: list[CameraFault] = Field(default_factory=list, description="drills and tests: misbehave on purpose")
     sim: SimSection = SimSection()
     calibration: Calibration = Calibration()
 

@@ -48,12 +48,17 @@ class Health(_Message):
     latency_ms_p50: float
     latency_ms_p99: float
     led_duty: float
-    encoder_invalid: int
+    encoder_invalid: int = Field(description="invalid ACE-128 codes and serial lines that did not parse")
     uptime_s: float
     frames: int = 0
     encoder_samples: int = 0
+    encoder_bad_lines: int = 0
+    encoder_lost_lines: int = 0
+    encoder_reconnects: int = 0
     slip_events: int = 0
+    camera_restarts: int = 0
     grey_level: float = 0.0
+    flow_scale: float = Field(1.0, description="the flow's scale error as the wheel sees it (robotd/scale.py)")
     reason: str = ""
 
 

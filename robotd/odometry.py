@@ -13,10 +13,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from robotd import scale
 from robotd.flow import FlowEstimator, FlowStep, KeyframeParams, make_estimator
-from robotd.fusion import LAG_S, Ekf, FusionParams
+from robotd.fusion import LAG_S, Ekf, FusionParams, K
 from robotd.geometry import CameraModel
 from robotd.hardware.encoder import EncoderOdometer
+from robotd.scale import ScaleEstimator
 
 
 @dataclass(frozen=True)
@@ -51,8 +53,10 @@ class Odometry:
         counts_per_rev: int = 128,
         wheel_diameter_m: float = 0.058,
         fusion_params: FusionParams | None = None,
+        online_scale: bool = False,
     ) -> None:
         self.camera = camera
+        self.online_scale = online_scale
         self.estimator: FlowEstimator = make_estimator(estimator, camera, params)
         self.fusion = fusion
         self._counts = (counts_per_rev, wheel_diameter_m)
@@ -67,7 +71,14 @@ class Odometry:
         self._t_ns: int | None = None
         self._seed = (0.0, 0.0)
         self._floor_path = 0.0
+        self._floor_path_scaled = 0.0
         self._last_flow_pose: tuple[float, float, float] | None = None
+        self._scale = ScaleEstimator()
+
+    @property
+    def flow_scale(self) -> float:
+        """The flow's scale error as the wheel sees it (applied to the flow only with online_scale)."""
+        return self._scale.scale
 
     @property
     def slip_events(self) -> int:
@@ -100,14 +111,25 @@ class Odometry:
         if self._t_ns is not None:
             ekf.predict((t_ns - self._t_ns) * 1e-9)
         self._t_ns = t_ns
+        gain = self._scale.scale if self.online_scale else 1.0
         if flow_ok:
-            ekf.update_flow(f.rel, f.rel_cov, f.quality)
+            rel, rel_cov = f.rel, f.rel_cov
+            if gain != 1.0:
+                g = np.array([gain, gain, 1.0])
+                rel, rel_cov = (rel[0] * gain, rel[1] * gain, rel[2]), rel_cov * np.outer(g, g)
+            ekf.update_flow(rel, rel_cov, f.quality)
         if flow_ok and self._last_flow_pose is not None:
-            # Distance along the heading by the flow alone: the floor's word, for the slip check.
+            # Distance along the heading by the flow alone: the floor's word, for the slip check and the scale.
             (x0, y0, _), (x1, y1, th) = self._last_flow_pose, f.pose
-            self._floor_path += (x1 - x0) * math.cos(th) + (y1 - y0) * math.sin(th)
+            step = (x1 - x0) * math.cos(th) + (y1 - y0) * math.sin(th)
+            self._floor_path += step
+            self._floor_path_scaled += step * gain  # increments: a new scale must not look like a slip
         self._last_flow_pose = f.pose if flow_ok else None
-        wheel_ok = self._use_encoder(ekf, t_ns, self._floor_path if flow_ok else None)
+        if flow_ok and f.quality >= scale.MIN_QUALITY and abs(ekf.x[K]) < scale.MAX_CURVATURE and not ekf.slip:
+            self._scale.floor_seen(t_ns, self._floor_path)
+        else:
+            self._scale.interrupt()
+        wheel_ok = self._use_encoder(ekf, t_ns, self._floor_path_scaled if flow_ok else None)
         if f.keyframe:
             ekf.clone()
         source = "fused" if flow_ok and wheel_ok else ("flow" if flow_ok else "encoder")
@@ -126,4 +148,5 @@ class Odometry:
             last_t = t
         if last_t is None:
             return False
+        self._scale.wheel_seen(last_t, self._odometer.distance_m)
         return ekf.update_encoder(self._odometer.distance_m, (t_ns - last_t) * 1e-9, t_ns * 1e-9, floor_path_m)

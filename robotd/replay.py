@@ -17,7 +17,8 @@ from robotd.tum import Trajectory, TumWriter
 
 
 def run_odometry(rec: recording.Recording, *, estimator: str = "keyframe", params: KeyframeParams | None = None,
-                 fusion: bool = True) -> tuple[bool, Odometry, Iterator[tuple[int, OdometryPose, float]]]:  # fmt: skip
+                 fusion: bool = True, online_scale: bool = False,
+                 ) -> tuple[bool, Odometry, Iterator[tuple[int, OdometryPose, float]]]:  # fmt: skip
     """The Odometry object over a recording's frames in order, as replay and export-mcap drive it.
 
     Returns whether it fuses (the recording has an encoder and fusion is on), the odometry, and an iterator of
@@ -28,7 +29,7 @@ def run_odometry(rec: recording.Recording, *, estimator: str = "keyframe", param
     if rec.encoder is not None:
         info = rec.encoder.info
         enc_kw = {"counts_per_rev": info.counts_per_rev, "wheel_diameter_m": info.wheel_diameter_m}
-    odo = Odometry(rec.camera, estimator=estimator, params=params, fusion=fused, **enc_kw)
+    odo = Odometry(rec.camera, estimator=estimator, params=params, fusion=fused, online_scale=online_scale, **enc_kw)
 
     def steps() -> Iterator[tuple[int, OdometryPose, float]]:
         wheel = rec.wheel_by_frame()
@@ -51,13 +52,15 @@ def replay(
     estimator: str = "keyframe",
     params: KeyframeParams | None = None,
     fusion: bool = True,
+    online_scale: bool = False,
     progress: Callable[[int, int], None] | None = None,
 ) -> dict:
     """Runs the odometry over a recording, writes one pose per frame to `out`, returns the summary.
 
     Fused with the wheel when the recording has an encoder and fusion is on; flow alone otherwise."""
     rec = recording.load(rec_path)
-    fused, odo, steps = run_odometry(rec, estimator=estimator, params=params, fusion=fusion)
+    fused, odo, steps = run_odometry(rec, estimator=estimator, params=params, fusion=fusion,
+                                     online_scale=online_scale)
     n = len(rec)
     xy = np.empty((n, 2))
     yaw = np.empty(n)
@@ -86,6 +89,8 @@ def replay(
         "frames_without_flow": invalid,
         "keyframes": keyframes,
         "slip_events": odo.slip_events,
+        "flow_scale": round(odo.flow_scale, 5),
+        "online_scale": online_scale,
     }
     if rec.truth is not None:
         summary.update(compare(Trajectory(rec.t_ns, xy, yaw), rec.truth))

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import socket
 
 import numpy as np
@@ -74,3 +75,81 @@ def test_sim_encoder_without_sim_camera_is_a_config_error():
 
     with pytest.raises(ConfigError, match="share one simulated drive"):
         parse({"encoder": {"driver": "sim"}})
+
+
+def test_the_led_is_driven_off_before_anything_else_at_start(short_drive, monkeypatch):
+    # A daemon killed with SIGKILL leaves the GPIO at its last level: the LEDs lit. The next start must put them
+    # out first — here the pin starts high, and the daemon's very next step (opening Zenoh) already sees it low.
+    from gpiozero.pins.mock import MockFactory, MockPWMPin
+
+    from robotd.daemon import service
+    from robotd.errors import ConfigError
+
+    factory = MockFactory(pin_class=MockPWMPin)
+    pin = factory.pin(18)
+    pin.function = "output"
+    pin.state = 1.0
+    seen = []
+
+    class NoNetwork:
+        def __init__(self, *a, **k) -> None:
+            seen.append(pin.state)
+            raise ConfigError("zenoh: refused for this test")
+
+    monkeypatch.setattr(service, "Publisher", NoNetwork)
+    cfg = parse({"robot_id": "led", "encoder": {"driver": "none"}, "control": {"socket": None}})
+    svc = Service(cfg, replay=short_drive, pin_factory=factory)
+    with contextlib.suppress(ConfigError):
+        asyncio.run(svc.run())
+    assert seen == [0.0]
+    assert pin.state == 0.0
+
+
+def test_the_watchdog_stops_when_the_event_loop_is_blocked(short_drive, tmp_path):
+    import threading
+    import time
+
+    path = str(tmp_path / "notify.sock")
+    server = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    server.bind(path)
+    server.settimeout(0.2)
+    pings: list[float] = []
+    done = threading.Event()
+
+    def listen() -> None:  # systemd's side: when did WATCHDOG=1 come
+        while not done.is_set():
+            try:
+                msg = server.recv(256)
+            except TimeoutError:
+                continue
+            if msg == b"WATCHDOG=1":
+                pings.append(time.monotonic())
+
+    no_scouting = {"mode": "peer", "scouting": {"multicast": {"enabled": False}}}
+    cfg = parse({"robot_id": "wd", "encoder": {"driver": "none"}, "illuminator": {"mock": True},
+                 "control": {"socket": None}, "zenoh": no_scouting})  # fmt: skip
+    svc = Service(cfg, replay=short_drive, notifier=Notifier({"NOTIFY_SOCKET": path, "WATCHDOG_USEC": "300000"}))
+    blocked_at: list[float] = []
+
+    def block_the_loop() -> None:
+        while len(pings) < 5:
+            time.sleep(0.01)
+        blocked_at.append(time.monotonic())
+        svc._loop.call_soon_threadsafe(time.sleep, 1.5)  # something hogs the loop for 1.5 s
+
+    threads = [threading.Thread(target=listen), threading.Thread(target=block_the_loop)]
+    for t in threads:
+        t.start()
+    try:
+        assert asyncio.run(svc.run()) == 0
+    finally:
+        done.set()
+        for t in threads:
+            t.join(timeout=5)
+        server.close()
+    gaps = np.diff(pings)
+    # While the loop was blocked no ping came for longer than WatchdogSec (0.3 s): systemd would have killed
+    # and restarted the daemon. Before and after, pings came.
+    assert gaps.max() >= 1.0
+    worst = int(gaps.argmax())
+    assert pings[worst] <= blocked_at[0] + 0.5 and worst + 1 < len(pings)

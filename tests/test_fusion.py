@@ -77,3 +77,54 @@ def test_ekf_rejects_a_wheel_that_spins():
     assert not ekf.slip  # it rolls true again and is believed again
     assert ekf.x[0] == pytest.approx(v * dt * 399, rel=0.002)  # the extra 12.5 cm of wheel did not get in
     assert math.isfinite(ekf.P.trace())
+
+
+def test_the_return_to_flow_corrects_the_heading_by_little(replays):
+    _, _, est, _ = replays
+    # The first fits after the dropout say how far the held steering was off, and the filter corrects the
+    # heading it carried through by that much: a step under a degree (a yaw-rate model made it 4° once).
+    assert np.abs(np.diff(np.unwrap(est.yaw))).max() < math.radians(1.0)
+
+
+def test_a_robot_standing_still_on_a_blank_floor_keeps_its_heading():
+    # An automobile-type chassis turns at v·κ: with the wheel at rest the heading cannot change, whatever the
+    # steering was when the flow went away.
+    ekf = Ekf()
+    dt, v, kappa = 1 / 120, 0.2, 2.0
+    ekf.x[3] = v
+    for _ in range(240):  # on a 0.5 m radius turn, seen by the flow
+        ekf.flow_seen()
+        ekf.predict(dt)
+        ekf.update_flow((v * dt, 0.0, v * kappa * dt), np.diag([1e-10, 1e-10, 1e-8]))
+        ekf.clone()
+    assert ekf.yaw_rate == pytest.approx(v * kappa, rel=0.05)
+    ekf.x[3] = 0.0  # stopped: the wheel says so below
+    yaw = ekf.pose[2]
+    for k in range(240):  # two seconds standing on a featureless floor
+        ekf.flow_lost()
+        ekf.predict(dt)
+        ekf.update_encoder(1.0, 0.0, 2.0 + k * dt)
+    assert ekf.pose[2] == pytest.approx(yaw, abs=1e-6)
+    assert ekf.yaw_rate == pytest.approx(0.0, abs=1e-6)
+
+
+@pytest.fixture(scope="module")
+def low_claimed_height(tmp_path_factory):
+    """3 m straight with the camera at 0.21 m while the recording claims 0.20 m: the flow is 5 % short."""
+    import yaml
+
+    out = tmp_path_factory.mktemp("scale") / "rec"
+    simulate(out, SimSpec("straight-3m", textures=("gravel",), seed=41, speed_scale=2.0,
+                          camera_height_m=0.21).with_all_effects())  # fmt: skip
+    meta = yaml.safe_load((out / "recording.yaml").read_text())
+    meta["camera"]["mount"]["height_m"] = 0.20
+    (out / "recording.yaml").write_text(yaml.safe_dump(meta, sort_keys=False))
+    return out
+
+
+def test_online_scale_finds_the_flow_scale_and_corrects_it(low_claimed_height, tmp_path):
+    off = replay(low_claimed_height, tmp_path / "off.tum")
+    on = replay(low_claimed_height, tmp_path / "on.tum", online_scale=True)
+    assert off["flow_scale"] == pytest.approx(0.21 / 0.20, rel=0.005)  # estimated either way, reported
+    assert on["flow_scale"] == pytest.approx(0.21 / 0.20, rel=0.005)
+    assert on["end_err_pct"] < 0.5 * off["end_err_pct"]

@@ -49,6 +49,7 @@ class Counters:
     dropped_at_capture: int = 0
     dropped_in_worker: int = 0
     worker_restarts: int = 0
+    camera_restarts: int = 0
     encoder_samples: int = 0
     started_ns: int = field(default_factory=time.monotonic_ns)
 
@@ -71,24 +72,35 @@ def camera_model_from_config(cfg: Config) -> CameraModel:
 
 
 class Capture:
-    """The capture thread: camera → ring slot → the worker is told the frame's number."""
+    """The capture thread: camera → ring slot → the worker is told the frame's number.
 
-    def __init__(self, camera: Camera, ring: FrameRing, service: Service) -> None:
+    One Capture per (re)start of the camera; sequence numbers go on from the last one's. A driver must let
+    close() interrupt a read that hangs (the fake's stall does); a frame read after close() is not committed.
+    """
+
+    def __init__(self, camera: Camera, ring: FrameRing, service: Service, start_seq: int = 0) -> None:
         self.camera, self.ring, self.service = camera, ring, service
+        self.start_seq = start_seq
         self._stop = threading.Event()
         self.error: Exception | None = None
         self.finished = threading.Event()
         self._thread = threading.Thread(target=self._run, name="robotd-capture", daemon=True)
+
+    @property
+    def stopped(self) -> bool:
+        return self._stop.is_set()
 
     def start(self) -> None:
         self.camera.open()
         self._thread.start()
 
     def _run(self) -> None:
-        seq = 0
+        seq = self.start_seq
         try:
             while not self._stop.is_set():
                 t_ns = self.camera.read_into(self.ring.begin(seq))
+                if self._stop.is_set():
+                    break  # closed under a hanging read: this frame belongs to nobody
                 if t_ns is None:
                     break  # end of a replay
                 arrival = time.monotonic_ns()
@@ -99,17 +111,20 @@ class Capture:
             self.error = e
         finally:
             self.finished.set()
-            self.service.capture_finished()
+            self.service.capture_finished(self)
 
     def close(self) -> None:
         self._stop.set()
-        self._thread.join(timeout=1.0)
-        self.camera.close()
+        with contextlib.suppress(Exception):
+            self.camera.close()  # first: it unblocks a read that hangs
+        if self._thread.is_alive():
+            self._thread.join(timeout=1.0)
 
 
 class Service:
     def __init__(
-        self, cfg: Config, *, replay: Path | Recording | None = None, notifier: Notifier | None = None
+        self, cfg: Config, *, replay: Path | Recording | None = None, notifier: Notifier | None = None,
+        pin_factory=None,
     ) -> None:
         self.cfg = cfg
         self.replay = replay
@@ -123,6 +138,7 @@ class Service:
         elif source is not None:
             self._recording = recording.load(source)
         self.notifier = notifier or Notifier()
+        self.pin_factory = pin_factory  # gpiozero's; None: the default (or MockFactory with --replay / mock)
         self.counters = Counters()
         self._loop: asyncio.AbstractEventLoop | None = None
         self._stop = asyncio.Event()
@@ -147,6 +163,13 @@ class Service:
         self._nominal_fps = cfg.camera.fps
         self._slip_events = self._slip_events_before = 0
         self._recorder: Recorder | None = None
+        self._flow_scale = 1.0
+        self._capture: Capture | None = None
+        self._camera: Camera | None = None
+        self._next_seq = 0
+        self._last_frame_mono = 0.0
+        self._frames_at_start = 0
+        self._camera_problem: tuple[str, str] | None = None  # (health state, reason) while the camera misbehaves
         self.exit_reason = ""
 
     # -- drivers, chosen once from the config -----------------------------------------------------------------
@@ -156,7 +179,8 @@ class Service:
             self.camera_model = rec.camera  # the recording's calibration, as `robotd replay` uses it
             self._nominal_fps = rec.fps
             self._recording = rec
-            return ReplayCamera(rec.frames, rec.t_ns, loops=self.cfg.camera.replay_loops)
+            live_encoder = self.replay is None and self.cfg.encoder.driver != "replay"
+            return ReplayCamera(rec.frames, rec.t_ns, loops=self.cfg.camera.replay_loops, monotonic=live_encoder)
         c = self.cfg.camera
         if c.driver == "sim":
             from robotd.hardware.sim import SimRig
@@ -172,7 +196,9 @@ class Service:
 
     def _make_encoder(self, camera: Camera):
         e = self.cfg.encoder
-        if self._recording is not None:
+        # --replay plays camera and encoder from the recording; camera.driver: replay alone plays only the
+        # camera, with whatever encoder.driver names (replay: the same recording's encoder.csv).
+        if self._recording is not None and (self.replay is not None or e.driver == "replay"):
             rec = self._recording
             if rec.encoder is None:
                 return None
@@ -192,14 +218,14 @@ class Service:
 
     def _encoder_expected(self) -> bool:
         """Whether wheel samples will come (so the worker fuses): decided before the worker starts."""
-        if self._recording is not None:
+        if self._recording is not None and (self.replay is not None or self.cfg.encoder.driver == "replay"):
             return self._recording.encoder is not None
         return self.cfg.encoder.driver != "none"
 
     def _make_illuminator(self) -> Illuminator:
         i = self.cfg.illuminator
-        factory = None
-        if self.replay is not None or i.mock:
+        factory = self.pin_factory
+        if factory is None and (self.replay is not None or i.mock):
             from gpiozero.pins.mock import MockFactory, MockPWMPin
 
             factory = MockFactory(pin_class=MockPWMPin)
@@ -211,6 +237,8 @@ class Service:
     def frame_captured(self, seq: int) -> None:
         """Capture thread: a frame is in the ring."""
         self.counters.frames_captured += 1
+        self._last_frame_mono = time.monotonic()
+        self._next_seq = seq + 1
         wheel = []
         while self._wheel:  # deque.popleft is thread-safe against the encoder thread's append
             wheel.append(self._wheel.popleft())
@@ -224,9 +252,9 @@ class Service:
         else:
             self.counters.dropped_at_capture += 1
 
-    def capture_finished(self) -> None:
+    def capture_finished(self, capture: Capture) -> None:
         if self._loop is not None:
-            self._loop.call_soon_threadsafe(self._on_capture_finished)
+            self._loop.call_soon_threadsafe(self._on_capture_finished, capture)
 
     def _on_encoder(self, sample: EncoderSample) -> None:
         """Encoder thread: every sample goes to the worker's fusion, and to the odometer in health."""
@@ -265,8 +293,10 @@ class Service:
         stack.push_async_callback(control.close)
 
     # -- event loop -----------------------------------------------------------------------------------------
-    def _on_capture_finished(self) -> None:
-        self._capture_done = True
+    def _on_capture_finished(self, capture: Capture) -> None:
+        if capture is not self._capture or capture.error is not None or capture.stopped:
+            return  # a camera fault (the supervisor restarts it) or a capture it stopped itself
+        self._capture_done = True  # the end of a replay
         self._maybe_finish()
 
     def _maybe_finish(self) -> None:
@@ -280,7 +310,8 @@ class Service:
         spec = WorkerSpec(self._ring.name, self._ring.slots, self.camera_model, self.cfg.estimator.name,
                           self.cfg.estimator.keyframe.params(), fusion=self._has_encoder,
                           initial_velocity=self._last_velocity, counts_per_rev=e.counts_per_rev,
-                          wheel_diameter_m=e.wheel_diameter_m)  # fmt: skip
+                          wheel_diameter_m=e.wheel_diameter_m,
+                          online_scale=self.cfg.estimator.online_scale)  # fmt: skip
         worker = WorkerProcess(spec)
         with self._worker_lock:
             self._worker = worker
@@ -326,7 +357,8 @@ class Service:
         self._maybe_finish()
 
     def _publish_pose(self, msg: tuple) -> None:
-        _, seq, t_ns, arrival_ns, x, y, yaw, vx, wz, cov, quality, source, grey, slip, slip_events = msg
+        _, seq, t_ns, arrival_ns, x, y, yaw, vx, wz, cov, quality, source, grey, slip, slip_events, scale = msg
+        self._flow_scale = scale
         self._slip_events = self._slip_events_before + slip_events
         px, py, pyaw = compose(self._offset, (x, y, yaw)) if self._offset != (0.0, 0.0, 0.0) else (x, y, yaw)
         self._last_pose = (px, py, pyaw)
@@ -354,13 +386,17 @@ class Service:
             self._latencies.popleft()
         lat = np.array([v for _, v in self._latencies]) if self._latencies else np.zeros(1)
         fps = float(len(self._recent))
+        reason = ""
         if state is None:
             state = "ok"
-            if self._capture_error is not None:
-                state = "failed"
+            if self._camera_problem is not None:
+                state, reason = self._camera_problem
             elif fps < 0.5 * self._nominal_fps and not self._capture_done:
-                state = "degraded"
+                state, reason = "degraded", f"{fps:.0f} frames a second, under half of {self._nominal_fps:.0f}"
         enc = self._encoder.stats if self._encoder is not None else None
+        port_gone = self._encoder is not None and not getattr(self._encoder, "port_open", True)
+        if state == "ok" and port_gone:
+            state, reason = "degraded", "encoder: the serial port is gone; reopening it"
         return Health(
             state=state,  # type: ignore[arg-type]
             t_ns=now,
@@ -371,12 +407,17 @@ class Service:
             latency_ms_p99=round(float(np.percentile(lat, 99)), 3),
             led_duty=round(self._illuminator.duty, 4),
             encoder_invalid=(enc.invalid + enc.bad_lines) if enc else 0,
+            encoder_bad_lines=enc.bad_lines if enc else 0,
+            encoder_lost_lines=enc.lost_lines if enc else 0,
+            encoder_reconnects=enc.reconnects if enc else 0,
             uptime_s=round((now - self.counters.started_ns) / 1e9, 3),
             frames=self.counters.frames_processed,
             encoder_samples=self.counters.encoder_samples,
             slip_events=self._slip_events,
             grey_level=round(self._grey, 2),
-            reason=str(self._capture_error or ""),
+            flow_scale=round(self._flow_scale, 5),
+            camera_restarts=self.counters.camera_restarts,
+            reason=reason,
         )
 
     def _publish_health(self, state: str | None = None) -> Health:
@@ -399,10 +440,58 @@ class Service:
             self.notifier.send("WATCHDOG=1")
             await asyncio.sleep(self.notifier.watchdog_s / 2)
 
-    @property
-    def _capture_error(self) -> Exception | None:
-        cap = getattr(self, "_capture", None)
-        return cap.error if cap is not None else None
+    # -- the camera's supervisor ----------------------------------------------------------------------------
+    def _start_capture(self) -> None:
+        assert self._camera is not None
+        capture = Capture(self._camera, self._ring, self, start_seq=self._next_seq)
+        capture.start()  # opens the camera: raises if it cannot
+        self._last_frame_mono = time.monotonic()
+        self._frames_at_start = self.counters.frames_captured
+        self._capture = capture
+
+    def _stop_capture(self) -> None:
+        capture, self._capture = self._capture, None
+        if capture is not None:
+            capture.close()
+
+    def _camera_state(self, problem: tuple[str, str] | None) -> None:
+        if problem != self._camera_problem:
+            self._camera_problem = problem
+            if hasattr(self, "_publisher"):
+                self._publish_health()  # now, not at the next period: a stall is news
+
+    async def _camera_supervisor(self) -> None:
+        """Restarts a camera that stalls (no frame for camera.stall_timeout_s) or fails (raised, or will not
+        open), with back-off; health says degraded or failed meanwhile and the rest of the daemon goes on."""
+        backoff = 0.5
+        timeout = self.cfg.camera.stall_timeout_s
+        while True:
+            await asyncio.sleep(0.05)
+            capture = self._capture
+            if capture is None:
+                try:
+                    await asyncio.get_running_loop().run_in_executor(None, self._start_capture)
+                except Exception as e:
+                    self._camera_state(("failed", f"camera: {e}; retrying in {backoff:.1f} s"))
+                    await asyncio.sleep(backoff)
+                    backoff = min(5.0, backoff * 2)
+                    continue
+                self.counters.camera_restarts += 1
+                continue
+            if capture.finished.is_set():
+                if capture.error is None:
+                    return  # the end of a replay
+                self._camera_state(("failed", f"camera: {capture.error}"))
+                self._stop_capture()
+                continue
+            stalled = time.monotonic() - self._last_frame_mono
+            if stalled > timeout:
+                self._camera_state(("degraded", f"camera: no frame for {stalled:.2f} s; restarting it"))
+                await asyncio.get_running_loop().run_in_executor(None, self._stop_capture)
+                continue
+            backoff = 0.5
+            if self._camera_problem is not None and self.counters.frames_captured > self._frames_at_start:
+                self._camera_state(None)  # frames again
 
     # -------------------------------------------------------------------------------------------------------
     async def run(self) -> int:
@@ -415,6 +504,10 @@ class Service:
                 # The LED first (and off), so nothing that fails later can leave it lit.
                 self._illuminator = stack.enter_context(self._make_illuminator())
                 camera = self._make_camera()
+                if self.cfg.camera.faults:
+                    from robotd.hardware.faults import FaultyCamera
+
+                    camera = FaultyCamera(camera, self.cfg.camera.faults)
                 self._publisher = stack.enter_context(Publisher(self.cfg.robot_id, self.cfg.zenoh))
                 cam = self.camera_model
                 self._ring = stack.enter_context(FrameRing(None, self.cfg.worker.ring_slots, cam.height, cam.width,
@@ -424,10 +517,13 @@ class Service:
                 stack.callback(self._stop_worker)
                 # The spawned worker takes a moment to import OpenCV; frames before that would only be dropped.
                 await asyncio.wait_for(self._worker_ready.wait(), timeout=WORKER_START_TIMEOUT_S)
-                self._capture = Capture(camera, self._ring, self)
+                self._camera = camera
                 self._illuminator.on()
-                self._capture.start()
-                stack.callback(self._capture.close)
+                try:
+                    self._start_capture()
+                except Exception as e:  # a camera that will not open: the supervisor keeps trying
+                    self._camera_problem = ("failed", f"camera: {e}")
+                stack.callback(self._stop_capture)
                 await self._start_control(stack)  # closed before the capture: a recording ends with its frames
                 self._encoder = self._make_encoder(camera)
                 if self._encoder is not None:
@@ -435,6 +531,7 @@ class Service:
                     stack.push(self._encoder.__exit__)
                 self._publish_health()
                 tasks.append(asyncio.create_task(self._health_loop()))
+                tasks.append(asyncio.create_task(self._camera_supervisor()))
                 if self.notifier.watchdog_s:
                     tasks.append(asyncio.create_task(self._watchdog_loop()))
                 await self._stop.wait()

@@ -33,6 +33,7 @@ class WorkerSpec:
     initial_velocity: tuple[float, float] = (0.0, 0.0)  # (vx, yaw rate) a restarted worker starts from
     counts_per_rev: int = 128
     wheel_diameter_m: float = 0.058
+    online_scale: bool = False
 
 
 def worker_main(spec: WorkerSpec, frames, results) -> None:
@@ -47,7 +48,8 @@ def worker_main(spec: WorkerSpec, frames, results) -> None:
     cam = spec.camera
     ring = FrameRing(spec.ring_name, spec.slots, cam.height, cam.width, create=False)
     odo = Odometry(cam, estimator=spec.estimator, params=spec.params, fusion=spec.fusion,
-                   counts_per_rev=spec.counts_per_rev, wheel_diameter_m=spec.wheel_diameter_m)  # fmt: skip
+                   counts_per_rev=spec.counts_per_rev, wheel_diameter_m=spec.wheel_diameter_m,
+                   online_scale=spec.online_scale)  # fmt: skip
     odo.seed_velocity(*spec.initial_velocity)
     buf = np.empty((cam.height, cam.width), np.uint8)
     wheel: list[tuple[int, int]] = []  # samples of dropped frames are kept for the next one
@@ -72,7 +74,7 @@ def worker_main(spec: WorkerSpec, frames, results) -> None:
             grey = cv2.mean(buf)[0]
             results.send(
                 (RESULT_POSE, seq, t_ns, arrival_ns, p.x_m, p.y_m, p.yaw_rad, p.vx_mps, p.yaw_rate_rps,
-                 p.cov.ravel().tolist(), p.quality, p.source, grey, p.slip, odo.slip_events)
+                 p.cov.ravel().tolist(), p.quality, p.source, grey, p.slip, odo.slip_events, odo.flow_scale)
             )
     finally:
         ring.close()

@@ -146,6 +146,8 @@ class KeyframeFlow:
         # The Shi-Tomasi response (the smaller eigenvalue of the structure tensor), and its best pixel in each
         # cell of a grid with about max_features cells: features spread over the whole region, which the
         # yaw estimate needs, for half of what cv2.goodFeaturesToTrack spends on sorting and spacing.
+        if y1 - y0 < 8 or x1 - x0 < 8:
+            return np.empty((0, 2), np.float32)  # (a tiny image, or a mask that leaves nothing): no features
         resp = cv2.cornerMinEigenVal(img[y0:y1, x0:x1], 3)
         resp *= self._mask_f[y0:y1, x0:x1]
         hh, ww = resp.shape

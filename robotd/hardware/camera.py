@@ -43,21 +43,31 @@ class ReplayCamera:
     growing with every page of the recording it has touched.
     """
 
-    def __init__(self, frames: np.ndarray, t_ns: np.ndarray, *, realtime: bool = True, loops: int = 1) -> None:
+    def __init__(self, frames: np.ndarray, t_ns: np.ndarray, *, realtime: bool = True, loops: int = 1,
+                 monotonic: bool = False) -> None:  # fmt: skip
         self._frames, self._t = frames, [int(t) for t in t_ns]
         self.height, self.width = frames.shape[1:]
         self.realtime = realtime
         # Played `loops` times (soak tests), each pass's times shifted by one period so they keep increasing.
         self.loops = loops
         self.period_ns = replay_period_ns(self._t)
+        # The recording's own times (replayed with its encoder.csv), or CLOCK_MONOTONIC's, like a live camera's
+        # (replayed beside a live encoder, whose samples carry that clock).
+        self.monotonic = monotonic
         self._i = 0
         self.mono_t0_ns = 0
         self._file = None
         self.closed = False
 
     def open(self) -> None:
-        self.mono_t0_ns = time.monotonic_ns()
-        self._i = 0
+        now = time.monotonic_ns()
+        if self._i == 0:
+            self.mono_t0_ns = now
+        else:  # reopened after a fault: go on from the next frame, due now
+            n = len(self._t)
+            t_next = self._t[self._i % n] + (self._i // n) * self.period_ns
+            self.mono_t0_ns = now - (t_next - self._t[0])
+        self.closed = False
         path = getattr(self._frames, "filename", None)
         if path is not None and self._frames.flags.c_contiguous:
             self._file = open(path, "rb", buffering=0)  # noqa: SIM115 - closed in close()
@@ -80,7 +90,7 @@ class ReplayCamera:
         else:
             np.copyto(out, self._frames[i])
         self._i += 1
-        return t
+        return t + (self.mono_t0_ns - self._t[0]) if self.monotonic else t
 
     def close(self) -> None:
         self.closed = True
@@ -143,6 +153,7 @@ class Picamera2Camera:
         except Exception as e:  # libcamera reports busy or missing cameras as assorted errors
             raise CameraError(f"cannot open the camera: {e}") from e
         self._cam = cam
+        self.closed = False
 
     def read_into(self, out: np.ndarray) -> int | None:
         if self._cam is None:
@@ -155,9 +166,7 @@ class Picamera2Camera:
         return t_ns
 
     def close(self) -> None:
-        if self.closed:
-            return
-        self.closed = True
+        self.closed = True  # open() may start it again (after a fault)
         if self._cam is not None:
             try:
                 self._cam.stop()

@@ -178,6 +178,10 @@ class SerialAce128(_Threaded):
         self._serial = None
         self.connected = threading.Event()
 
+    @property
+    def port_open(self) -> bool:
+        return self.connected.is_set()
+
     def _open(self):
         import serial
 
