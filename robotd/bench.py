@@ -244,7 +244,8 @@ def main(args: argparse.Namespace) -> int:
     if args.daemon:
         from robotd import bench_daemon
 
-        for row in bench_daemon.main(args.workdir, bench_daemon.DEFAULT_SPECS):
+        specs = bench_daemon.DEFAULT_SPECS[:1] if args.slow_subscriber else bench_daemon.DEFAULT_SPECS
+        for row in bench_daemon.main(args.workdir, specs, slow_subscriber_ms=args.slow_subscriber or 0.0):
             print(json.dumps(row))
         return 0
     if args.table4:

@@ -7,6 +7,7 @@ Dropped frames and latency come from the daemon's own health messages.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import socket
@@ -53,7 +54,7 @@ def _cpu_rss(pids: list[int]) -> tuple[float, int]:
     return cpu, rss
 
 
-def measure(rec: Path, workdir: Path, loops: int = 1) -> dict:
+def measure(rec: Path, workdir: Path, loops: int = 1, slow_subscriber_ms: float = 0.0) -> dict:
     import zenoh
 
     with socket.socket() as s:
@@ -61,9 +62,15 @@ def measure(rec: Path, workdir: Path, loops: int = 1) -> dict:
         port = s.getsockname()[1]
     scouting = {"multicast": {"enabled": False}, "gossip": {"enabled": False}}
     cfg = workdir / "bench.yaml"
+    endpoints = [f"tcp/127.0.0.1:{port}"]
+    if slow_subscriber_ms > 0:
+        with socket.socket() as s:
+            s.bind(("127.0.0.1", 0))
+            slow_port = s.getsockname()[1]
+        endpoints.append(f"tcp/127.0.0.1:{slow_port}")
     cfg.write_text(yaml.safe_dump({"robot_id": "bench", "encoder": {"driver": "replay"},
                                    "camera": {"replay_loops": loops},
-                                   "zenoh": {"mode": "peer", "connect": {"endpoints": [f"tcp/127.0.0.1:{port}"]},
+                                   "zenoh": {"mode": "peer", "connect": {"endpoints": endpoints},
                                              "scouting": scouting},
                                    "control": {"socket": None}}))  # fmt: skip
     health: list[Health] = []
@@ -80,8 +87,20 @@ def measure(rec: Path, workdir: Path, loops: int = 1) -> dict:
             done.set()
 
     listen = {"mode": "peer", "listen": {"endpoints": [f"tcp/127.0.0.1:{port}"]}, "scouting": scouting}
-    with zenoh.open(zenoh.Config.from_json5(json.dumps(listen))) as session:
+    slow_seen = [0]
+
+    def slow(sample) -> None:  # a subscriber that cannot keep up: each pose takes it this long
+        time.sleep(slow_subscriber_ms / 1000.0)
+        slow_seen[0] += 1
+
+    with contextlib.ExitStack() as stack:
+        session = stack.enter_context(zenoh.open(zenoh.Config.from_json5(json.dumps(listen))))
         session.declare_subscriber("robotd/bench/**", on_sample)
+        if slow_subscriber_ms > 0:
+            # Its own session, which the daemon connects to as well: its back-pressure is on its own link.
+            slow_cfg = {"mode": "peer", "listen": {"endpoints": [endpoints[1]]}, "scouting": scouting}
+            slow_session = stack.enter_context(zenoh.open(zenoh.Config.from_json5(json.dumps(slow_cfg))))
+            slow_session.declare_subscriber("robotd/bench/pose", slow)
         proc = subprocess.Popen([sys.executable, "-m", "robotd.cli", "run", "--config", str(cfg), "--replay", str(rec)])
         samples = []
         t_start = None
@@ -109,6 +128,8 @@ def measure(rec: Path, workdir: Path, loops: int = 1) -> dict:
         "rss_mb_first": round(rss[0] / 2**20, 1),
         "rss_mb_last": round(rss[-1] / 2**20, 1),
         "exit_code": proc.returncode,
+        **({"slow_subscriber_ms": slow_subscriber_ms, "slow_subscriber_received": slow_seen[0]}
+           if slow_subscriber_ms > 0 else {}),
         **(_soak(samples, steady) if loops > 1 else {}),
     }
 
@@ -133,7 +154,8 @@ def _soak(samples: list[tuple[float, float, int]], steady: list[Health]) -> dict
     }
 
 
-def main(workdir: str | None, specs: list[tuple[str, SimSpec]], loops: int = 1) -> list[dict]:
+def main(workdir: str | None, specs: list[tuple[str, SimSpec]], loops: int = 1,
+         slow_subscriber_ms: float = 0.0) -> list[dict]:  # fmt: skip
     with tempfile.TemporaryDirectory(prefix="robotd-bench-daemon-") as tmp:
         root = Path(workdir or tmp)
         root.mkdir(parents=True, exist_ok=True)
@@ -144,7 +166,7 @@ def main(workdir: str | None, specs: list[tuple[str, SimSpec]], loops: int = 1) 
                 print(f"simulating {name} ...", file=sys.stderr, flush=True)
                 simulate(rec, spec)
             print(f"running the daemon on {name} in real time ...", file=sys.stderr, flush=True)
-            out.append(measure(rec, root, loops))
+            out.append(measure(rec, root, loops, slow_subscriber_ms))
             print(json.dumps(out[-1]), file=sys.stderr, flush=True)
         return out
 

@@ -322,6 +322,8 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--table4", action="store_true", help="repeat the ARES paper's Table 4 (1, 3, 5 m drives)")
     b.add_argument("--fusion", action="store_true", help="fused against flow alone, slips, dropouts, consistency")
     b.add_argument("--daemon", action="store_true", help="the daemon on real-time replays: drops, latency, CPU, memory")
+    b.add_argument("--slow-subscriber", type=float, metavar="MS", help="with --daemon: add a subscriber that "
+                   "takes MS per pose (the 320x240 drive only)")  # fmt: skip
     b.add_argument("--soak", type=float, metavar="MIN", help="the daemon for MIN minutes of looped replay at 120 fps: "
                    "memory growth, drops, latency minute by minute")  # fmt: skip
     b.add_argument("--reps", type=int, default=30, help="drives per length for --table4 (the paper made 30)")

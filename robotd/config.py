@@ -162,7 +162,8 @@ class Config(_Strict):
 
 
 def _where(loc: tuple) -> str:
-    return ".".join(str(p) for p in loc) or "(top level)"
+    # Keys may hold anything YAML allows, newlines included: escaped, so that the error stays one line.
+    return ".".join(str(p) for p in loc).encode("unicode_escape").decode("ascii") or "(top level)"
 
 
 def parse(doc: Any, source: str = "config") -> Config:

@@ -214,9 +214,10 @@ def load(path: str | os.PathLike, *, with_truth: bool = True) -> Recording:
         raise RecordingMissing(f"{frames_path}: missing")
     try:
         frames = np.load(frames_path, mmap_mode="r", allow_pickle=False)
-    except (ValueError, OSError, EOFError) as e:
+    except Exception as e:  # numpy's header parser raises ValueError, SyntaxError, TokenError... on garbage
         if not interrupted:
-            raise _fail(frames_path, f"is not a readable .npy array, truncated or corrupt ({e})") from None
+            why = str(e).splitlines()[0] if str(e) else type(e).__name__
+            raise _fail(frames_path, f"is not a readable .npy array, truncated or corrupt ({why})") from None
         frames = None
     if frames is not None and (frames.dtype != np.uint8 or frames.ndim != 3):
         raise _fail(frames_path, f"must be uint8 of shape (N, height, width), is {frames.dtype} {frames.shape}")

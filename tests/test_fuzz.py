@@ -31,7 +31,8 @@ scalars = st.one_of(st.none(), st.booleans(), st.integers(-10**6, 10**6), st.flo
 docs = st.recursive(scalars, lambda inner: st.one_of(
     st.lists(inner, max_size=8), st.dictionaries(st.one_of(st.sampled_from(KEYS), st.text(max_size=8)), inner,
                                                   max_size=6)), max_leaves=30)  # fmt: skip
-FUZZ = settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+# derandomize: the same examples on every run (CI must be deterministic); vary --hypothesis-seed by hand to explore.
+FUZZ = settings(max_examples=300, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.too_slow])
 
 
 def _run_cli(argv: list[str]) -> tuple[int, str]:
@@ -105,7 +106,7 @@ def test_corrupt_or_truncated_recordings_give_a_clear_error(tiny_recording, whic
         assert code in (0, 65, 66) and "Traceback" not in err
 
 
-@settings(max_examples=200, deadline=None)
+@settings(max_examples=300, deadline=None, derandomize=True)
 @given(st.binary(max_size=120))
 def test_random_bytes_never_raise_out_of_the_line_parser(data):
     assert parse_line(data) is None or isinstance(parse_line(data), tuple)

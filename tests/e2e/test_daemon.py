@@ -166,6 +166,7 @@ def test_a_killed_worker_is_restarted_and_the_pose_goes_on(circle_drive, tmp_pat
     steps = [((b.x_m - a.x_m) ** 2 + (b.y_m - a.y_m) ** 2) ** 0.5 for a, b in itertools.pairwise(poses)]
     gaps = [(b.t_ns - a.t_ns) / 1e9 for a, b in itertools.pairwise(poses)]
     assert all(d <= 0.5 * g + 0.002 for d, g in zip(steps, gaps, strict=True))
+    print(f"largest gap between published poses across the worker restart: {max(gaps):.3f} s")
     assert daemon.returncode == 0
 
 
