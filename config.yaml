@@ -19,6 +19,8 @@ camera:
   sim: {scenario: patrol, texture: gravel, seed: 0, speed_scale: 1.0, all_effects: true}
   recording: null             # the replay driver's robotd-recording/1 directory...
   replay_loops: 1             # ...played this many times over (soak tests)
+  stall_timeout_s: 0.25       # no frame this long: health degraded and the capture is restarted
+  faults: []                  # drills and tests only, e.g. [{at_s: 5, kind: stall, duration_s: 2}] (or kind: fail)
 
 encoder:
   driver: gpio                # gpio (ACE-128 on 8 inputs) | serial (microcontroller) | replay | sim | none
@@ -38,7 +40,7 @@ illuminator:
   mock: false                 # true: gpiozero's MockFactory instead of a real pin
 
 worker:
-  ring_slots: 8               # frames in the shared-memory ring
+  ring_slots: 32              # frames in the shared-memory ring: 0.27 s at 120 fps the worker may fall behind
 
 health:
   period_s: 1.0

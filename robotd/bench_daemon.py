@@ -144,12 +144,14 @@ def _soak(samples: list[tuple[float, float, int]], steady: list[Health]) -> dict
         if rss and p99:
             minutes.append({"minute": m, "rss_mb": round(max(rss) / 2**20, 1),
                             "p99_median_ms": p99[len(p99) // 2], "p99_worst_ms": p99[-1]})  # fmt: skip
-    after_warmup = [r for t, _, r in samples if t - t0 >= 60]
+    # Growth from the minutes' peaks: the very last samples are taken while the daemon shuts its worker down.
+    full = minutes[:-1] if len(minutes) > 2 else minutes
     return {
         "duration_s": round(samples[-1][0] - t0, 1),
-        "rss_growth_mb": round((samples[-1][2] - samples[0][2]) / 2**20, 1),
-        "rss_growth_after_first_minute_mb": round((after_warmup[-1] - after_warmup[0]) / 2**20, 1)
-        if after_warmup else None,
+        "rss_growth_mb": round(max(m["rss_mb"] for m in full) - full[0]["rss_mb"], 1),
+        "rss_growth_after_first_minute_mb": round(full[-1]["rss_mb"] - full[1]["rss_mb"], 1) if len(full) > 1 else None,
+        "windows_over_5ms": sum(h.latency_ms_p99 > 5.0 for h in steady),
+        "windows": len(steady),
         "minutes": minutes,
     }
 

@@ -129,7 +129,8 @@ class IlluminatorSection(_Strict):
 
 
 class WorkerSection(_Strict):
-    ring_slots: int = Field(8, ge=3, le=256)
+    # 32 frames: 0.27 s at 120 fps that the worker may fall behind (a scheduling hiccup) before frames are lost.
+    ring_slots: int = Field(32, ge=3, le=256)
 
 
 class HealthSection(_Strict):

@@ -37,6 +37,7 @@ from robotd.messages import Health, Pose, Status
 from robotd.recording import EncoderInfo, Recording
 
 WORKER_START_TIMEOUT_S = 60.0  # a Pi 2 importing OpenCV from an SD card is slow
+FIRST_FRAME_TIMEOUT_S = 2.0  # after a camera (re)opens, before it counts as stalled
 ILLUMINATOR_EVERY = 8  # frames between steps of the LED loop: slower than the camera's exposure settles
 
 
@@ -485,7 +486,9 @@ class Service:
                 self._stop_capture()
                 continue
             stalled = time.monotonic() - self._last_frame_mono
-            if stalled > timeout:
+            # A camera just (re)started may take a while for its first frame (libcamera starts the sensor).
+            first = self.counters.frames_captured == self._frames_at_start
+            if stalled > (max(timeout, FIRST_FRAME_TIMEOUT_S) if first else timeout):
                 self._camera_state(("degraded", f"camera: no frame for {stalled:.2f} s; restarting it"))
                 await asyncio.get_running_loop().run_in_executor(None, self._stop_capture)
                 continue
