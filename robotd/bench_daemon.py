@@ -54,20 +54,21 @@ def _cpu_rss(pids: list[int]) -> tuple[float, int]:
     return cpu, rss
 
 
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
 def measure(rec: Path, workdir: Path, loops: int = 1, slow_subscriber_ms: float = 0.0) -> dict:
     import zenoh
 
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
+    port = _free_port()
     scouting = {"multicast": {"enabled": False}, "gossip": {"enabled": False}}
     cfg = workdir / "bench.yaml"
     endpoints = [f"tcp/127.0.0.1:{port}"]
     if slow_subscriber_ms > 0:
-        with socket.socket() as s:
-            s.bind(("127.0.0.1", 0))
-            slow_port = s.getsockname()[1]
-        endpoints.append(f"tcp/127.0.0.1:{slow_port}")
+        endpoints.append(f"tcp/127.0.0.1:{_free_port()}")
     cfg.write_text(yaml.safe_dump({"robot_id": "bench", "encoder": {"driver": "replay"},
                                    "camera": {"replay_loops": loops},
                                    "zenoh": {"mode": "peer", "connect": {"endpoints": endpoints},

@@ -18,7 +18,7 @@ import numpy as np
 from robotd import recording
 from robotd.evaluate import compare, relative_to_start, truth_at
 from robotd.geometry import wrap_angle
-from robotd.odometry import Odometry
+from robotd.replay import run_odometry
 from robotd.sim.floor import Band
 from robotd.sim.simulate import SimSpec, Slip, simulate
 from robotd.tum import Trajectory
@@ -41,11 +41,10 @@ def _spec(scenario: str, texture: str, seed: int, hard: bool) -> SimSpec:
 
 def _run(rec_path: Path, fusion: bool, online_scale: bool = False) -> tuple[dict, float]:
     rec = recording.load(rec_path)
-    odo = Odometry(rec.camera, fusion=fusion, online_scale=online_scale)
+    _, odo, steps = run_odometry(rec, fusion=fusion, online_scale=online_scale)
     ref = relative_to_start(truth_at(rec.truth, rec.t_ns))
     xy, yaw, inside, counted = np.empty((len(rec), 2)), np.empty(len(rec)), 0, 0
-    for i, samples in enumerate(rec.wheel_by_frame()):
-        p = odo.step(np.array(rec.frames[i]), int(rec.t_ns[i]), samples)
+    for i, p, _ in steps:
         xy[i], yaw[i] = (p.x_m, p.y_m), p.yaw_rad
         if fusion and i > 10:
             e = np.array([p.x_m - ref.xy[i, 0], p.y_m - ref.xy[i, 1], wrap_angle(p.yaw_rad - ref.yaw[i])])

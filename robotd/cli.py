@@ -9,7 +9,7 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
-from robotd.errors import EXIT_CANTCREAT, EXIT_OK, EXIT_USAGE, RobotdError
+from robotd.errors import EXIT_CANTCREAT, EXIT_OK, EXIT_USAGE, OutputError, RobotdError
 
 
 def _progress(label: str):
@@ -22,6 +22,16 @@ def _progress(label: str):
         print(f"\r{label} {done}/{total}", end=end, file=sys.stderr, flush=True)
 
     return show
+
+
+def _output(path: str | None) -> Path | None:
+    """An output path whose directory exists (checked before any long work starts); OutputError otherwise."""
+    if path is None:
+        return None
+    out = Path(path)
+    if not out.absolute().parent.is_dir():
+        raise OutputError(f"cannot write {out}: directory {out.parent} does not exist")
+    return out
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -38,10 +48,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
         params = cfg.estimator.keyframe.params()
         estimator = estimator or cfg.estimator.name
         online_scale = online_scale or cfg.estimator.online_scale
-    out = Path(args.out)
-    if not out.parent.is_dir():
-        print(f"robotd replay: cannot write {out}: directory {out.parent} does not exist", file=sys.stderr)
-        return EXIT_CANTCREAT
+    out = _output(args.out)
     summary = replay(Path(args.recording), out, estimator=estimator or "keyframe", params=params,
                      fusion=not args.no_fusion, online_scale=online_scale, progress=_progress("frame"))  # fmt: skip
     print(json.dumps(summary))
@@ -174,10 +181,7 @@ def cmd_plot(args: argparse.Namespace) -> int:
     paths = [Path(e) for e in args.est]
     tracks = {p.stem: read_tum(p) for p in paths}
     truth = read_tum(Path(args.truth)) if args.truth else None
-    out = Path(args.out) if args.out else paths[0].with_suffix(".png")
-    if not out.absolute().parent.is_dir():
-        print(f"robotd plot: cannot write {out}: directory {out.parent} does not exist", file=sys.stderr)
-        return EXIT_CANTCREAT
+    out = _output(args.out or str(paths[0].with_suffix(".png")))
     title = ", ".join(p.name for p in paths) + (" against truth" if truth else "")
     plot(out, tracks, truth, title=title)
     print(out)
@@ -187,13 +191,9 @@ def cmd_plot(args: argparse.Namespace) -> int:
 def cmd_listen(args: argparse.Namespace) -> int:
     from robotd.listen import listen
 
-    for what, path in (("--tum", args.tum), ("--csv", args.csv), ("--plot", args.plot)):
-        if path is not None and not Path(path).absolute().parent.is_dir():
-            print(f"robotd listen: cannot write {what} {path}: its directory does not exist", file=sys.stderr)
-            return EXIT_CANTCREAT
     summary = listen(robot=args.robot, connect=args.connect, zenoh_file=Path(args.zenoh) if args.zenoh else None,
-                     tum=Path(args.tum) if args.tum else None, csv_path=Path(args.csv) if args.csv else None,
-                     duration_s=args.duration, plot_path=Path(args.plot) if args.plot else None)  # fmt: skip
+                     tum=_output(args.tum), csv_path=_output(args.csv), duration_s=args.duration,
+                     plot_path=_output(args.plot))  # fmt: skip
     print(json.dumps(summary))
     return EXIT_OK
 
@@ -201,10 +201,7 @@ def cmd_listen(args: argparse.Namespace) -> int:
 def cmd_export_mcap(args: argparse.Namespace) -> int:
     from robotd.export_mcap import export
 
-    out = Path(args.out)
-    if not out.absolute().parent.is_dir():
-        print(f"robotd export-mcap: cannot write {out}: its directory does not exist", file=sys.stderr)
-        return EXIT_CANTCREAT
+    out = _output(args.out)
     summary = export(Path(args.recording), out, Path(args.est) if args.est else None, fusion=not args.no_fusion,
                      progress=_progress("frame"))  # fmt: skip
     print(json.dumps(summary))

@@ -146,20 +146,17 @@ def export(rec_path: Path, out: Path, est_path: Path | None = None, *, fusion: b
     m = cam.mount
     mount_q = _quaternion(mount_rotation(m))
     stamps = rec.t_ns.tolist()
-    enc_t = rec.encoder.t_ns.tolist() if rec.encoder is not None else []
-    enc_pos = rec.encoder.position.tolist() if rec.encoder is not None else []
+    wheel = rec.wheel_by_frame()  # the samples up to each frame's time, as the odometry gets them
     enc_dist = rec.encoder.distance_m().tolist() if rec.encoder is not None else []
-    j = 0
+    j = 0  # encoder samples logged so far
     counts = {"frames": 0, "poses": 0, "health": 0, "encoder": 0}
     second: list[tuple[float, float, str]] = []  # (step ms, quality, source) in the current second
     second_start = next_calibration = stamps[0]
-    slips = 0
     try:
         for i in range(n):
             t = stamps[i]
-            while j < len(enc_t) and enc_t[j] <= t:
-                c.encoder.log({"t_ns": enc_t[j], "position": enc_pos[j], "distance_m": enc_dist[j]}, log_time=enc_t[j])
-                counts["encoder"] += 1
+            for t_enc, position in next(wheel):
+                c.encoder.log({"t_ns": t_enc, "position": position, "distance_m": enc_dist[j]}, log_time=t_enc)
                 j += 1
             frame = np.ascontiguousarray(rec.frames[i])
             c.image.log(RawImage(timestamp=_stamp(t), frame_id=CAMERA, width=cam.width, height=cam.height,
@@ -173,7 +170,6 @@ def export(rec_path: Path, out: Path, est_path: Path | None = None, *, fusion: b
             if steps is not None:
                 _, p, took = next(steps)
                 pose_xyyaw = (p.x_m, p.y_m, p.yaw_rad)
-                slips += p.slip
                 c.robotd_pose.log(Pose(t_ns=t, seq=i, x_m=p.x_m, y_m=p.y_m, yaw_rad=p.yaw_rad, vx_mps=p.vx_mps,
                                        yaw_rate_rps=p.yaw_rate_rps, cov=p.cov.ravel().tolist(),
                                        quality=min(1.0, max(0.0, p.quality)), source=p.source,
@@ -198,6 +194,7 @@ def export(rec_path: Path, out: Path, est_path: Path | None = None, *, fusion: b
                 progress(i + 1, n)
     finally:
         writer.close()
+    counts["encoder"] = j
     return {"mcap": str(out), "recording": str(rec_path), "poses_from": str(est_path) if est_path else "estimator",
             **counts, "truth": truth is not None}  # fmt: skip
 

@@ -179,9 +179,9 @@ class Service:
             rec = self._recording
             self.camera_model = rec.camera  # the recording's calibration, as `robotd replay` uses it
             self._nominal_fps = rec.fps
-            self._recording = rec
-            live_encoder = self.replay is None and self.cfg.encoder.driver != "replay"
-            return ReplayCamera(rec.frames, rec.t_ns, loops=self.cfg.camera.replay_loops, monotonic=live_encoder)
+            # Beside a live encoder the frames carry CLOCK_MONOTONIC, the clock of its samples.
+            return ReplayCamera(rec.frames, rec.t_ns, loops=self.cfg.camera.replay_loops,
+                                monotonic=not self._wheel_from_recording)  # fmt: skip
         c = self.cfg.camera
         if c.driver == "sim":
             from robotd.hardware.sim import SimRig
@@ -197,9 +197,7 @@ class Service:
 
     def _make_encoder(self, camera: Camera):
         e = self.cfg.encoder
-        # --replay plays camera and encoder from the recording; camera.driver: replay alone plays only the
-        # camera, with whatever encoder.driver names (replay: the same recording's encoder.csv).
-        if self._recording is not None and (self.replay is not None or e.driver == "replay"):
+        if self._wheel_from_recording:
             rec = self._recording
             if rec.encoder is None:
                 return None
@@ -217,9 +215,15 @@ class Service:
             return SerialAce128(e.port, baudrate=e.baudrate)
         return None
 
+    @property
+    def _wheel_from_recording(self) -> bool:
+        """--replay plays camera and encoder from the recording; camera.driver: replay alone plays only the
+        camera, with whatever encoder.driver names (replay: the same recording's encoder.csv)."""
+        return self._recording is not None and (self.replay is not None or self.cfg.encoder.driver == "replay")
+
     def _encoder_expected(self) -> bool:
         """Whether wheel samples will come (so the worker fuses): decided before the worker starts."""
-        if self._recording is not None and (self.replay is not None or self.cfg.encoder.driver == "replay"):
+        if self._wheel_from_recording:
             return self._recording.encoder is not None
         return self.cfg.encoder.driver != "none"
 

@@ -64,20 +64,23 @@ class ReplayCamera:
         if self._i == 0:
             self.mono_t0_ns = now
         else:  # reopened after a fault: go on from the next frame, due now
-            n = len(self._t)
-            t_next = self._t[self._i % n] + (self._i // n) * self.period_ns
-            self.mono_t0_ns = now - (t_next - self._t[0])
+            self.mono_t0_ns = now - (self._time_of(self._i) - self._t[0])
         self.closed = False
         path = getattr(self._frames, "filename", None)
         if path is not None and self._frames.flags.c_contiguous:
             self._file = open(path, "rb", buffering=0)  # noqa: SIM115 - closed in close()
+
+    def _time_of(self, k: int) -> int:
+        """The recording's time of the k-th frame played, each pass shifted by one period."""
+        n = len(self._t)
+        return self._t[k % n] + (k // n) * self.period_ns
 
     def read_into(self, out: np.ndarray) -> int | None:
         n = len(self._t)
         if self._i >= n * self.loops:
             return None
         i = self._i % n
-        t = self._t[i] + (self._i // n) * self.period_ns
+        t = self._time_of(self._i)
         if self.realtime:
             delay = (self.mono_t0_ns + (t - self._t[0]) - time.monotonic_ns()) / 1e9
             if delay > 0:
