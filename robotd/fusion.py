@@ -10,10 +10,13 @@ driven.
 - Flow: each frame's motion since its keyframe is a measurement of between(clone, pose), with the
   estimator's covariance. Because it is measured against the clone, the keyframe-anchored flow keeps its
   property that error grows per keyframe, not per frame; a new keyframe re-clones the pose.
-- Encoder: the odometer distance at the latest sample time t_e is a measurement of s - v·(t - t_e), with the
-  quantisation of the ACE-128 (1.42 mm a count: σ = 1.42/√12 mm). It only uses samples at least LAG_S old, so
-  the daemon, whose samples arrive a little after their time, and `robotd replay`, which has them all, use the
-  same ones and publish the same trajectory.
+- Encoder: the odometer distance at the latest sample time t_e, carried forward to now at the wheel's own
+  speed, is a measurement of s, with the quantisation of the ACE-128 (1.42 mm a count: σ = 1.42/√12 mm) and
+  the uncertainty of that extrapolation. (Measuring s - v·(t - t_e) instead lets the filter explain a wheel
+  that rolled further by a robot that went *slower*, whenever v is less certain than s — which it is when the
+  flow is briefly gated; on a slip that drove v to -0.2 m/s at 0.3 m/s.) It only uses samples at least LAG_S
+  old, so the daemon, whose samples arrive a little after their time, and `robotd replay`, which has them
+  all, use the same ones and publish the same trajectory.
 - Slip and skid: an encoder innovation outside the chi-square gate means the wheel claims more (or less) than
   the floor moved. The sample is rejected, the pose is flagged `slip`, and s is re-anchored to the wheel, so
   the slip does not pull the estimate; the flag holds while the wheel keeps disagreeing.
@@ -41,11 +44,17 @@ LAG_S = 0.02  # encoder samples are used once they are this old (see the module 
 class FusionParams:
     accel_sigma: float = 1.0  # m/s², forward acceleration as process noise
     curvature_sigma: float = 0.5  # 1/m per √m driven: how fast the steering may change while the flow sees it
-    dropout_curvature_sigma: float = 0.15  # ... and while it does not: the steering is held, loosely
-    # The chassis model's own errors (tyre scrub sideways, heading): small, because the keyframe-anchored flow
-    # measures every motion; larger values made the covariance several times the actual error.
-    lateral_sigma: float = 0.0005  # m/√s
-    yaw_sigma: float = 0.0005  # rad/√s
+    # ... and while it does not: the steering is held. At least this loosely; more when it was changing.
+    dropout_curvature_sigma: float = 0.005
+    # The chassis model's errors (tyre scrub sideways, heading). While the floor is seen they are set well above
+    # the flow's per-frame errors: every frame's fit is against the same keyframe, so its errors are nearly
+    # the same from frame to frame, and a tight model would average them as if they were independent (the
+    # covariance came out several times too small on curves). Through a dropout the model is all there is,
+    # and a held steering wheel on a floor without slip is good to these.
+    lateral_sigma: float = 0.005  # m/√s
+    yaw_sigma: float = 0.005  # rad/√s
+    dropout_lateral_sigma: float = 0.0005
+    dropout_yaw_sigma: float = 0.0005
     wheel_sigma: float = 0.001  # m/√s: how far the wheel's distance may creep from the floor's (tyres, small slip)
     count_m: float = math.pi * 0.058 / 128  # one encoder count
     slip_gate: float = 25.0  # chi-square, one degree of freedom: 5σ (a backstop; the window below comes first)
@@ -57,7 +66,68 @@ class FusionParams:
     flow_gate: float = 16.3  # chi-square, three degrees of freedom: 99.9 %; applied to weak fits only
     flow_gate_below_quality: float = 0.6  # a strong fit is the floor's word; the wheel is what gets gated
     flow_gate_patience: int = 5  # after this many rejections in a row the flow is believed again
-    flow_cov_floor_m: float = 20e-6  # the smallest per-axis flow standard deviation believed
+    flow_cov_floor_m: float = 2e-6  # the smallest per-axis flow standard deviation believed
+
+
+class SteeringMemory:
+    """The path's curvature over the last stretch of well-seen floor: what a flow dropout should hold.
+
+    The filter's κ follows every fit, and the fits just before a featureless stretch are the weakest (the
+    features crowd into the part of the image that still sees texture): on a straight its κ was 0.017 m⁻¹
+    at the moment the floor went blank, which a 0.5 m dropout turned into 0.5° of heading. A line through
+    heading against distance over the last `window_m` of strong fits is much steadier. How fast the
+    steering was changing (a parabola over twice that) says how far a held κ may wander: hardly at all on a
+    straight or an arc, a lot on an S-bend.
+    """
+
+    def __init__(self, window_m: float = 0.25, min_quality: float = 0.6, min_var: float = 0.002**2) -> None:
+        self.window_m = window_m
+        self.min_quality = min_quality
+        self.min_var = min_var  # the fit's own variance ignores that the heading's errors are correlated
+        self._points: deque[tuple[float, float]] = deque()  # (distance, unwrapped heading)
+        self._last_heading = 0.0
+
+    def add(self, distance_m: float, heading: float, quality: float) -> None:
+        if quality < self.min_quality:
+            return
+        pts = self._points
+        unwrapped = heading if not pts else pts[-1][1] + wrap_angle(heading - self._last_heading)
+        self._last_heading = heading
+        pts.append((distance_m, unwrapped))
+        while abs(pts[-1][0] - pts[0][0]) > 2 * self.window_m:
+            pts.popleft()
+
+    def held(self) -> tuple[float, float, float] | None:
+        """(κ, its variance, how fast κ was changing in m⁻² — 0 unless significant), or None when too little
+        floor has been seen."""
+        if len(self._points) < 8:
+            return None
+        s, th = np.array(self._points).T
+        recent = s >= s[-1] - self.window_m if s[-1] >= s[0] else s <= s[-1] + self.window_m
+        fit = _line(s[recent], th[recent])
+        if fit is None or abs(s[-1] - s[recent][0]) < 0.5 * self.window_m:
+            return None
+        k, var = fit
+        rate = 0.0
+        if abs(s[-1] - s[0]) > 1.5 * self.window_m:
+            # θ = a + κ s + ½κ' s²; the rate counts only beyond twice its standard error.
+            coef, cov = np.polyfit(s - s.mean(), th, 2, cov=True)
+            rate = max(0.0, abs(2 * coef[0]) - 2 * 2 * math.sqrt(max(cov[0, 0], 0.0)))
+        return k, max(var, self.min_var), rate
+
+    def clear(self) -> None:
+        self._points.clear()
+
+
+def _line(s: np.ndarray, th: np.ndarray) -> tuple[float, float] | None:
+    """Slope of th against s and its variance, by least squares."""
+    ds = s - s.mean()
+    sxx = float(ds @ ds)
+    if len(s) < 4 or sxx <= 0.0:
+        return None
+    k = float(ds @ (th - th.mean())) / sxx
+    resid = th - th.mean() - k * ds
+    return k, float(resid @ resid) / (len(s) - 2) / sxx
 
 
 class Ekf:
@@ -74,6 +144,7 @@ class Ekf:
         self.slip_events = 0
         self._last_slip_t = -1e18
         self.in_dropout = False
+        self._dropout_sigma = self.p.dropout_curvature_sigma
 
     # -- model ----------------------------------------------------------------------------------------------
     def predict(self, dt: float) -> None:
@@ -93,12 +164,14 @@ class Ekf:
         f[S, V] = dt
         q = np.zeros(N)
         q[V] = p.accel_sigma**2 * dt
-        sigma_k = p.dropout_curvature_sigma if self.in_dropout else p.curvature_sigma
+        sigma_k = self._dropout_sigma if self.in_dropout else p.curvature_sigma
         q[K] = sigma_k**2 * abs(v) * dt
-        q[TH] = p.yaw_sigma**2 * dt
+        yaw_sigma, lateral_sigma = (p.dropout_yaw_sigma, p.dropout_lateral_sigma) if self.in_dropout else (
+            p.yaw_sigma, p.lateral_sigma)  # fmt: skip
+        q[TH] = yaw_sigma**2 * dt
         q[S] = p.wheel_sigma**2 * dt
         # Sideways model error: across the heading only.
-        lat = p.lateral_sigma**2 * dt
+        lat = lateral_sigma**2 * dt
         qm = np.diag(q)
         qm[X, X] += lat * s * s
         qm[Y, Y] += lat * c * c
@@ -149,24 +222,52 @@ class Ekf:
         self._flow_rejected = 0
         return self._update(innov, h, r)
 
-    def flow_lost(self) -> None:
-        """No flow this frame: the steering is held, and may wander only as a held steering wheel does."""
+    def flow_lost(self, held: tuple[float, float, float] | None = None) -> None:
+        """No flow this frame: the steering is held, and may wander only as a held steering wheel does.
+
+        held (κ, its variance, how fast it was changing), from a SteeringMemory, replaces the filter's own κ
+        as the dropout begins (that one follows every fit, the weakest last ones included) and sets how
+        far the held steering may wander.
+        """
+        if not self.in_dropout:
+            self._dropout_sigma = self.p.dropout_curvature_sigma
+            if held is not None:
+                k, var, rate = held
+                self.x[K] = k
+                self.P[K, :] = 0.0
+                self.P[:, K] = 0.0
+                self.P[K, K] = var
+                # A κ changing at rate κ' drifts κ'·L over L metres: as a random walk, σ = κ'·√L (L ≈ 0.5 m).
+                self._dropout_sigma = max(self._dropout_sigma, 0.7 * rate)
         self.in_dropout = True
 
     def flow_seen(self) -> None:
+        """The floor is seen again. What the steering was through the dropout is not known, and the first
+        fits of a returning floor are its weakest; left correlated, their κ would rewrite the heading carried
+        through the dropout (a random-walk κ "corrects" by half the change of κ times the length, which was
+        20° too much on an S-bend and 0.2° of noise on a straight). So κ starts afresh from the flow, and
+        the heading keeps its honest, larger variance."""
+        if self.in_dropout:
+            kk = self.P[K, K]
+            self.P[K, :] = 0.0
+            self.P[:, K] = 0.0
+            self.P[K, K] = kk
         self.in_dropout = False
 
     # -- encoder --------------------------------------------------------------------------------------------
-    def update_encoder(self, distance_m: float, age_s: float, t_s: float, floor_path_m: float | None = None) -> bool:
+    def update_encoder(self, distance_m: float, age_s: float, t_s: float, floor_path_m: float | None = None,
+                       wheel_speed: float = 0.0, speed_sigma: float = 0.0) -> bool:  # fmt: skip
         """The wheel's odometer distance, measured age_s before now; False when it is not believed (slip).
 
+        wheel_speed (± speed_sigma) is the wheel's own recent speed, which carries the reading forward to now.
         floor_path_m is the distance the flow alone says the robot has covered (None without flow): over a
         short window the two must agree, or the wheel is slipping or skidding.
         """
         p = self.p
-        r = np.array([[p.count_m**2 / 12.0]])
+        r = np.array([[p.count_m**2 / 12.0 + (speed_sigma * age_s) ** 2]])
+        distance_m = distance_m + wheel_speed * age_s  # where the wheel is now
         if not self._s_anchored:
-            self._anchor(distance_m, age_s, r)
+            self._anchor(distance_m, r)
             return True
         if floor_path_m is None:
             self._window.clear()  # no floor to compare with: believe the wheel
@@ -178,34 +279,34 @@ class Ekf:
             if t_s - t0 >= 0.5 * p.slip_window_s:
                 dw, df = distance_m - w0, floor_path_m - f0
                 if abs(dw - df) > p.slip_tol_m + p.slip_tol_frac * abs(df):
-                    return self._slipping(distance_m, age_s, t_s, r)
+                    return self._slipping(distance_m, t_s, r)
         h = np.zeros((1, N))
-        h[0, S], h[0, V] = 1.0, -age_s
-        innov = np.array([distance_m - (self.x[S] - self.x[V] * age_s)])
+        h[0, S] = 1.0
+        innov = np.array([distance_m - self.x[S]])
         nis = float(innov @ np.linalg.inv(h @ self.P @ h.T + r) @ innov)
         if nis > p.slip_gate:
-            return self._slipping(distance_m, age_s, t_s, r)
+            return self._slipping(distance_m, t_s, r)
         if self.slip:
             if t_s - self._last_slip_t <= p.slip_hold_s:
-                self._anchor(distance_m, age_s, r)  # still distrusted: follow the wheel's zero, not its word
+                self._anchor(distance_m, r)  # still distrusted: follow the wheel's zero, not its word
                 return False
             self.slip = False
-            self._anchor(distance_m, age_s, r)  # agreed long enough: start afresh from the wheel
+            self._anchor(distance_m, r)  # agreed long enough: start afresh from the wheel
             return True
         self._update(innov, h, r)
         return True
 
-    def _slipping(self, distance_m: float, age_s: float, t_s: float, r: np.ndarray) -> bool:
+    def _slipping(self, distance_m: float, t_s: float, r: np.ndarray) -> bool:
         # The wheel and the floor disagree: trust the floor, and take the wheel's new reading as its zero.
         if not self.slip:
             self.slip_events += 1
         self._last_slip_t = t_s
         self.slip = True
-        self._anchor(distance_m, age_s, r)
+        self._anchor(distance_m, r)
         return False
 
-    def _anchor(self, distance_m: float, age_s: float, r: np.ndarray) -> None:
-        self.x[S] = distance_m + self.x[V] * age_s
+    def _anchor(self, distance_m: float, r: np.ndarray) -> None:
+        self.x[S] = distance_m
         self.P[S, :] = 0.0
         self.P[:, S] = 0.0
         self.P[S, S] = float(r[0, 0])

@@ -15,10 +15,12 @@ import numpy as np
 
 from robotd import scale
 from robotd.flow import FlowEstimator, FlowStep, KeyframeParams, make_estimator
-from robotd.fusion import LAG_S, Ekf, FusionParams, K
+from robotd.fusion import LAG_S, Ekf, FusionParams, K, SteeringMemory
 from robotd.geometry import CameraModel
 from robotd.hardware.encoder import EncoderOdometer
 from robotd.scale import ScaleEstimator
+
+WHEEL_SPEED_WINDOW_S = 0.05  # the wheel's own speed, which carries its latest reading forward to the frame
 
 
 @dataclass(frozen=True)
@@ -68,12 +70,14 @@ class Odometry:
         self._ekf: Ekf | None = None
         self._odometer = EncoderOdometer(*self._counts)
         self._pending: deque[tuple[int, int]] = deque()
+        self._wheel_track: deque[tuple[int, float]] = deque()  # (t_ns, distance) over WHEEL_SPEED_WINDOW_S
         self._t_ns: int | None = None
         self._seed = (0.0, 0.0)
         self._floor_path = 0.0
         self._floor_path_scaled = 0.0
         self._last_flow_pose: tuple[float, float, float] | None = None
         self._scale = ScaleEstimator()
+        self._steering = SteeringMemory()
 
     @property
     def flow_scale(self) -> float:
@@ -107,7 +111,7 @@ class Odometry:
         if flow_ok:
             ekf.flow_seen()
         else:
-            ekf.flow_lost()
+            ekf.flow_lost(self._steering.held())
         if self._t_ns is not None:
             ekf.predict((t_ns - self._t_ns) * 1e-9)
         self._t_ns = t_ns
@@ -125,6 +129,8 @@ class Odometry:
             self._floor_path += step
             self._floor_path_scaled += step * gain  # increments: a new scale must not look like a slip
         self._last_flow_pose = f.pose if flow_ok else None
+        if flow_ok:
+            self._steering.add(self._floor_path, f.pose[2], f.quality)
         if flow_ok and f.quality >= scale.MIN_QUALITY and abs(ekf.x[K]) < scale.MAX_CURVATURE and not ekf.slip:
             self._scale.floor_seen(t_ns, self._floor_path)
         else:
@@ -142,11 +148,23 @@ class Odometry:
         """Feeds the samples old enough to be certain to have arrived; True if the wheel was believed."""
         horizon = t_ns - int(LAG_S * 1e9)
         last_t = None
+        track = self._wheel_track
         while self._pending and self._pending[0][0] <= horizon:
             t, pos = self._pending.popleft()
             self._odometer.update(pos)
             last_t = t
+            track.append((t, self._odometer.distance_m))
         if last_t is None:
             return False
-        self._scale.wheel_seen(last_t, self._odometer.distance_m)
-        return ekf.update_encoder(self._odometer.distance_m, (t_ns - last_t) * 1e-9, t_ns * 1e-9, floor_path_m)
+        while track[0][0] < last_t - int(WHEEL_SPEED_WINDOW_S * 1e9):
+            track.popleft()
+        distance = self._odometer.distance_m
+        span_s = (last_t - track[0][0]) * 1e-9
+        if span_s >= 0.5 * WHEEL_SPEED_WINDOW_S:
+            speed = (distance - track[0][1]) / span_s
+            # ± a count at each end of the window, and what an acceleration changes over half of it
+            speed_sigma = self._odometer.metres_per_count / span_s + ekf.p.accel_sigma * span_s / 2
+        else:  # too few samples yet (or a gap): the filter's own speed, loosely
+            speed, speed_sigma = float(ekf.x[3]), 0.5
+        self._scale.wheel_seen(last_t, distance)
+        return ekf.update_encoder(distance, (t_ns - last_t) * 1e-9, t_ns * 1e-9, floor_path_m, speed, speed_sigma)

@@ -8,7 +8,7 @@ import math
 import numpy as np
 import pytest
 
-from robotd.fusion import Ekf
+from robotd.fusion import Ekf, S, SteeringMemory, V
 from robotd.replay import replay
 from robotd.sim.floor import Band
 from robotd.sim.simulate import SimSpec, Slip, simulate
@@ -36,9 +36,9 @@ def replays(hard_drive, tmp_path_factory):
 def test_fused_replay_holds_where_flow_alone_cannot(replays):
     fused, flow, _, _ = replays
     assert fused["fusion"] and not flow["fusion"]
-    # On this drive the flow's own yaw drift (grass) leaves the fused end 0.7 % off; the benchmark in the
-    # README has the spread over more drives. The bound here is what this drive must keep meeting.
-    assert fused["end_err_pct"] < 1.0
+    # Issue 4's target is 0.5 % of the path on such a drive (this one ends 0.08 % off); the benchmark in the
+    # README has the spread over more drives.
+    assert fused["end_err_pct"] < 0.5
     assert flow["end_err_pct"] > 2 * fused["end_err_pct"]
 
 
@@ -81,9 +81,9 @@ def test_ekf_rejects_a_wheel_that_spins():
 
 def test_the_return_to_flow_corrects_the_heading_by_little(replays):
     _, _, est, _ = replays
-    # The first fits after the dropout say how far the held steering was off, and the filter corrects the
-    # heading it carried through by that much: a step under a degree (a yaw-rate model made it 4° once).
-    assert np.abs(np.diff(np.unwrap(est.yaw))).max() < math.radians(1.0)
+    # The heading carried through the dropout is not rewritten by the first fits of the returning floor
+    # (a yaw-rate model once stepped it by 4°, a random-walk steering by 0.2° of noise on a straight).
+    assert np.abs(np.diff(np.unwrap(est.yaw))).max() < math.radians(0.2)
 
 
 def test_a_robot_standing_still_on_a_blank_floor_keeps_its_heading():
@@ -128,3 +128,44 @@ def test_online_scale_finds_the_flow_scale_and_corrects_it(low_claimed_height, t
     assert off["flow_scale"] == pytest.approx(0.21 / 0.20, rel=0.005)  # estimated either way, reported
     assert on["flow_scale"] == pytest.approx(0.21 / 0.20, rel=0.005)
     assert on["end_err_pct"] < 0.5 * off["end_err_pct"]
+
+
+def test_a_wheel_that_rolled_further_never_slows_the_estimate():
+    # The reading is 20 ms old. Measured as s - v·age, a reading further along than predicted could be
+    # explained by a *slower* robot whenever v was less certain than s — as right after the flow, which
+    # pins the pose, is gated for a few weak fits: on a slip that drove v to -0.2 m/s at 0.3 m/s.
+    ekf = Ekf()
+    dt, v, age = 1 / 120, 0.3, 0.02
+    ekf.x[V] = v
+    for k in range(1, 120):  # a second seen by the flow, the wheel rolling true
+        ekf.flow_seen()
+        ekf.predict(dt)
+        ekf.update_flow((v * dt, 0.0, 0.0), np.diag([1e-10, 1e-10, 1e-8]))
+        ekf.clone()
+        ekf.update_encoder(v * (k * dt - age), age, k * dt, wheel_speed=v, speed_sigma=0.03)
+    for j in range(1, 4):  # no flow for three frames; the wheel creeps ahead by 2 mm a frame
+        ekf.predict(dt)
+        before = ekf.x.copy()
+        k = 119 + j
+        ekf.update_encoder(v * (k * dt - age) + 0.002 * j, age, k * dt, wheel_speed=v, speed_sigma=0.03)
+        assert ekf.x[S] > before[S]
+        assert ekf.x[V] > before[V]  # the old measurement took 0.1 m/s off at each
+
+
+def test_the_held_steering_is_the_recent_strong_fits_line_and_says_whether_it_was_changing():
+    rng = np.random.default_rng(3)
+    arc = SteeringMemory()
+    for i in range(200):  # 0.5 m of an arc of κ = 0.8 /m, heading noise 0.3 mrad
+        s = i * 0.0025
+        arc.add(s, 0.8 * s + rng.normal(0, 3e-4), 0.9)
+    arc.add(0.5025, 0.8 * 0.5025 + 0.01, 0.3)  # a weak last fit at the edge of the blank floor: not used
+    k, var, rate = arc.held()
+    assert k == pytest.approx(0.8, abs=0.01)
+    assert 0 < var < 0.01**2
+    assert rate == 0.0  # steady: hold it tightly
+    bend = SteeringMemory()
+    for i in range(200):  # κ growing at 4 /m²
+        s = i * 0.0025
+        bend.add(s, 2.0 * s * s + rng.normal(0, 3e-4), 0.9)
+    assert bend.held()[2] == pytest.approx(4.0, rel=0.1)  # changing: the held steering may wander
+    assert SteeringMemory().held() is None
