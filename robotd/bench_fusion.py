@@ -24,9 +24,14 @@ from robotd.sim.simulate import SimSpec, Slip, simulate
 from robotd.tum import Trajectory
 
 NEES_BAND = (0.216, 9.348)  # chi-square, 3 dof, 2.5 % and 97.5 %
+# The second six and four were added on 2026-12-12 (session 9), after the first ones' results had been seen and
+# before these had been run: drives of the same kinds on other held-out floors.
 HARD = [("straight-3m", "brick"), ("straight-5m", "moon"), ("s-curve", "camera"), ("there-and-back", "coffee"),
-        ("straight-3m", "astronaut"), ("s-curve", "rocket")]  # fmt: skip
-CLEAN = [("straight-3m", "moon"), ("circle", "rocket"), ("s-curve", "brick"), ("square", "hubble_deep_field")]
+        ("straight-3m", "astronaut"), ("s-curve", "rocket"),
+        ("straight-3m", "rocket"), ("straight-5m", "camera"), ("there-and-back", "hubble_deep_field"),
+        ("s-curve", "moon"), ("straight-5m", "coffee"), ("there-and-back", "astronaut")]  # fmt: skip
+CLEAN = [("straight-3m", "moon"), ("circle", "rocket"), ("s-curve", "brick"), ("square", "hubble_deep_field"),
+         ("there-and-back", "brick"), ("straight-5m", "astronaut"), ("circle", "coffee"), ("square", "camera")]
 # Online scale: clean drives whose recording claims 0.20 m while the camera sat higher or lower.
 MISCALIBRATED = [("straight-3m", "brick", 0.21), ("square", "moon", 0.19), ("there-and-back", "camera", 0.21)]
 
@@ -43,7 +48,7 @@ def _run(rec_path: Path, fusion: bool, online_scale: bool = False) -> tuple[dict
     rec = recording.load(rec_path)
     _, odo, steps = run_odometry(rec, fusion=fusion, online_scale=online_scale)
     ref = relative_to_start(truth_at(rec.truth, rec.t_ns))
-    xy, yaw, inside, counted = np.empty((len(rec), 2)), np.empty(len(rec)), 0, 0
+    xy, yaw, inside, counted, nees_sum = np.empty((len(rec), 2)), np.empty(len(rec)), 0, 0, 0.0
     for i, p, _ in steps:
         xy[i], yaw[i] = (p.x_m, p.y_m), p.yaw_rad
         if fusion and i > 10:
@@ -54,9 +59,11 @@ def _run(rec_path: Path, fusion: bool, online_scale: bool = False) -> tuple[dict
                 continue
             counted += 1
             inside += NEES_BAND[0] <= nees <= NEES_BAND[1]
+            nees_sum += nees
     res = compare(Trajectory(rec.t_ns, xy, yaw), rec.truth)
     res["slip_events"] = odo.slip_events
     res["flow_scale"] = odo.flow_scale
+    res["nees_steps"], res["nees_inside"], res["nees_sum"] = counted, inside, nees_sum
     return res, (inside / counted if counted else float("nan"))
 
 
@@ -69,7 +76,8 @@ def _case(args: tuple[str, str, int, bool, Path]) -> dict:
     flow, _ = _run(out, False)
     return {"drive": out.name, "hard": hard, "fused_pct": fused["end_err_pct"], "flow_pct": flow["end_err_pct"],
             "fused_yaw": fused["yaw_err_deg"], "flow_yaw": flow["yaw_err_deg"], "slips": fused["slip_events"],
-            "nees_in_band": round(share, 3)}  # fmt: skip
+            "nees_in_band": round(share, 3), "nees_steps": fused["nees_steps"], "nees_inside": fused["nees_inside"],
+            "nees_sum": fused["nees_sum"]}  # fmt: skip
 
 
 def _scale_case(args: tuple[str, str, int, float, Path]) -> dict:
@@ -104,11 +112,17 @@ def main(workdir: Path) -> str:
                      f" {r['slips']} | {100 * r['nees_in_band']:.0f} % |")  # fmt: skip
     hard = [r for r in rows if r["hard"]]
     clean = [r for r in rows if not r["hard"]]
+    steady = [r for r in hard if "s-curve" not in r["drive"]]
+    steps = sum(r["nees_steps"] for r in rows)
     lines += ["", f"Hard drives: fused median {statistics.median(r['fused_pct'] for r in hard):.3f} %, worst "
               f"{max(r['fused_pct'] for r in hard):.3f} %; flow alone median "
-              f"{statistics.median(r['flow_pct'] for r in hard):.3f} %. Clean drives: fused ≤ flow alone on "
+              f"{statistics.median(r['flow_pct'] for r in hard):.3f} %; fused ≤ 0.5 % on "
+              f"{sum(r['fused_pct'] <= 0.5 for r in hard)} of {len(hard)} ({sum(r['fused_pct'] <= 0.5 for r in steady)}"
+              f" of the {len(steady)} that are not S-curves). Clean drives: fused ≤ flow alone on "
               f"{sum(r['fused_pct'] <= r['flow_pct'] for r in clean)} of {len(clean)}. NEES inside its band on "
-              f"{100 * statistics.mean(r['nees_in_band'] for r in rows):.0f} % of steps on average."]  # fmt: skip
+              f"{100 * sum(r['nees_inside'] for r in rows) / steps:.1f} % of all {steps} steps of all drives "
+              f"(average NEES {sum(r['nees_sum'] for r in rows) / steps:.2f}; 3 is consistent); on ≥ 90 % of steps "
+              f"in {sum(r['nees_in_band'] >= 0.9 for r in rows)} of {len(rows)} drives."]  # fmt: skip
     jobs = [(s, t, 500 + i, h, workdir) for i, (s, t, h) in enumerate(MISCALIBRATED)]
     with ProcessPoolExecutor(2) as pool:
         scale_rows = list(pool.map(_scale_case, jobs))

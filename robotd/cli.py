@@ -38,7 +38,7 @@ def _output(path: str | None) -> Path | None:
 def cmd_replay(args: argparse.Namespace) -> int:
     from robotd.replay import replay
 
-    params = None
+    params = fusion_params = None
     estimator = args.estimator
     online_scale = args.online_scale
     if args.config is not None:
@@ -46,11 +46,13 @@ def cmd_replay(args: argparse.Namespace) -> int:
 
         cfg = load(args.config)
         params = cfg.estimator.keyframe.params()
+        fusion_params = cfg.estimator.fusion.params()
         estimator = estimator or cfg.estimator.name
         online_scale = online_scale or cfg.estimator.online_scale
     out = _output(args.out)
     summary = replay(Path(args.recording), out, estimator=estimator or "keyframe", params=params,
-                     fusion=not args.no_fusion, online_scale=online_scale, progress=_progress("frame"))  # fmt: skip
+                     fusion=not args.no_fusion, online_scale=online_scale, fusion_params=fusion_params,
+                     progress=_progress("frame"))  # fmt: skip
     print(json.dumps(summary))
     return EXIT_OK
 

@@ -10,6 +10,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_valida
 
 from robotd.errors import ConfigError
 from robotd.flow.keyframe import KeyframeParams
+from robotd.fusion import FusionParams
 
 
 class _Strict(BaseModel):
@@ -42,9 +43,28 @@ class KeyframeSection(_Strict):
         return KeyframeParams(**self.model_dump())
 
 
+class FusionSection(_Strict):
+    """The wheel fusion's noise model (robotd/fusion.py); the defaults are what the README's benchmarks measured,
+    on simulated drives whose wheel rolls true except where it slips. Measure your own robot's."""
+
+    wheel_sigma: float = Field(FusionParams.wheel_sigma, gt=0)
+    accel_sigma: float = Field(FusionParams.accel_sigma, gt=0)
+    curvature_sigma: float = Field(FusionParams.curvature_sigma, gt=0)
+    dropout_curvature_sigma: float = Field(FusionParams.dropout_curvature_sigma, gt=0)
+    min_flow_quality: float = Field(FusionParams.min_flow_quality, ge=0, le=1)
+    slip_window_s: float = Field(FusionParams.slip_window_s, gt=0)
+    slip_tol_m: float = Field(FusionParams.slip_tol_m, ge=0)
+    slip_tol_frac: float = Field(FusionParams.slip_tol_frac, ge=0)
+    slip_hold_s: float = Field(FusionParams.slip_hold_s, ge=0)
+
+    def params(self) -> FusionParams:
+        return FusionParams(**self.model_dump())
+
+
 class EstimatorSection(_Strict):
     name: Literal["keyframe", "ksigma", "baseline"] = "keyframe"
     keyframe: KeyframeSection = KeyframeSection()
+    fusion: FusionSection = FusionSection()
     # Multiply the flow's distances by the wheel's view of their scale (robotd/scale.py). Off until shown to
     # help: it is always estimated and reported in health as flow_scale.
     online_scale: bool = False

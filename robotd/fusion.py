@@ -8,8 +8,10 @@ steering (κ) is what persists through a dropout, not the yaw rate. κ changes a
 driven.
 
 - Flow: each frame's motion since its keyframe is a measurement of between(clone, pose), with the
-  estimator's covariance. Because it is measured against the clone, the keyframe-anchored flow keeps its
-  property that error grows per keyframe, not per frame; a new keyframe re-clones the pose.
+  estimator's covariance plus what a fit cannot see (a small share of the keyframe's travel). Because it is
+  measured against the clone, the keyframe-anchored flow keeps its property that error grows per keyframe,
+  not per frame; a new keyframe re-clones the pose. While the floor is seen the chassis model is kept loose,
+  so the flow, not the model, says where the robot is.
 - Encoder: the odometer distance at the latest sample time t_e, carried forward to now at the wheel's own
   speed, is a measurement of s, with the quantisation of the ACE-128 (1.42 mm a count: σ = 1.42/√12 mm) and
   the uncertainty of that extrapolation. (Measuring s - v·(t - t_e) instead lets the filter explain a wheel
@@ -21,8 +23,11 @@ driven.
   the floor moved. The sample is rejected, the pose is flagged `slip`, and s is re-anchored to the wheel, so
   the slip does not pull the estimate; the flag holds while the wheel keeps disagreeing.
 - Flow dropout (featureless floor, quality under a threshold): no flow update; the encoder's distance and the
-  last yaw rate carry the pose on with growing covariance. When the flow returns it starts a new keyframe,
-  which is cloned from the fused pose: no jump.
+  held steering carry the pose on with growing covariance. The steering held is the line through heading
+  against distance over the last stretch of strong fits (SteeringMemory), unless the filter's own κ shows it
+  has just changed; it may wander a little, or as fast as it was changing. When the flow returns it starts
+  a new keyframe, cloned from the fused pose, and κ starts afresh: no jump, and the heading carried through
+  keeps its (larger) variance rather than being rewritten from the first fits.
 """
 
 from __future__ import annotations
@@ -43,7 +48,7 @@ LAG_S = 0.02  # encoder samples are used once they are this old (see the module 
 @dataclass(frozen=True)
 class FusionParams:
     accel_sigma: float = 1.0  # m/s², forward acceleration as process noise
-    curvature_sigma: float = 0.5  # 1/m per √m driven: how fast the steering may change while the flow sees it
+    curvature_sigma: float = 2.0  # 1/m per √m driven: how fast the steering may change while the flow sees it
     # ... and while it does not: the steering is held. At least this loosely; more when it was changing.
     dropout_curvature_sigma: float = 0.005
     # The chassis model's errors (tyre scrub sideways, heading). While the floor is seen they are set well above
@@ -67,6 +72,8 @@ class FusionParams:
     flow_gate_below_quality: float = 0.6  # a strong fit is the floor's word; the wheel is what gets gated
     flow_gate_patience: int = 5  # after this many rejections in a row the flow is believed again
     flow_cov_floor_m: float = 2e-6  # the smallest per-axis flow standard deviation believed
+    flow_scale_sigma: float = 0.001  # the flow's unmodelled error: this share of each keyframe's travel...
+    flow_yaw_sigma_per_m: float = 0.005  # ...and this many radians per metre of it
 
 
 class SteeringMemory:
@@ -212,7 +219,12 @@ class Ekf:
         h[2, TH], h[2, THK] = 1.0, -1.0
         innov = np.array([rel[0] - pred[0], rel[1] - pred[1], wrap_angle(rel[2] - pred[2])])
         floor = self.p.flow_cov_floor_m**2
-        r = np.array(cov, dtype=np.float64) + np.diag([floor, floor, (floor / 0.05**2)])
+        # The fit's covariance counts its random error only; what it cannot see (a template warped by perspective,
+        # the flat field's remainder, rolling shutter) grows with the keyframe's travel.
+        travel2 = rel[0] ** 2 + rel[1] ** 2
+        xy = floor + self.p.flow_scale_sigma**2 * travel2
+        yaw = floor / 0.05**2 + self.p.flow_yaw_sigma_per_m**2 * travel2
+        r = np.array(cov, dtype=np.float64) + np.diag([xy, xy, yaw])
         nis = float(innov @ np.linalg.solve(h @ self.P @ h.T + r, innov))
         weak = quality < self.p.flow_gate_below_quality
         if weak and nis > self.p.flow_gate and self._flow_rejected < self.p.flow_gate_patience:
@@ -233,10 +245,13 @@ class Ekf:
             self._dropout_sigma = self.p.dropout_curvature_sigma
             if held is not None:
                 k, var, rate = held
-                self.x[K] = k
-                self.P[K, :] = 0.0
-                self.P[:, K] = 0.0
-                self.P[K, K] = var
+                # When the two disagree beyond their uncertainty the steering has just changed (a turn begins)
+                # and the line over the window lags it: the filter's own κ is the better guess then.
+                if (k - self.x[K]) ** 2 <= 9.0 * (self.P[K, K] + var):
+                    self.x[K] = k
+                    self.P[K, :] = 0.0
+                    self.P[:, K] = 0.0
+                    self.P[K, K] = var
                 # A κ changing at rate κ' drifts κ'·L over L metres: as a random walk, σ = κ'·√L (L ≈ 0.5 m).
                 self._dropout_sigma = max(self._dropout_sigma, 0.7 * rate)
         self.in_dropout = True

@@ -9,7 +9,7 @@ from __future__ import annotations
 import math
 from collections import deque
 from collections.abc import Iterable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -78,6 +78,7 @@ class Odometry:
         self._last_flow_pose: tuple[float, float, float] | None = None
         self._scale = ScaleEstimator()
         self._steering = SteeringMemory()
+        self._travel = 0.0  # signed distance by the filter's speed, for the steering memory
 
     @property
     def flow_scale(self) -> float:
@@ -103,7 +104,7 @@ class Odometry:
             x, y, yaw = f.pose
             return OdometryPose(t_ns, x, y, yaw, f.velocity[0], f.velocity[2], f.cov, f.quality, "flow", f)
         if self._ekf is None:
-            self._ekf = Ekf(self._fusion_params or FusionParams(count_m=self._odometer.metres_per_count))
+            self._ekf = Ekf(replace(self._fusion_params or FusionParams(), count_m=self._odometer.metres_per_count))
             self._ekf.seed(*self._seed)
         ekf = self._ekf
         flow_ok = f.valid and f.rel_cov is not None and f.quality >= ekf.p.min_flow_quality
@@ -112,8 +113,8 @@ class Odometry:
             ekf.flow_seen()
         else:
             ekf.flow_lost(self._steering.held())
-        if self._t_ns is not None:
-            ekf.predict((t_ns - self._t_ns) * 1e-9)
+        dt = (t_ns - self._t_ns) * 1e-9 if self._t_ns is not None else 0.0
+        ekf.predict(dt)
         self._t_ns = t_ns
         gain = self._scale.scale if self.online_scale else 1.0
         if flow_ok:
@@ -129,8 +130,10 @@ class Odometry:
             self._floor_path += step
             self._floor_path_scaled += step * gain  # increments: a new scale must not look like a slip
         self._last_flow_pose = f.pose if flow_ok else None
+        self._travel += float(ekf.x[3]) * dt
         if flow_ok:
-            self._steering.add(self._floor_path, f.pose[2], f.quality)
+            # The fused heading and distance, not the flow's own: those would put a dropout's guess into the line.
+            self._steering.add(self._travel, ekf.pose[2], f.quality)
         if flow_ok and f.quality >= scale.MIN_QUALITY and abs(ekf.x[K]) < scale.MAX_CURVATURE and not ekf.slip:
             self._scale.floor_seen(t_ns, self._floor_path)
         else:
@@ -162,8 +165,9 @@ class Odometry:
         span_s = (last_t - track[0][0]) * 1e-9
         if span_s >= 0.5 * WHEEL_SPEED_WINDOW_S:
             speed = (distance - track[0][1]) / span_s
-            # ± a count at each end of the window, and what an acceleration changes over half of it
-            speed_sigma = self._odometer.metres_per_count / span_s + ekf.p.accel_sigma * span_s / 2
+            # A count's quantisation at each end of the window (σ of the difference: a count / √6), and what
+            # the speed may have changed since the window's middle.
+            speed_sigma = self._odometer.metres_per_count / (span_s * math.sqrt(6)) + ekf.p.accel_sigma * span_s / 4
         else:  # too few samples yet (or a gap): the filter's own speed, loosely
             speed, speed_sigma = float(ekf.x[3]), 0.5
         self._scale.wheel_seen(last_t, distance)

@@ -12,12 +12,13 @@ import numpy as np
 from robotd import recording
 from robotd.evaluate import compare
 from robotd.flow import KeyframeParams
+from robotd.fusion import FusionParams
 from robotd.odometry import Odometry, OdometryPose
 from robotd.tum import Trajectory, TumWriter
 
 
 def run_odometry(rec: recording.Recording, *, estimator: str = "keyframe", params: KeyframeParams | None = None,
-                 fusion: bool = True, online_scale: bool = False,
+                 fusion: bool = True, online_scale: bool = False, fusion_params: FusionParams | None = None,
                  ) -> tuple[bool, Odometry, Iterator[tuple[int, OdometryPose, float]]]:  # fmt: skip
     """The Odometry object over a recording's frames in order, as replay and export-mcap drive it.
 
@@ -29,7 +30,8 @@ def run_odometry(rec: recording.Recording, *, estimator: str = "keyframe", param
     if rec.encoder is not None:
         info = rec.encoder.info
         enc_kw = {"counts_per_rev": info.counts_per_rev, "wheel_diameter_m": info.wheel_diameter_m}
-    odo = Odometry(rec.camera, estimator=estimator, params=params, fusion=fused, online_scale=online_scale, **enc_kw)
+    odo = Odometry(rec.camera, estimator=estimator, params=params, fusion=fused, online_scale=online_scale,
+                   fusion_params=fusion_params, **enc_kw)  # fmt: skip
 
     def steps() -> Iterator[tuple[int, OdometryPose, float]]:
         wheel = rec.wheel_by_frame()
@@ -53,6 +55,7 @@ def replay(
     params: KeyframeParams | None = None,
     fusion: bool = True,
     online_scale: bool = False,
+    fusion_params: FusionParams | None = None,
     progress: Callable[[int, int], None] | None = None,
 ) -> dict:
     """Runs the odometry over a recording, writes one pose per frame to `out`, returns the summary.
@@ -60,7 +63,7 @@ def replay(
     Fused with the wheel when the recording has an encoder and fusion is on; flow alone otherwise."""
     rec = recording.load(rec_path)
     fused, odo, steps = run_odometry(rec, estimator=estimator, params=params, fusion=fusion,
-                                     online_scale=online_scale)
+                                     online_scale=online_scale, fusion_params=fusion_params)
     n = len(rec)
     xy = np.empty((n, 2))
     yaw = np.empty(n)

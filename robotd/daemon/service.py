@@ -316,7 +316,8 @@ class Service:
                           self.cfg.estimator.keyframe.params(), fusion=self._has_encoder,
                           initial_velocity=self._last_velocity, counts_per_rev=e.counts_per_rev,
                           wheel_diameter_m=e.wheel_diameter_m,
-                          online_scale=self.cfg.estimator.online_scale)  # fmt: skip
+                          online_scale=self.cfg.estimator.online_scale,
+                          fusion_params=self.cfg.estimator.fusion.params())  # fmt: skip
         worker = WorkerProcess(spec)
         with self._worker_lock:
             self._worker = worker

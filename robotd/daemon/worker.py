@@ -15,6 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from robotd.flow import KeyframeParams
+from robotd.fusion import FusionParams
 from robotd.geometry import CameraModel
 
 RESULT_POSE = 0
@@ -34,6 +35,7 @@ class WorkerSpec:
     counts_per_rev: int = 128
     wheel_diameter_m: float = 0.058
     online_scale: bool = False
+    fusion_params: FusionParams | None = None
 
 
 def worker_main(spec: WorkerSpec, frames, results) -> None:
@@ -49,7 +51,7 @@ def worker_main(spec: WorkerSpec, frames, results) -> None:
     ring = FrameRing(spec.ring_name, spec.slots, cam.height, cam.width, create=False)
     odo = Odometry(cam, estimator=spec.estimator, params=spec.params, fusion=spec.fusion,
                    counts_per_rev=spec.counts_per_rev, wheel_diameter_m=spec.wheel_diameter_m,
-                   online_scale=spec.online_scale)  # fmt: skip
+                   online_scale=spec.online_scale, fusion_params=spec.fusion_params)  # fmt: skip
     odo.seed_velocity(*spec.initial_velocity)
     buf = np.empty((cam.height, cam.width), np.uint8)
     wheel: list[tuple[int, int]] = []  # samples of dropped frames are kept for the next one
