@@ -8,7 +8,7 @@ import math
 import numpy as np
 import pytest
 
-from robotd.fusion import Ekf, S, SteeringMemory, V
+from robotd.fusion import Ekf, K, S, SteeringMemory, V
 from robotd.replay import replay
 from robotd.sim.floor import Band
 from robotd.sim.simulate import SimSpec, Slip, simulate
@@ -169,3 +169,17 @@ def test_the_held_steering_is_the_recent_strong_fits_line_and_says_whether_it_wa
         bend.add(s, 2.0 * s * s + rng.normal(0, 3e-4), 0.9)
     assert bend.held()[2] == pytest.approx(4.0, rel=0.1)  # changing: the held steering may wander
     assert SteeringMemory().held() is None
+
+
+def test_a_dropout_holds_the_memory_unless_a_turn_has_just_begun():
+    straight = SteeringMemory()
+    for i in range(120):  # 0.3 m straight ahead
+        straight.add(i * 0.0025, 0.0, 0.9)
+    ekf = Ekf()
+    ekf.x[V], ekf.x[K], ekf.P[K, K] = 0.25, 0.03, 0.05**2  # the last weak fits jolted κ, within its σ
+    ekf.flow_lost(straight.held())
+    assert ekf.x[K] == pytest.approx(0.0, abs=1e-6)  # the steady line wins
+    ekf = Ekf()
+    ekf.x[V], ekf.x[K], ekf.P[K, K] = 0.25, 2.4, 0.08**2  # the fits say a turn began 2 cm ago
+    ekf.flow_lost(straight.held())
+    assert ekf.x[K] == pytest.approx(2.4)  # the line over the window lags it: the filter's κ is kept
