@@ -44,6 +44,15 @@ def _spec(scenario: str, texture: str, seed: int, hard: bool) -> SimSpec:
     return spec.with_all_effects()
 
 
+def pose_nees(p, ref: Trajectory, i: int) -> float | None:
+    """The pose's error against truth, normalised by its published covariance (None where that is singular)."""
+    e = np.array([p.x_m - ref.xy[i, 0], p.y_m - ref.xy[i, 1], wrap_angle(p.yaw_rad - ref.yaw[i])])
+    try:
+        return float(e @ np.linalg.solve(p.cov, e))
+    except np.linalg.LinAlgError:
+        return None
+
+
 def _run(rec_path: Path, fusion: bool, online_scale: bool = False) -> tuple[dict, float]:
     rec = recording.load(rec_path)
     _, odo, steps = run_odometry(rec, fusion=fusion, online_scale=online_scale)
@@ -51,12 +60,8 @@ def _run(rec_path: Path, fusion: bool, online_scale: bool = False) -> tuple[dict
     xy, yaw, inside, counted, nees_sum = np.empty((len(rec), 2)), np.empty(len(rec)), 0, 0, 0.0
     for i, p, _ in steps:
         xy[i], yaw[i] = (p.x_m, p.y_m), p.yaw_rad
-        if fusion and i > 10:
-            e = np.array([p.x_m - ref.xy[i, 0], p.y_m - ref.xy[i, 1], wrap_angle(p.yaw_rad - ref.yaw[i])])
-            try:
-                nees = float(e @ np.linalg.solve(p.cov, e))
-            except np.linalg.LinAlgError:
-                continue
+        nees = pose_nees(p, ref, i) if fusion and i > 10 else None
+        if nees is not None:
             counted += 1
             inside += NEES_BAND[0] <= nees <= NEES_BAND[1]
             nees_sum += nees

@@ -71,6 +71,7 @@ class FusionParams:
     flow_gate: float = 16.3  # chi-square, three degrees of freedom: 99.9 %; applied to weak fits only
     flow_gate_below_quality: float = 0.6  # a strong fit is the floor's word; the wheel is what gets gated
     flow_gate_patience: int = 5  # after this many rejections in a row the flow is believed again
+    reanchor_yaw_sigma: float = math.radians(2.0)  # a dropout that leaves the heading less sure than this re-anchors
     flow_cov_floor_m: float = 2e-6  # the smallest per-axis flow standard deviation believed
     flow_scale_sigma: float = 0.001  # the flow's unmodelled error: this share of each keyframe's travel...
     flow_yaw_sigma_per_m: float = 0.005  # ...and this many radians per metre of it
@@ -152,6 +153,8 @@ class Ekf:
         self._last_slip_t = -1e18
         self.in_dropout = False
         self._dropout_sigma = self.p.dropout_curvature_sigma
+        self.anchor: tuple[float, float, float] = (0.0, 0.0, 0.0)
+        self.anchor_cov: np.ndarray | None = None
 
     # -- model ----------------------------------------------------------------------------------------------
     def predict(self, dt: float) -> None:
@@ -267,7 +270,26 @@ class Ekf:
             self.P[K, :] = 0.0
             self.P[:, K] = 0.0
             self.P[K, K] = kk
+            if self.P[TH, TH] > self.p.reanchor_yaw_sigma**2:
+                self._reanchor()
         self.in_dropout = False
+
+    def _reanchor(self) -> None:
+        """Moves the pose's uncertainty into the anchor: the filter goes on from here as if this pose were
+        exact, and the published covariance composes the anchor's with the filter's.
+
+        Nothing the robot measures from now on (flow against its own keyframes, the wheel's distance) can tell
+        where the dropout really left it; but an EKF linearised about a heading known to ±40° believes it can —
+        on S-bends the first fits after the floor came back swung the heading by 12° and cut its σ from 44° to
+        9°. With the uncertainty set aside the filter stays linear, and nothing is forgotten: it is published.
+        """
+        self.anchor_cov = self.pose_cov
+        self.anchor = self.pose
+        pose = [X, Y, TH, XK, YK, THK]
+        rest = [i for i in range(N) if i not in pose]
+        kept = self.P[np.ix_(rest, rest)].copy()
+        self.P[:] = 0.0
+        self.P[np.ix_(rest, rest)] = kept
 
     # -- encoder --------------------------------------------------------------------------------------------
     def update_encoder(self, distance_m: float, age_s: float, t_s: float, floor_path_m: float | None = None,
@@ -342,4 +364,10 @@ class Ekf:
 
     @property
     def pose_cov(self) -> np.ndarray:
-        return self.P[X:TH + 1, X:TH + 1].copy()
+        """The pose's covariance: the filter's, and the anchor's (set aside at a re-anchor) carried to here."""
+        cov = self.P[X:TH + 1, X:TH + 1].copy()
+        if self.anchor_cov is not None:
+            ax, ay, _ = self.anchor
+            j = np.array([[1.0, 0.0, -(self.x[Y] - ay)], [0.0, 1.0, self.x[X] - ax], [0.0, 0.0, 1.0]])
+            cov += j @ self.anchor_cov @ j.T
+        return cov

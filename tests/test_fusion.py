@@ -183,3 +183,39 @@ def test_a_dropout_holds_the_memory_unless_a_turn_has_just_begun():
     ekf.x[V], ekf.x[K], ekf.P[K, K] = 0.25, 2.4, 0.08**2  # the fits say a turn began 2 cm ago
     ekf.flow_lost(straight.held())
     assert ekf.x[K] == pytest.approx(2.4)  # the line over the window lags it: the filter's κ is kept
+
+
+@pytest.fixture(scope="module")
+def s_bend_drive(tmp_path_factory):
+    """The steering reverses on a 0.6 m featureless stretch: where the dropout left the robot is not knowable."""
+    out = tmp_path_factory.mktemp("s-bend") / "rec"
+    spec = SimSpec("s-curve", textures=("gravel",), seed=44, featureless=(Band(1.0, 1.6),),
+                   slips=(Slip(1.8, 2.2, 0.12),)).with_all_effects()  # fmt: skip
+    simulate(out, spec)
+    return out
+
+
+def test_the_returning_floor_does_not_talk_the_heading_variance_down(s_bend_drive):
+    from robotd import recording
+    from robotd.bench_fusion import NEES_BAND, pose_nees
+    from robotd.evaluate import relative_to_start, truth_at
+    from robotd.replay import run_odometry
+
+    rec = recording.load(s_bend_drive)
+    _, _, steps = run_odometry(rec)
+    ref = relative_to_start(truth_at(rec.truth, rec.t_ns))
+    yaw_sd, blank, inside = [], [], []
+    for i, p, _ in steps:
+        yaw_sd.append(math.sqrt(p.cov[2, 2]))
+        blank.append(p.source == "encoder")
+        if i > 10:  # the start is exact: its covariance is singular
+            inside.append(NEES_BAND[0] <= pose_nees(p, ref, i) <= NEES_BAND[1])
+    blank_runs = np.flatnonzero(np.diff(np.r_[0, np.array(blank, int), 0]))
+    runs = zip(blank_runs[::2], blank_runs[1::2], strict=True)
+    start, end = max(runs, key=lambda r: r[1] - r[0])  # the featureless stretch
+    assert end - start > 60
+    # Relative measurements (flow against its keyframes, the wheel's distance) cannot say where the dropout
+    # left the robot; an EKF linearised about so uncertain a heading believed they could (43° cut to 9°).
+    assert min(yaw_sd[end:]) >= 0.95 * yaw_sd[end - 1]
+    assert yaw_sd[end - 1] > math.radians(5)
+    assert np.mean(inside) >= 0.9  # issue 4's consistency target, on this drive
