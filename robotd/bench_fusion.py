@@ -124,7 +124,10 @@ def main(workdir: Path) -> str:
               f"{statistics.median(r['flow_pct'] for r in hard):.3f} %; fused ≤ 0.5 % on "
               f"{sum(r['fused_pct'] <= 0.5 for r in hard)} of {len(hard)} ({sum(r['fused_pct'] <= 0.5 for r in steady)}"
               f" of the {len(steady)} that are not S-curves). Clean drives: fused ≤ flow alone on "
-              f"{sum(r['fused_pct'] <= r['flow_pct'] for r in clean)} of {len(clean)}. NEES inside its band on "
+              f"{sum(r['fused_pct'] <= r['flow_pct'] for r in clean)} of {len(clean)} (mean "
+              f"{statistics.mean(r['fused_pct'] for r in clean):.4f} % against "
+              f"{statistics.mean(r['flow_pct'] for r in clean):.4f} %, worst difference "
+              f"{max(r['fused_pct'] - r['flow_pct'] for r in clean):+.4f} points). NEES inside its band on "
               f"{100 * sum(r['nees_inside'] for r in rows) / steps:.1f} % of all {steps} steps of all drives "
               f"(average NEES {sum(r['nees_sum'] for r in rows) / steps:.2f}; 3 is consistent); on ≥ 90 % of steps "
               f"in {sum(r['nees_in_band'] >= 0.9 for r in rows)} of {len(rows)} drives."]  # fmt: skip

@@ -27,7 +27,10 @@ driven.
   against distance over the last stretch of strong fits (SteeringMemory), unless the filter's own κ shows it
   has just changed; it may wander a little, or as fast as it was changing. When the flow returns it starts
   a new keyframe, cloned from the fused pose, and κ starts afresh: no jump, and the heading carried through
-  keeps its (larger) variance rather than being rewritten from the first fits.
+  keeps its (larger) variance rather than being rewritten from the first fits. A dropout that left the
+  heading less sure than a couple of degrees re-anchors: that uncertainty is set aside (relative
+  measurements cannot reduce it, though an EKF linearised about so loose a heading believes they can) and
+  the published covariance composes it with the filter's.
 """
 
 from __future__ import annotations
