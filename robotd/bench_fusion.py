@@ -36,7 +36,8 @@ CLEAN = [("straight-3m", "moon"), ("circle", "rocket"), ("s-curve", "brick"), ("
 MISCALIBRATED = [("straight-3m", "brick", 0.21), ("square", "moon", 0.19), ("there-and-back", "camera", 0.21)]
 
 
-def _spec(scenario: str, texture: str, seed: int, hard: bool) -> SimSpec:
+def drive_spec(scenario: str, texture: str, seed: int, hard: bool) -> SimSpec:
+    """A drive of the fusion bench: hard ones have a featureless stretch at x = 1.0…1.6 m and a 12 cm slip."""
     spec = SimSpec(scenario, textures=(texture,), seed=seed)
     if hard:
         spec = SimSpec(scenario, textures=(texture,), seed=seed, featureless=(Band(1.0, 1.6),),
@@ -76,7 +77,7 @@ def _case(args: tuple[str, str, int, bool, Path]) -> dict:
     scenario, texture, seed, hard, root = args
     out = root / f"{'hard' if hard else 'clean'}_{scenario}_{texture}_{seed}"
     if not (out / "truth.tum").exists():
-        simulate(out, _spec(scenario, texture, seed, hard))
+        simulate(out, drive_spec(scenario, texture, seed, hard))
     fused, share = _run(out, True)
     flow, _ = _run(out, False)
     return {"drive": out.name, "hard": hard, "fused_pct": fused["end_err_pct"], "flow_pct": flow["end_err_pct"],

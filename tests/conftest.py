@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import socket
 from pathlib import Path
 
 import cv2
@@ -28,3 +29,13 @@ def short_drive(tmp_path_factory: pytest.TempPathFactory) -> Path:
 def circle_drive(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """The paper's hard case, a 0.4 m circle, twice as fast, every effect on."""
     return _rendered(tmp_path_factory, "circle", SimSpec("circle", textures=("moon",), seed=6, speed_scale=2.0))
+
+
+@pytest.fixture
+def notify_socket(tmp_path: Path):
+    """systemd's end of sd_notify: (path for NOTIFY_SOCKET, the bound datagram socket)."""
+    path = str(tmp_path / "notify.sock")
+    server = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    server.bind(path)
+    yield path, server
+    server.close()

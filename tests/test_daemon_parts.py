@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-import socket
 
 import numpy as np
 
@@ -25,17 +24,14 @@ def test_ring_round_trip_and_overwritten_frames_are_detected():
         assert reader.read(2, out) is None
 
 
-def test_notifier_speaks_the_sd_notify_protocol(tmp_path):
-    path = str(tmp_path / "notify.sock")
-    server = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
-    server.bind(path)
+def test_notifier_speaks_the_sd_notify_protocol(notify_socket):
+    path, server = notify_socket
     server.settimeout(2)
     n = Notifier({"NOTIFY_SOCKET": path, "WATCHDOG_USEC": "2000000"})
     assert n.enabled and n.watchdog_s == 2.0
     n.send("READY=1")
     assert server.recv(64) == b"READY=1"
     n.close()
-    server.close()
     assert not Notifier({}).enabled
 
 
@@ -105,13 +101,11 @@ def test_the_led_is_driven_off_before_anything_else_at_start(short_drive, monkey
     assert pin.state == 0.0
 
 
-def test_the_watchdog_stops_when_the_event_loop_is_blocked(short_drive, tmp_path):
+def test_the_watchdog_stops_when_the_event_loop_is_blocked(short_drive, notify_socket):
     import threading
     import time
 
-    path = str(tmp_path / "notify.sock")
-    server = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
-    server.bind(path)
+    path, server = notify_socket
     server.settimeout(0.2)
     pings: list[float] = []
     done = threading.Event()
@@ -146,7 +140,6 @@ def test_the_watchdog_stops_when_the_event_loop_is_blocked(short_drive, tmp_path
         done.set()
         for t in threads:
             t.join(timeout=5)
-        server.close()
     gaps = np.diff(pings)
     # While the loop was blocked no ping came for longer than WatchdogSec (0.3 s): systemd would have killed
     # and restarted the daemon. Before and after, pings came.

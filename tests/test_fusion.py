@@ -188,10 +188,10 @@ def test_a_dropout_holds_the_memory_unless_a_turn_has_just_begun():
 @pytest.fixture(scope="module")
 def s_bend_drive(tmp_path_factory):
     """The steering reverses on a 0.6 m featureless stretch: where the dropout left the robot is not knowable."""
+    from robotd.bench_fusion import drive_spec
+
     out = tmp_path_factory.mktemp("s-bend") / "rec"
-    spec = SimSpec("s-curve", textures=("gravel",), seed=44, featureless=(Band(1.0, 1.6),),
-                   slips=(Slip(1.8, 2.2, 0.12),)).with_all_effects()  # fmt: skip
-    simulate(out, spec)
+    simulate(out, drive_spec("s-curve", "gravel", 44, hard=True))  # bench --fusion's hard drive, a tuning floor
     return out
 
 

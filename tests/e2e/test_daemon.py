@@ -170,12 +170,8 @@ def test_a_killed_worker_is_restarted_and_the_pose_goes_on(circle_drive, tmp_pat
     assert daemon.returncode == 0
 
 
-def test_daemon_tells_systemd_ready_and_feeds_the_watchdog(short_drive, tmp_path):
-    import socket as so
-
-    path = str(tmp_path / "notify.sock")
-    server = so.socket(so.AF_UNIX, so.SOCK_DGRAM)
-    server.bind(path)
+def test_daemon_tells_systemd_ready_and_feeds_the_watchdog(short_drive, tmp_path, notify_socket):
+    path, server = notify_socket
     server.settimeout(60)
     cfg = write_config(tmp_path / "robotd.yaml", "sd", loopback_config())
     env = {**os.environ, "NOTIFY_SOCKET": path, "WATCHDOG_USEC": "400000"}
@@ -194,7 +190,6 @@ def test_daemon_tells_systemd_ready_and_feeds_the_watchdog(short_drive, tmp_path
     finally:
         if daemon.poll() is None:
             daemon.kill()
-        server.close()
     assert messages.count("READY=1") == 1 and "STOPPING=1" in messages
     assert messages.index("STOPPING=1") > messages.index("READY=1")
 

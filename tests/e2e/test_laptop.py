@@ -24,11 +24,28 @@ from robotd.tum import read_tum
 from tests.e2e.zenoh_helpers import free_port, loopback_config, open_session
 
 pytestmark = pytest.mark.e2e
-ROBOTD = [sys.executable, "-m", "robotd.cli"]
+ROBOTD = [sys.executable, "-X", "faulthandler", "-m", "robotd.cli"]  # SIGABRT prints every thread's stack
+
+
+def _as_at_a_terminal() -> None:
+    # A shell starts background jobs with SIGINT ignored, and Python then raises no KeyboardInterrupt: a suite
+    # run in the background saw `listen` ignore the test's Ctrl-C. A command typed at a terminal has it.
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
 
 
 def start(args: list[str], **kw) -> subprocess.Popen:
-    return subprocess.Popen(ROBOTD + args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, **kw)
+    return subprocess.Popen(ROBOTD + args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=_as_at_a_terminal, **kw)  # fmt: skip
+
+
+def finish(proc: subprocess.Popen, timeout_s: float) -> tuple[str, str]:
+    """The process's output once it has exited; if it hangs, its threads' stacks in the failure."""
+    try:
+        return proc.communicate(timeout=timeout_s)
+    except subprocess.TimeoutExpired:
+        proc.send_signal(signal.SIGABRT)
+        _, err = proc.communicate(timeout=10)
+        pytest.fail(f"still running {timeout_s} s after the signal; its stacks:\n{err[-6000:]}")
 
 
 def wait_for_line(stream, pattern: str, timeout_s: float) -> list[str]:
@@ -85,7 +102,7 @@ def test_listen_keeps_up_with_four_robots_at_120_hz(tmp_path):
         while any(lines_in(f) < per_robot for f in files) and time.monotonic() < deadline:
             time.sleep(0.1)
         listen.send_signal(signal.SIGINT)  # Ctrl-C
-        out, err = listen.communicate(timeout=30)
+        out, err = finish(listen, 30)
     finally:
         for p in pubs:
             p.close()
@@ -120,7 +137,7 @@ def test_listen_follows_a_daemon_writes_tum_and_a_plot_and_stops_on_sigterm(shor
         assert daemon.wait(timeout=120) == 0, daemon.stderr.read()
         time.sleep(0.5)
         listen.send_signal(signal.SIGTERM)
-        out, err = listen.communicate(timeout=30)
+        out, err = finish(listen, 30)
     finally:
         for p in (listen, daemon):
             if p is not None and p.poll() is None:
