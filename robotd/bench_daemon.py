@@ -10,7 +10,6 @@ from __future__ import annotations
 import contextlib
 import json
 import os
-import socket
 import subprocess
 import sys
 import tempfile
@@ -20,6 +19,7 @@ from pathlib import Path
 
 import yaml
 
+from robotd.loopback import free_port, loopback_config, open_session
 from robotd.messages import Health
 from robotd.sim.simulate import SimSpec, simulate
 
@@ -54,25 +54,12 @@ def _cpu_rss(pids: list[int]) -> tuple[float, int]:
     return cpu, rss
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def measure(rec: Path, workdir: Path, loops: int = 1, slow_subscriber_ms: float = 0.0) -> dict:
-    import zenoh
-
-    port = _free_port()
-    scouting = {"multicast": {"enabled": False}, "gossip": {"enabled": False}}
+    # The subscribers listen and the daemon connects to them: the link is up before the daemon's first frame.
+    ports = [free_port()] + ([free_port()] if slow_subscriber_ms > 0 else [])
     cfg = workdir / "bench.yaml"
-    endpoints = [f"tcp/127.0.0.1:{port}"]
-    if slow_subscriber_ms > 0:
-        endpoints.append(f"tcp/127.0.0.1:{_free_port()}")
     cfg.write_text(yaml.safe_dump({"robot_id": "bench", "encoder": {"driver": "replay"},
-                                   "camera": {"replay_loops": loops},
-                                   "zenoh": {"mode": "peer", "connect": {"endpoints": endpoints},
-                                             "scouting": scouting},
+                                   "camera": {"replay_loops": loops}, "zenoh": loopback_config(connect=ports),
                                    "control": {"socket": None}}))  # fmt: skip
     health: list[Health] = []
     poses = [0]
@@ -87,7 +74,6 @@ def measure(rec: Path, workdir: Path, loops: int = 1, slow_subscriber_ms: float 
         if h.state == "stopped":
             done.set()
 
-    listen = {"mode": "peer", "listen": {"endpoints": [f"tcp/127.0.0.1:{port}"]}, "scouting": scouting}
     slow_seen = [0]
 
     def slow(sample) -> None:  # a subscriber that cannot keep up: each pose takes it this long
@@ -95,12 +81,11 @@ def measure(rec: Path, workdir: Path, loops: int = 1, slow_subscriber_ms: float 
         slow_seen[0] += 1
 
     with contextlib.ExitStack() as stack:
-        session = stack.enter_context(zenoh.open(zenoh.Config.from_json5(json.dumps(listen))))
+        session = stack.enter_context(open_session(loopback_config(listen=ports[0])))
         session.declare_subscriber("robotd/bench/**", on_sample)
         if slow_subscriber_ms > 0:
             # Its own session, which the daemon connects to as well: its back-pressure is on its own link.
-            slow_cfg = {"mode": "peer", "listen": {"endpoints": [endpoints[1]]}, "scouting": scouting}
-            slow_session = stack.enter_context(zenoh.open(zenoh.Config.from_json5(json.dumps(slow_cfg))))
+            slow_session = stack.enter_context(open_session(loopback_config(listen=ports[1])))
             slow_session.declare_subscriber("robotd/bench/pose", slow)
         proc = subprocess.Popen([sys.executable, "-m", "robotd.cli", "run", "--config", str(cfg), "--replay", str(rec)])
         samples = []

@@ -11,6 +11,7 @@ from robotd.config import parse
 from robotd.daemon.notify import Notifier
 from robotd.daemon.ring import FrameRing
 from robotd.daemon.service import Service
+from robotd.loopback import loopback_config
 
 
 def test_ring_round_trip_and_overwritten_frames_are_detected():
@@ -38,7 +39,7 @@ def test_notifier_speaks_the_sd_notify_protocol(notify_socket):
 def test_a_replay_run_lights_the_led_and_leaves_it_off(short_drive):
     cfg = parse({"robot_id": "inproc", "encoder": {"driver": "none"}, "illuminator": {"mock": True},
                  "control": {"socket": None},
-                 "zenoh": {"mode": "peer", "scouting": {"multicast": {"enabled": False}}}})  # fmt: skip
+                 "zenoh": loopback_config()})  # fmt: skip
     svc = Service(cfg, replay=short_drive)
     assert asyncio.run(svc.run()) == 0
     assert svc.exit_reason == "end of recording"
@@ -54,7 +55,7 @@ def test_the_sim_drivers_drive_the_daemon_live():
                  "camera": {"driver": "sim", "fps": 60,
                             "sim": {"scenario": "straight-1m", "speed_scale": 2.0, "all_effects": False}},
                  "encoder": {"driver": "sim", "poll_hz": 200},
-                 "zenoh": {"mode": "peer", "scouting": {"multicast": {"enabled": False}}}})  # fmt: skip
+                 "zenoh": loopback_config()})  # fmt: skip
     svc = Service(cfg)
     assert asyncio.run(svc.run()) == 0
     assert svc.exit_reason == "end of recording"
@@ -119,9 +120,8 @@ def test_the_watchdog_stops_when_the_event_loop_is_blocked(short_drive, notify_s
             if msg == b"WATCHDOG=1":
                 pings.append(time.monotonic())
 
-    no_scouting = {"mode": "peer", "scouting": {"multicast": {"enabled": False}}}
     cfg = parse({"robot_id": "wd", "encoder": {"driver": "none"}, "illuminator": {"mock": True},
-                 "control": {"socket": None}, "zenoh": no_scouting})  # fmt: skip
+                 "control": {"socket": None}, "zenoh": loopback_config()})  # fmt: skip
     svc = Service(cfg, replay=short_drive, notifier=Notifier({"NOTIFY_SOCKET": path, "WATCHDOG_USEC": "300000"}))
     blocked_at: list[float] = []
 

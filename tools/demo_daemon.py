@@ -5,7 +5,6 @@
 from __future__ import annotations
 
 import json
-import socket
 import subprocess
 import sys
 import threading
@@ -14,22 +13,18 @@ from pathlib import Path
 
 import numpy as np
 import yaml
-import zenoh
 
 from robotd.evaluate import compare
+from robotd.loopback import free_port, loopback_config, open_session
 from robotd.messages import Health, Pose
 from robotd.tum import Trajectory, read_tum
 
 rec, work = Path(sys.argv[1]), Path(sys.argv[2])
-with socket.socket() as s:
-    s.bind(("127.0.0.1", 0))
-    port = s.getsockname()[1]
-scouting = {"multicast": {"enabled": False}, "gossip": {"enabled": False}}
+port = free_port()
 # The subscriber listens and the daemon connects to it: the link is up before the daemon's first frame.
-daemon_zenoh = {"mode": "peer", "connect": {"endpoints": [f"tcp/127.0.0.1:{port}"]}, "scouting": scouting}
 cfg = work / "robotd.yaml"
-cfg.write_text(yaml.safe_dump({"robot_id": "demo", "encoder": {"driver": "replay"}, "zenoh": daemon_zenoh,
-                              "control": {"socket": None}}))
+cfg.write_text(yaml.safe_dump({"robot_id": "demo", "encoder": {"driver": "replay"},
+                              "zenoh": loopback_config(connect=port), "control": {"socket": None}}))
 
 poses: list[Pose] = []
 health: list[Health] = []
@@ -46,8 +41,7 @@ def on_sample(sample) -> None:  # zenoh's thread: parse and append only
             stopped.set()
 
 
-client = {"mode": "peer", "listen": {"endpoints": [f"tcp/127.0.0.1:{port}"]}, "scouting": scouting}
-with zenoh.open(zenoh.Config.from_json5(json.dumps(client))) as session:
+with open_session(loopback_config(listen=port)) as session:
     sub = session.declare_subscriber("robotd/demo/**", on_sample)
     t0 = time.monotonic()
     daemon = subprocess.Popen([sys.executable, "-m", "robotd.cli", "run", "--config", str(cfg), "--replay", str(rec)])

@@ -3,30 +3,12 @@
 from __future__ import annotations
 
 import json
-import socket
 import threading
 from collections import defaultdict
 
 import zenoh
 
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def loopback_config(*, mode: str = "peer", listen: int | None = None, connect: int | None = None) -> dict:
-    cfg: dict = {"mode": mode, "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}}}
-    if listen is not None:
-        cfg["listen"] = {"endpoints": [f"tcp/127.0.0.1:{listen}"]}
-    if connect is not None:
-        cfg["connect"] = {"endpoints": [f"tcp/127.0.0.1:{connect}"]}
-    return cfg
-
-
-def open_session(cfg: dict) -> zenoh.Session:
-    return zenoh.open(zenoh.Config.from_json5(json.dumps(cfg)))
+from robotd.loopback import free_port, loopback_config, open_session  # noqa: F401 (the tests' helpers)
 
 
 class Collector:
