@@ -288,11 +288,10 @@ class Ekf:
         """
         self.anchor_cov = self.pose_cov
         self.anchor = self.pose
-        pose = [X, Y, TH, XK, YK, THK]
-        rest = [i for i in range(N) if i not in pose]
-        kept = self.P[np.ix_(rest, rest)].copy()
+        rest = np.ix_([V, K, S], [V, K, S])  # all but the pose and its clone
+        kept = self.P[rest].copy()
         self.P[:] = 0.0
-        self.P[np.ix_(rest, rest)] = kept
+        self.P[rest] = kept
 
     # -- encoder --------------------------------------------------------------------------------------------
     def update_encoder(self, distance_m: float, age_s: float, t_s: float, floor_path_m: float | None = None,

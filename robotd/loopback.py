@@ -3,8 +3,11 @@ tests connect a daemon and its subscribers without touching the network (zenoh's
 
 from __future__ import annotations
 
+import copy
 import json
 import socket
+
+SCOUTING_OFF = {"multicast": {"enabled": False}, "gossip": {"enabled": False}}
 
 
 def free_port() -> int:
@@ -17,7 +20,7 @@ def free_port() -> int:
 def loopback_config(*, mode: str = "peer", listen: int | list[int] | None = None,
                     connect: int | list[int] | None = None) -> dict:  # fmt: skip
     """A zenoh configuration (as a dict, also usable as robotd's `zenoh:` section) on 127.0.0.1 only."""
-    cfg: dict = {"mode": mode, "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}}}
+    cfg: dict = {"mode": mode, "scouting": copy.deepcopy(SCOUTING_OFF)}  # its own: yaml would alias a shared one
     for name, ports in (("listen", listen), ("connect", connect)):
         if ports is not None:
             ports = [ports] if isinstance(ports, int) else ports

@@ -16,10 +16,10 @@ import pytest
 import yaml
 import zenoh
 
+from robotd.loopback import SCOUTING_OFF
 from tests.e2e.zenoh_helpers import free_port
 
 pytestmark = [pytest.mark.e2e, pytest.mark.skipif(shutil.which("openssl") is None, reason="needs openssl")]
-SCOUTING_OFF = {"multicast": {"enabled": False}, "gossip": {"enabled": False}}
 
 
 def _openssl(*args: str, cwd: Path) -> None:
