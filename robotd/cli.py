@@ -36,7 +36,7 @@ def _output(path: str | None) -> Path | None:
 
 # ---------------------------------------------------------------------------------------------------------------
 def cmd_replay(args: argparse.Namespace) -> int:
-    from robotd.replay import replay
+    from robotd.offline.replay import replay
 
     params = fusion_params = None
     estimator = args.estimator
@@ -45,8 +45,8 @@ def cmd_replay(args: argparse.Namespace) -> int:
         from robotd.config import load
 
         cfg = load(args.config)
-        params = cfg.estimator.keyframe.params()
-        fusion_params = cfg.estimator.fusion.params()
+        params = cfg.estimator.keyframe
+        fusion_params = cfg.estimator.fusion
         estimator = estimator or cfg.estimator.name
         online_scale = online_scale or cfg.estimator.online_scale
     out = _output(args.out)
@@ -145,7 +145,7 @@ def cmd_check_config(args: argparse.Namespace) -> int:
 
 
 def cmd_calibrate(args: argparse.Namespace) -> int:
-    from robotd.calibrate import calibrate, write_into_config
+    from robotd.offline.calibrate import calibrate, write_into_config
 
     if (args.distance is None) == (not args.encoder):
         print("robotd calibrate: give exactly one of --distance M and --encoder", file=sys.stderr)
@@ -159,7 +159,7 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
 
 
 def cmd_record(args: argparse.Namespace) -> int:
-    from robotd.record import record, show_progress
+    from robotd.laptop.record_client import record, show_progress
 
     socket_path = args.socket
     if socket_path is None:
@@ -177,7 +177,7 @@ def cmd_record(args: argparse.Namespace) -> int:
 
 
 def cmd_plot(args: argparse.Namespace) -> int:
-    from robotd.plot import plot
+    from robotd.laptop.plot import plot
     from robotd.tum import read_tum
 
     paths = [Path(e) for e in args.est]
@@ -191,7 +191,7 @@ def cmd_plot(args: argparse.Namespace) -> int:
 
 
 def cmd_listen(args: argparse.Namespace) -> int:
-    from robotd.listen import listen
+    from robotd.laptop.listen import listen
 
     summary = listen(robot=args.robot, connect=args.connect, zenoh_file=Path(args.zenoh) if args.zenoh else None,
                      tum=_output(args.tum), csv_path=_output(args.csv), duration_s=args.duration,
@@ -201,7 +201,7 @@ def cmd_listen(args: argparse.Namespace) -> int:
 
 
 def cmd_export_mcap(args: argparse.Namespace) -> int:
-    from robotd.export_mcap import export
+    from robotd.laptop.export_mcap import export
 
     out = _output(args.out)
     summary = export(Path(args.recording), out, Path(args.est) if args.est else None, fusion=not args.no_fusion,
@@ -211,7 +211,7 @@ def cmd_export_mcap(args: argparse.Namespace) -> int:
 
 
 def cmd_bench(args: argparse.Namespace) -> int:
-    from robotd.bench import main as bench_main
+    from robotd.bench.estimators import main as bench_main
 
     return bench_main(args)
 

@@ -9,62 +9,18 @@ import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from robotd.errors import ConfigError
-from robotd.flow.keyframe import KeyframeParams
-from robotd.fusion import FusionParams
+from robotd.estimator.params import FusionParams, KeyframeParams
+from robotd.estimator.wheel import COUNTS_PER_REV, WHEEL_DIAMETER_M, WheelEncoder
 
 
 class _Strict(BaseModel):
     model_config = ConfigDict(frozen=True, extra="forbid")
 
 
-class KeyframeSection(_Strict):
-    """Tuning of the default estimator; the defaults are what the benchmarks in the README measured."""
-
-    max_features: int = Field(KeyframeParams.max_features, ge=8, le=500)
-    min_inliers: int = Field(KeyframeParams.min_inliers, ge=3)
-    renew_below: float = Field(KeyframeParams.renew_below, gt=0, lt=1)
-    renew_min: int = Field(KeyframeParams.renew_min, ge=3)
-    max_keyframe_yaw_rad: float = Field(KeyframeParams.max_keyframe_yaw_rad, gt=0, le=0.6)
-    max_travel_frac: float = Field(KeyframeParams.max_travel_frac, gt=0, le=1)
-    window_px: int = Field(KeyframeParams.window_px, ge=5, le=41)
-    quality_level: float = Field(KeyframeParams.quality_level, gt=0, lt=1)
-    fb_threshold_px: float = Field(KeyframeParams.fb_threshold_px, gt=0)
-    ransac_threshold_px: float = Field(KeyframeParams.ransac_threshold_px, gt=0)
-    recovery_levels: int = Field(KeyframeParams.recovery_levels, ge=0, le=6)
-    lk_iterations: int = Field(KeyframeParams.lk_iterations, ge=1, le=100)
-    lk_epsilon_px: float = Field(KeyframeParams.lk_epsilon_px, gt=0)
-    sigma_floor_px: float = Field(KeyframeParams.sigma_floor_px, gt=0)
-    footprint_ratio: float = Field(KeyframeParams.footprint_ratio, ge=1)
-    detect_retry_frames: int = Field(KeyframeParams.detect_retry_frames, ge=0)
-    velocity_smoothing: float = Field(KeyframeParams.velocity_smoothing, ge=0, lt=1)
-    flat_field: bool = KeyframeParams.flat_field
-
-    def params(self) -> KeyframeParams:
-        return KeyframeParams(**self.model_dump())
-
-
-class FusionSection(_Strict):
-    """The wheel fusion's noise model (robotd/fusion.py); the defaults are what the README's benchmarks measured,
-    on simulated drives whose wheel rolls true except where it slips. Measure your own robot's."""
-
-    wheel_sigma: float = Field(FusionParams.wheel_sigma, gt=0)
-    accel_sigma: float = Field(FusionParams.accel_sigma, gt=0)
-    curvature_sigma: float = Field(FusionParams.curvature_sigma, gt=0)
-    dropout_curvature_sigma: float = Field(FusionParams.dropout_curvature_sigma, gt=0)
-    min_flow_quality: float = Field(FusionParams.min_flow_quality, ge=0, le=1)
-    slip_window_s: float = Field(FusionParams.slip_window_s, gt=0)
-    slip_tol_m: float = Field(FusionParams.slip_tol_m, ge=0)
-    slip_tol_frac: float = Field(FusionParams.slip_tol_frac, ge=0)
-    slip_hold_s: float = Field(FusionParams.slip_hold_s, ge=0)
-
-    def params(self) -> FusionParams:
-        return FusionParams(**self.model_dump())
-
-
 class EstimatorSection(_Strict):
     name: Literal["keyframe", "ksigma", "baseline"] = "keyframe"
-    keyframe: KeyframeSection = KeyframeSection()
-    fusion: FusionSection = FusionSection()
+    keyframe: KeyframeParams = KeyframeParams()
+    fusion: FusionParams = FusionParams()
     # Multiply the flow's distances by the wheel's view of their scale (robotd/scale.py). Off until shown to
     # help: it is always estimated and reported in health as flow_scale.
     online_scale: bool = False
@@ -135,8 +91,12 @@ class EncoderSection(_Strict):
     poll_hz: float = Field(500.0, gt=0, le=5000)
     port: str = "/dev/ttyACM0"
     baudrate: int = Field(115200, gt=0)
-    counts_per_rev: int = Field(128, ge=2)
-    wheel_diameter_m: float = Field(0.058, gt=0)
+    counts_per_rev: int = Field(COUNTS_PER_REV, ge=2)
+    wheel_diameter_m: float = Field(WHEEL_DIAMETER_M, gt=0)
+
+    @property
+    def wheel(self) -> WheelEncoder:
+        return WheelEncoder(self.counts_per_rev, self.wheel_diameter_m)
 
 
 class IlluminatorSection(_Strict):

@@ -18,26 +18,12 @@ import numpy as np
 import yaml
 
 from robotd.errors import RecordingError, RecordingMissing
-from robotd.geometry import CameraModel, Intrinsics, Mount
+from robotd.estimator.camera_model import CameraModel, Intrinsics, Mount
+from robotd.estimator.wheel import COUNTS_PER_REV, WHEEL_DIAMETER_M, WheelEncoder, shortest_step
 from robotd.tum import Trajectory, read_tum
 
 FORMAT = "robotd-recording/1"
 NPY_HEADER_BYTES = 128  # fixed, so the frame count can be rewritten in place while appending
-
-
-def shortest_step(step, counts_per_rev: int):
-    """An absolute encoder's change of position taken the short way round (ints or arrays)."""
-    return (step + counts_per_rev // 2) % counts_per_rev - counts_per_rev // 2
-
-
-@dataclass(frozen=True)
-class EncoderInfo:
-    counts_per_rev: int = 128
-    wheel_diameter_m: float = 0.058
-
-    @property
-    def metres_per_count(self) -> float:
-        return math.pi * self.wheel_diameter_m / self.counts_per_rev
 
 
 @dataclass(frozen=True)
@@ -46,7 +32,7 @@ class EncoderStream:
 
     t_ns: np.ndarray
     position: np.ndarray
-    info: EncoderInfo
+    info: WheelEncoder
 
     def unwrapped_counts(self) -> np.ndarray:
         """Signed cumulative counts from the first sample; steps are taken the short way round."""
@@ -245,11 +231,11 @@ def load(path: str | os.PathLike, *, with_truth: bool = True) -> Recording:
         e = doc.get("encoder", {})
         if not isinstance(e, dict):
             raise _fail(meta_path, "encoder must be a mapping")
-        cpr = _number(meta_path, e, "counts_per_rev", "encoder", 128.0)
-        diameter = _number(meta_path, e, "wheel_diameter_m", "encoder", 0.058)
+        cpr = _number(meta_path, e, "counts_per_rev", "encoder", float(COUNTS_PER_REV))
+        diameter = _number(meta_path, e, "wheel_diameter_m", "encoder", WHEEL_DIAMETER_M)
         if cpr != int(cpr) or cpr < 2 or diameter <= 0:
             raise _fail(meta_path, "encoder.counts_per_rev must be a whole number ≥ 2 and wheel_diameter_m > 0")
-        info = EncoderInfo(int(cpr), diameter)
+        info = WheelEncoder(int(cpr), diameter)
         rows = _read_int_csv(enc_path, ["t_ns", "position"], interrupted=interrupted)
         _strictly_increasing(enc_path, rows[:, 0], "t_ns")
         bad = np.flatnonzero((rows[:, 1] < 0) | (rows[:, 1] >= info.counts_per_rev))
@@ -315,7 +301,7 @@ class RecordingWriter:
         camera: CameraModel,
         fps: float,
         *,
-        encoder: EncoderInfo | None = None,
+        encoder: WheelEncoder | None = None,
         metadata: dict[str, Any] | None = None,
     ) -> None:
         self.path = Path(path)

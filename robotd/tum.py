@@ -15,7 +15,7 @@ from typing import TextIO
 import numpy as np
 
 from robotd.errors import TrajectoryError
-from robotd.geometry import quaternion_to_yaw, yaw_to_quaternion
+from robotd.estimator.se2 import quaternion_to_yaw, yaw_to_quaternion
 
 
 def format_time(t_ns: int) -> str:

@@ -11,9 +11,9 @@ from pathlib import Path
 import pytest
 import yaml
 
-from robotd.calibrate import calibrate, write_into_config
 from robotd.config import load
 from robotd.errors import ConfigError
+from robotd.offline.calibrate import calibrate, write_into_config
 from robotd.sim.simulate import SimSpec, simulate
 
 TRUE_HEIGHT, TRUE_YAW_DEG = 0.21, 2.0

@@ -3,7 +3,8 @@ import math
 import numpy as np
 import pytest
 
-from robotd.geometry import CameraModel, Intrinsics, Mount, between, compose, inverse, wrap_angle
+from robotd.estimator.camera_model import CameraModel, Intrinsics, Mount
+from robotd.estimator.se2 import between, compose, inverse, wrap_angle
 from robotd.sim.render import floor_under_pixels
 from robotd.sim.simulate import TYPICAL_DISTORTION, SimSpec
 

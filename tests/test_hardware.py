@@ -14,9 +14,10 @@ import numpy as np
 import pytest
 from gpiozero.pins.mock import MockFactory, MockPWMPin
 
+from robotd.estimator.wheel import WheelOdometer
 from robotd.hardware import ace128
 from robotd.hardware.camera import Picamera2Camera
-from robotd.hardware.encoder import EncoderOdometer, GpioAce128, SerialAce128, format_line, parse_line
+from robotd.hardware.encoder import GpioAce128, SerialAce128, format_line, parse_line
 from robotd.hardware.illuminator import Illuminator
 
 PINS = [5, 6, 12, 13, 16, 19, 20, 26]
@@ -57,7 +58,7 @@ def test_ace128_matches_the_data_sheet_first_rows():
 
 
 def test_odometer_unwraps_forward_and_back():
-    odo = EncoderOdometer()
+    odo = WheelOdometer()
     for p in [120, 126, 2, 10, 3, 125]:
         odo.update(p)
     assert odo.count == 125 - 120 - 0  # +6 +4 +8 -7 -6 = +5

@@ -6,10 +6,10 @@ import cv2
 import numpy as np
 import pytest
 
-from robotd.flow import KeyframeFlow
-from robotd.flow.meanflow import ksigma_filter
-from robotd.flow.motion import RigidRansac
-from robotd.geometry import CameraModel, Intrinsics, Mount
+from robotd.estimator.camera_model import CameraModel, Intrinsics, Mount
+from robotd.estimator.flow import KeyframeFlow
+from robotd.estimator.flow.meanflow import ksigma_filter
+from robotd.estimator.flow.motion import RigidRansac
 
 
 def test_rigid_ransac_recovers_motion_despite_outliers():

@@ -11,8 +11,9 @@ import yaml
 
 from robotd import recording
 from robotd.errors import EXIT_DATAERR, EXIT_NOINPUT, RecordingError
-from robotd.geometry import CameraModel, Intrinsics, Mount
-from robotd.recording import EncoderInfo, RecordingWriter
+from robotd.estimator.camera_model import CameraModel, Intrinsics, Mount
+from robotd.estimator.wheel import WheelEncoder
+from robotd.recording import RecordingWriter
 
 CAM = CameraModel(32, 24, Intrinsics(30.0, 30.0, 15.5, 11.5), Mount(0.1, 0.0, 0.2, 0.0, 0.0), readout_s=0.001)
 
@@ -20,7 +21,7 @@ CAM = CameraModel(32, 24, Intrinsics(30.0, 30.0, 15.5, 11.5), Mount(0.1, 0.0, 0.
 @pytest.fixture
 def rec(tmp_path: Path) -> Path:
     out = tmp_path / "rec"
-    with RecordingWriter(out, CAM, 120.0, encoder=EncoderInfo()) as w:
+    with RecordingWriter(out, CAM, 120.0, encoder=WheelEncoder()) as w:
         for i in range(5):
             w.add_frame(np.full((24, 32), i, np.uint8), 1_000 + i * 100)
         for i, p in enumerate([126, 127, 0, 1, 3]):

@@ -7,7 +7,7 @@ import sys
 import pytest
 
 from robotd import recording
-from robotd.replay import replay
+from robotd.offline.replay import replay
 from robotd.tum import read_tum
 
 

@@ -14,9 +14,9 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-from robotd.evaluate import compare
 from robotd.loopback import free_port, loopback_config, open_session
 from robotd.messages import Health, Pose
+from robotd.offline.evaluate import compare
 from robotd.tum import Trajectory, read_tum
 
 rec, work = Path(sys.argv[1]), Path(sys.argv[2])

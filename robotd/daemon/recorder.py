@@ -17,8 +17,9 @@ from pathlib import Path
 import numpy as np
 
 from robotd.daemon.ring import FrameRing
-from robotd.geometry import CameraModel
-from robotd.recording import EncoderInfo, RecordingWriter
+from robotd.estimator.camera_model import CameraModel
+from robotd.estimator.wheel import WheelEncoder
+from robotd.recording import RecordingWriter
 
 FLUSH_EVERY_S = 0.5
 
@@ -27,7 +28,7 @@ class Recorder:
     """Started by the control socket, fed by the capture thread through offer(), stopped by stop()."""
 
     def __init__(self, path: Path, ring: FrameRing, camera: CameraModel, fps: float, *,
-                 encoder: EncoderInfo | None, duration_s: float | None, metadata: dict) -> None:  # fmt: skip
+                 encoder: WheelEncoder | None, duration_s: float | None, metadata: dict) -> None:  # fmt: skip
         # Opening the writer here, on the caller's thread, reports a path it cannot create at once.
         self._writer = RecordingWriter(path, camera, fps, encoder=encoder, metadata=metadata)
         self.path = path

@@ -29,12 +29,14 @@ from robotd.daemon.recorder import Recorder
 from robotd.daemon.ring import FrameRing
 from robotd.daemon.worker import RESULT_DROPPED, RESULT_POSE, RESULT_READY, WorkerProcess, WorkerSpec
 from robotd.errors import ConfigError
-from robotd.geometry import CameraModel, Intrinsics, Mount, compose
+from robotd.estimator.camera_model import CameraModel, Intrinsics, Mount
+from robotd.estimator.se2 import compose
+from robotd.estimator.wheel import WheelOdometer
 from robotd.hardware.camera import Camera, Picamera2Camera, ReplayCamera
-from robotd.hardware.encoder import EncoderOdometer, EncoderSample, GpioAce128, ReplayEncoder, SerialAce128
+from robotd.hardware.encoder import EncoderSample, GpioAce128, ReplayEncoder, SerialAce128
 from robotd.hardware.illuminator import Illuminator
 from robotd.messages import Health, Pose, Status
-from robotd.recording import EncoderInfo, Recording
+from robotd.recording import Recording
 
 WORKER_START_TIMEOUT_S = 60.0  # a Pi 2 importing OpenCV from an SD card is slow
 FIRST_FRAME_TIMEOUT_S = 2.0  # after a camera (re)opens, before it counts as stalled
@@ -158,7 +160,7 @@ class Service:
         self._ready = False
         self._grey = 0.0
         self._health: Health | None = None
-        self._odometer = EncoderOdometer(cfg.encoder.counts_per_rev, cfg.encoder.wheel_diameter_m)
+        self._odometer = WheelOdometer(cfg.encoder.wheel)
         self._encoder = None
         self.camera_model = camera_model_from_config(cfg)
         self._nominal_fps = cfg.camera.fps
@@ -275,7 +277,7 @@ class Service:
         meta = {"robot_id": self.cfg.robot_id, "robotd_version": __version__, "recorded_by": "robotd record",
                 "started_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}  # fmt: skip
         recorder = Recorder(path, self._ring, self.camera_model, self._nominal_fps,
-                            encoder=EncoderInfo(e.counts_per_rev, e.wheel_diameter_m) if self._has_encoder else None,
+                            encoder=e.wheel if self._has_encoder else None,
                             duration_s=duration_s, metadata=meta)  # fmt: skip
         self._recorder = recorder
         return recorder
@@ -313,11 +315,10 @@ class Service:
     def _start_worker(self) -> None:
         e = self.cfg.encoder
         spec = WorkerSpec(self._ring.name, self._ring.slots, self.camera_model, self.cfg.estimator.name,
-                          self.cfg.estimator.keyframe.params(), fusion=self._has_encoder,
-                          initial_velocity=self._last_velocity, counts_per_rev=e.counts_per_rev,
-                          wheel_diameter_m=e.wheel_diameter_m,
+                          self.cfg.estimator.keyframe, fusion=self._has_encoder,
+                          initial_velocity=self._last_velocity, wheel=e.wheel,
                           online_scale=self.cfg.estimator.online_scale,
-                          fusion_params=self.cfg.estimator.fusion.params())  # fmt: skip
+                          fusion_params=self.cfg.estimator.fusion)  # fmt: skip
         worker = WorkerProcess(spec)
         with self._worker_lock:
             self._worker = worker

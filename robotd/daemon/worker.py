@@ -14,9 +14,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from robotd.flow import KeyframeParams
-from robotd.fusion import FusionParams
-from robotd.geometry import CameraModel
+from robotd.estimator.camera_model import CameraModel
+from robotd.estimator.flow import KeyframeParams
+from robotd.estimator.fusion import FusionParams
+from robotd.estimator.wheel import ROBOT_WHEEL, WheelEncoder
 
 RESULT_POSE = 0
 RESULT_DROPPED = 1
@@ -32,8 +33,7 @@ class WorkerSpec:
     params: KeyframeParams | None
     fusion: bool = False
     initial_velocity: tuple[float, float] = (0.0, 0.0)  # (vx, yaw rate) a restarted worker starts from
-    counts_per_rev: int = 128
-    wheel_diameter_m: float = 0.058
+    wheel: WheelEncoder = ROBOT_WHEEL
     online_scale: bool = False
     fusion_params: FusionParams | None = None
 
@@ -43,14 +43,14 @@ def worker_main(spec: WorkerSpec, frames, results) -> None:
     import cv2
 
     from robotd.daemon.ring import FrameRing
-    from robotd.odometry import Odometry
+    from robotd.estimator.odometry import Odometry
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the daemon decides when the worker stops
     cv2.setNumThreads(1)
     cam = spec.camera
     ring = FrameRing(spec.ring_name, spec.slots, cam.height, cam.width, create=False)
     odo = Odometry(cam, estimator=spec.estimator, params=spec.params, fusion=spec.fusion,
-                   counts_per_rev=spec.counts_per_rev, wheel_diameter_m=spec.wheel_diameter_m,
+                   wheel=spec.wheel,
                    online_scale=spec.online_scale, fusion_params=spec.fusion_params)  # fmt: skip
     odo.seed_velocity(*spec.initial_velocity)
     buf = np.empty((cam.height, cam.width), np.uint8)

@@ -3,7 +3,7 @@
 Every driver runs its own thread and hands each sample to a callback: EncoderSample(t_ns, position), with
 t_ns from time.monotonic_ns() — CLOCK_MONOTONIC, the clock libcamera's SensorTimestamp uses — so frames and
 wheel share one time line (replay keeps the recording's own times). Invalid readings are counted, never
-passed on. EncoderOdometer turns positions into a signed count and metres.
+passed on. robotd.estimator.wheel turns positions into metres.
 
 Serial line protocol (one line per reading, ASCII, NMEA-style checksum):
 
@@ -24,7 +24,6 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 from robotd.hardware import ace128
-from robotd.recording import EncoderInfo, shortest_step
 
 
 @dataclass(frozen=True)
@@ -262,23 +261,3 @@ class ReplayEncoder(_Threaded):
                 if self._stop.is_set():
                     return
                 self._emit(t + shift, p)
-
-
-class EncoderOdometer:
-    """Unwraps absolute positions into a signed count (the short way round) and metres travelled."""
-
-    def __init__(self, counts_per_rev: int = 128, wheel_diameter_m: float = 0.058) -> None:
-        self.cpr = counts_per_rev
-        self.metres_per_count = EncoderInfo(counts_per_rev, wheel_diameter_m).metres_per_count
-        self.count = 0
-        self._last: int | None = None
-
-    def update(self, position: int) -> int:
-        if self._last is not None:
-            self.count += shortest_step(position - self._last, self.cpr)
-        self._last = position
-        return self.count
-
-    @property
-    def distance_m(self) -> float:
-        return self.count * self.metres_per_count

@@ -1,8 +1,9 @@
 """Renders what the downward camera sees of the floor, with the effects a real robot meets.
 
-This module deliberately shares no projection code with robotd.geometry: it builds the camera's basis vectors
-from pitch and yaw directly and inverts the OpenCV distortion model with its own Newton iteration, so a bug in
-the estimator's camera model cannot be hidden by the same bug here. tests/test_sim.py checks that the two agree.
+This module deliberately shares no projection code with robotd.estimator.camera_model: it builds the
+camera's basis vectors from pitch and yaw directly and inverts the OpenCV distortion model with its own Newton
+iteration, so a bug in the estimator's camera model cannot be hidden by the same bug here. tests/test_sim.py checks
+that the two agree.
 """
 
 from __future__ import annotations

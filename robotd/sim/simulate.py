@@ -9,8 +9,9 @@ from pathlib import Path
 
 import numpy as np
 
-from robotd.geometry import CameraModel, Intrinsics, Mount
-from robotd.recording import EncoderInfo, RecordingWriter
+from robotd.estimator.camera_model import CameraModel, Intrinsics, Mount
+from robotd.estimator.wheel import ROBOT_WHEEL
+from robotd.recording import RecordingWriter
 from robotd.sim.floor import Band, Floor
 from robotd.sim.render import Effects, Lens, Placement, Renderer
 from robotd.sim.trajectory import Drive, make_drive
@@ -18,7 +19,7 @@ from robotd.tum import write_tum
 
 HFOV_DEG = 53.5  # OV5647 with the 3.6 mm lens
 TYPICAL_DISTORTION = (-0.28, 0.10, 0.0005, -0.0003, 0.0)  # a cheap wide lens: ~10 % barrel in the corners
-SIM_ENCODER = EncoderInfo(128, 0.058)  # the ACE-128 on the 58 mm rear wheel
+SIM_ENCODER = ROBOT_WHEEL
 
 
 @dataclass(frozen=True)

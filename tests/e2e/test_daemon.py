@@ -15,7 +15,7 @@ import pytest
 import yaml
 
 from robotd.messages import Health, Pose
-from robotd.replay import replay
+from robotd.offline.replay import replay
 from tests.e2e.zenoh_helpers import Collector, free_port, loopback_config, open_session
 
 pytestmark = pytest.mark.e2e

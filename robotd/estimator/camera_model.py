@@ -1,4 +1,4 @@
-"""SE(2) helpers and the camera model that turns a pixel into a point on the floor.
+"""The camera model that turns a pixel into a point on the floor.
 
 Frames (see ARCHITECTURE.md): the base frame has x forward, y left, z up, origin at the rear-axle centre on the
 floor. The camera frame is OpenCV's: x to the right of the image, y down the image, z along the optical axis.
@@ -11,53 +11,6 @@ from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
-
-# ---------------------------------------------------------------------------------------------------------------
-# SE(2): a pose or motion is (x, y, yaw); compose(a, b) is "b expressed in a's frame, then a".
-
-
-def wrap_angle(a: float) -> float:
-    """Angle folded into [-pi, pi)."""
-    return (a + math.pi) % (2.0 * math.pi) - math.pi
-
-
-def compose(a: tuple[float, float, float], b: tuple[float, float, float]) -> tuple[float, float, float]:
-    """a ⊕ b: the pose b, given in the frame of pose a, expressed in a's parent frame."""
-    ax, ay, ath = a
-    c, s = math.cos(ath), math.sin(ath)
-    return (ax + c * b[0] - s * b[1], ay + s * b[0] + c * b[1], wrap_angle(ath + b[2]))
-
-
-def inverse(a: tuple[float, float, float]) -> tuple[float, float, float]:
-    """The pose that undoes a: compose(a, inverse(a)) is the identity."""
-    ax, ay, ath = a
-    c, s = math.cos(ath), math.sin(ath)
-    return (-c * ax - s * ay, s * ax - c * ay, wrap_angle(-ath))
-
-
-def between(a: tuple[float, float, float], b: tuple[float, float, float]) -> tuple[float, float, float]:
-    """The motion from a to b, in a's frame: compose(a, between(a, b)) == b."""
-    return compose(inverse(a), b)
-
-
-def compose_jacobians(a: tuple[float, float, float], b: tuple[float, float, float]) -> tuple[np.ndarray, np.ndarray]:
-    """Jacobians of compose(a, b) with respect to a and to b, for covariance propagation."""
-    _, _, ath = a
-    c, s = math.cos(ath), math.sin(ath)
-    ja = np.array([[1.0, 0.0, -s * b[0] - c * b[1]], [0.0, 1.0, c * b[0] - s * b[1]], [0.0, 0.0, 1.0]])
-    jb = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-    return ja, jb
-
-
-def yaw_to_quaternion(yaw: float) -> tuple[float, float, float, float]:
-    """(qx, qy, qz, qw) of a rotation by yaw about z."""
-    return (0.0, 0.0, math.sin(yaw / 2.0), math.cos(yaw / 2.0))
-
-
-def quaternion_to_yaw(qx: float, qy: float, qz: float, qw: float) -> float:
-    """The yaw of a quaternion (its rotation about z; roll and pitch are ignored)."""
-    return math.atan2(2.0 * (qw * qz + qx * qy), 1.0 - 2.0 * (qy * qy + qz * qz))
-
 
 # ---------------------------------------------------------------------------------------------------------------
 # Camera

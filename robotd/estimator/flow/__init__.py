@@ -2,10 +2,10 @@
 
 from __future__ import annotations
 
-from robotd.flow.base import FlowEstimator, FlowStep
-from robotd.flow.keyframe import KeyframeFlow, KeyframeParams
-from robotd.flow.meanflow import BASELINE, KSIGMA, MeanFlow
-from robotd.geometry import CameraModel
+from robotd.estimator.camera_model import CameraModel
+from robotd.estimator.flow.base import FlowEstimator, FlowStep
+from robotd.estimator.flow.keyframe import KeyframeFlow, KeyframeParams
+from robotd.estimator.flow.meanflow import BASELINE, KSIGMA, MeanFlow
 
 ESTIMATORS = ("keyframe", "ksigma", "baseline")
 

@@ -16,8 +16,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from robotd.flow.base import FlowStep
-from robotd.geometry import CameraModel
+from robotd.estimator.camera_model import CameraModel
+from robotd.estimator.flow.base import FlowStep
 
 ZERO3 = np.zeros((3, 3))
 

@@ -10,10 +10,10 @@ import cv2
 import numpy as np
 
 from robotd import recording
-from robotd.evaluate import compare
-from robotd.flow import KeyframeParams
-from robotd.fusion import FusionParams
-from robotd.odometry import Odometry, OdometryPose
+from robotd.estimator.flow import KeyframeParams
+from robotd.estimator.fusion import FusionParams
+from robotd.estimator.odometry import Odometry, OdometryPose
+from robotd.offline.evaluate import compare
 from robotd.tum import Trajectory, TumWriter
 
 
@@ -26,12 +26,9 @@ def run_odometry(rec: recording.Recording, *, estimator: str = "keyframe", param
     (frame index, pose, seconds the step took)."""
     cv2.setNumThreads(1)  # one core, as on the robot's worker; OpenCV's pool only adds jitter at this size
     fused = fusion and rec.encoder is not None and estimator == "keyframe"
-    enc_kw = {}
-    if rec.encoder is not None:
-        info = rec.encoder.info
-        enc_kw = {"counts_per_rev": info.counts_per_rev, "wheel_diameter_m": info.wheel_diameter_m}
     odo = Odometry(rec.camera, estimator=estimator, params=params, fusion=fused, online_scale=online_scale,
-                   fusion_params=fusion_params, **enc_kw)  # fmt: skip
+                   fusion_params=fusion_params,
+                   **({"wheel": rec.encoder.info} if rec.encoder is not None else {}))  # fmt: skip
 
     def steps() -> Iterator[tuple[int, OdometryPose, float]]:
         wheel = rec.wheel_by_frame()

@@ -307,6 +307,6 @@ def listen(*, robot: str, connect: list[str], zenoh_file: Path | None, tum: Path
 
 
 def _plot(path: Path, listener: Listener) -> None:
-    from robotd.plot import plot
+    from robotd.laptop.plot import plot
 
     plot(path, listener.tracks(), title="robotd listen: " + ", ".join(sorted(listener.robots)))

@@ -23,8 +23,8 @@ import numpy as np
 
 from robotd import recording
 from robotd.errors import ConfigError, RecordingError
-from robotd.flow import KeyframeFlow, KeyframeParams
-from robotd.geometry import CameraModel
+from robotd.estimator.camera_model import CameraModel
+from robotd.estimator.flow import KeyframeFlow, KeyframeParams
 
 SEGMENTS = 8
 

@@ -9,16 +9,16 @@ from __future__ import annotations
 import math
 from collections import deque
 from collections.abc import Iterable
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
 import numpy as np
 
-from robotd import scale
-from robotd.flow import FlowEstimator, FlowStep, KeyframeParams, make_estimator
-from robotd.fusion import LAG_S, Ekf, FusionParams, K, SteeringMemory
-from robotd.geometry import CameraModel
-from robotd.hardware.encoder import EncoderOdometer
-from robotd.scale import ScaleEstimator
+from robotd.estimator import scale
+from robotd.estimator.camera_model import CameraModel
+from robotd.estimator.flow import FlowEstimator, FlowStep, KeyframeParams, make_estimator
+from robotd.estimator.fusion import LAG_S, Ekf, FusionParams, K, SteeringMemory
+from robotd.estimator.scale import ScaleEstimator
+from robotd.estimator.wheel import ROBOT_WHEEL, WheelEncoder, WheelOdometer
 
 WHEEL_SPEED_WINDOW_S = 0.05  # the wheel's own speed, which carries its latest reading forward to the frame
 
@@ -52,8 +52,7 @@ class Odometry:
         estimator: str = "keyframe",
         params: KeyframeParams | None = None,
         fusion: bool = True,
-        counts_per_rev: int = 128,
-        wheel_diameter_m: float = 0.058,
+        wheel: WheelEncoder = ROBOT_WHEEL,
         fusion_params: FusionParams | None = None,
         online_scale: bool = False,
     ) -> None:
@@ -61,14 +60,14 @@ class Odometry:
         self.online_scale = online_scale
         self.estimator: FlowEstimator = make_estimator(estimator, camera, params)
         self.fusion = fusion
-        self._counts = (counts_per_rev, wheel_diameter_m)
+        self.wheel = wheel
         self._fusion_params = fusion_params
         self.reset()
 
     def reset(self) -> None:
         self.estimator.reset()
         self._ekf: Ekf | None = None
-        self._odometer = EncoderOdometer(*self._counts)
+        self._odometer = WheelOdometer(self.wheel)
         self._pending: deque[tuple[int, int]] = deque()
         self._wheel_track: deque[tuple[int, float]] = deque()  # (t_ns, distance) over WHEEL_SPEED_WINDOW_S
         self._t_ns: int | None = None
@@ -104,7 +103,7 @@ class Odometry:
             x, y, yaw = f.pose
             return OdometryPose(t_ns, x, y, yaw, f.velocity[0], f.velocity[2], f.cov, f.quality, "flow", f)
         if self._ekf is None:
-            self._ekf = Ekf(replace(self._fusion_params or FusionParams(), count_m=self._odometer.metres_per_count))
+            self._ekf = Ekf(self._fusion_params, self._odometer.metres_per_count)
             self._ekf.seed(*self._seed)
         ekf = self._ekf
         flow_ok = f.valid and f.rel_cov is not None and f.quality >= ekf.p.min_flow_quality

@@ -16,9 +16,9 @@ from pathlib import Path
 import numpy as np
 
 from robotd import recording
-from robotd.evaluate import compare, relative_to_start, truth_at
-from robotd.geometry import wrap_angle
-from robotd.replay import run_odometry
+from robotd.estimator.se2 import wrap_angle
+from robotd.offline.evaluate import compare, relative_to_start, truth_at
+from robotd.offline.replay import run_odometry
 from robotd.sim.floor import Band
 from robotd.sim.simulate import SimSpec, Slip, simulate
 from robotd.tum import Trajectory

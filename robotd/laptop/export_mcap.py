@@ -26,9 +26,10 @@ import numpy as np
 
 from robotd import recording
 from robotd.errors import OutputError, TrajectoryError, Unavailable
-from robotd.evaluate import relative_to_start, truth_at
-from robotd.geometry import CameraModel, mount_rotation, yaw_to_quaternion
+from robotd.estimator.camera_model import CameraModel, mount_rotation
+from robotd.estimator.se2 import yaw_to_quaternion
 from robotd.messages import Health, Pose
+from robotd.offline.evaluate import relative_to_start, truth_at
 from robotd.tum import read_tum
 
 ODOM, BASE, CAMERA = "odom", "base_link", "camera"
@@ -131,7 +132,7 @@ def export(rec_path: Path, out: Path, est_path: Path | None = None, *, fusion: b
                                   "is it the trajectory of this recording?")  # fmt: skip
     steps = None
     if est is None:
-        from robotd.replay import run_odometry
+        from robotd.offline.replay import run_odometry
 
         _, odo, steps = run_odometry(rec, fusion=fusion)
     truth = relative_to_start(truth_at(rec.truth, rec.t_ns)) if rec.truth is not None else None

@@ -11,44 +11,21 @@ taken when the overlap, the inliers or the rotation run out.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 
 import cv2
 import numpy as np
 
-from robotd.flow.base import FlowStep, Pose2
-from robotd.flow.flatfield import FlatField
-from robotd.flow.motion import RigidRansac
-from robotd.geometry import CameraModel, between, compose, compose_jacobians
+from robotd.estimator.camera_model import CameraModel
+from robotd.estimator.flow.base import FlowStep, Pose2
+from robotd.estimator.flow.flatfield import FlatField
+from robotd.estimator.flow.motion import RigidRansac
+from robotd.estimator.params import KeyframeParams
+from robotd.estimator.se2 import between, compose, compose_jacobians
 
 ZERO3 = np.zeros((3, 3))
 GRID_OVERSAMPLE = 2  # grid cells per wanted feature: spread against strength
 UPSTREAM = 0.85  # share of the image, on the side new floor enters from, where new features are detected
 DETECT_HALF_ABOVE_PX = 400  # detect on a half-size image above this width: Shi-Tomasi costs 4× less
-
-
-@dataclass(frozen=True)
-class KeyframeParams:
-    max_features: int = 64
-    min_inliers: int = 10  # a frame with fewer consistent tracks gives no measurement
-    renew_below: float = 0.5  # new keyframe when inliers fall below this share of its features…
-    renew_min: int = 16  # …or below this count
-    max_keyframe_yaw_rad: float = 0.15  # LK windows do not rotate: renew before the templates turn too far
-    # …and do not stretch: perspective and distortion deform a template as it crosses the image, so renew
-    # after this share of the image's short side of travel.
-    max_travel_frac: float = 0.15
-    window_px: int = 9
-    quality_level: float = 0.01
-    fb_threshold_px: float = 0.3  # forward–backward disagreement that rejects a track
-    ransac_threshold_px: float = 0.8
-    recovery_levels: int = 3  # pyramid levels when tracking from the prediction fails
-    lk_iterations: int = 12
-    lk_epsilon_px: float = 0.01
-    sigma_floor_px: float = 0.03  # the smallest per-point noise the covariance will assume
-    footprint_ratio: float = 1.3  # detect only where a pixel covers at most this × the finest footprint
-    detect_retry_frames: int = 4  # on a featureless floor, look for features only every this many frames
-    velocity_smoothing: float = 0.3  # weight of the old velocity in the per-frame update
-    flat_field: bool = True  # divide out the fixed illumination pattern (LED hot spot, vignetting)
 
 
 def floor_sight_mask(camera: CameraModel, scale: int, border_px: int, footprint_ratio: float) -> np.ndarray:

@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from robotd.errors import Unavailable
-from robotd.evaluate import relative_to_start, truth_at
+from robotd.offline.evaluate import relative_to_start, truth_at
 from robotd.tum import Trajectory
 
 

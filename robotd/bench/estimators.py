@@ -24,8 +24,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from robotd.flow import ESTIMATORS
-from robotd.replay import replay
+from robotd.estimator.flow import ESTIMATORS
+from robotd.offline.replay import replay
 from robotd.sim.simulate import SimSpec, simulate
 
 TUNED_ON = ("gravel", "grass", "chelsea", "coins")
@@ -99,7 +99,7 @@ def run(quick: bool, workdir: Path) -> dict:
     longest = max((c for c in todo if c.width == 320), key=lambda c: len((workdir / c.key / "frames.csv").read_text()))
     rec = workdir / longest.key
     robotd_cmd = [sys.executable, "-m", "robotd.cli", "replay", str(rec), "--out", str(workdir / "wall.tum")]
-    paper_cmd = [sys.executable, str(REPO / "tools" / "paper_ksigma.py"), str(rec)]
+    paper_cmd = [sys.executable, str(Path(__file__).with_name("paper_ksigma.py")), str(rec)]
     wall = {"recording": longest.key, "robotd_replay_s": _wall(robotd_cmd), "paper_script_s": _wall(paper_cmd)}
     wall["ratio"] = round(wall["robotd_replay_s"] / wall["paper_script_s"], 3)
     return {
@@ -162,7 +162,7 @@ def markdown(result: dict) -> str:
     lines += [
         "",
         f"Whole process on {w['recording']}: `robotd replay` {w['robotd_replay_s']:.2f} s, plain script of the"
-        f" paper's method (tools/paper_ksigma.py) {w['paper_script_s']:.2f} s: ratio {w['ratio']}.",
+        f" paper's method (robotd/bench/paper_ksigma.py) {w['paper_script_s']:.2f} s: ratio {w['ratio']}.",
     ]
     return "\n".join(lines)
 
@@ -173,7 +173,7 @@ def markdown(result: dict) -> str:
 
 def _table4_drive(args: tuple[str, int, Path]) -> dict:
     from robotd import recording
-    from robotd.flow.meanflow import KSIGMA, MeanFlow
+    from robotd.estimator.flow.meanflow import KSIGMA, MeanFlow
 
     scenario, seed, root = args
     texture = HELD_OUT[seed % len(HELD_OUT)]
@@ -228,12 +228,12 @@ def table4(reps: int, workdir: Path) -> str:
 
 def main(args: argparse.Namespace) -> int:
     if args.fusion:
-        from robotd import bench_fusion
+        from robotd.bench import fusion as bench_fusion
 
         print(bench_fusion.main(Path(args.workdir or tempfile.mkdtemp(prefix="robotd-bench-fusion-"))))
         return 0
     if args.soak:
-        from robotd import bench_daemon
+        from robotd.bench import daemon as bench_daemon
 
         # The 61 s patrol at 320×240 and 120 fps, played over and over for the minutes asked.
         spec = bench_daemon.DEFAULT_SPECS[0]
@@ -242,7 +242,7 @@ def main(args: argparse.Namespace) -> int:
             print(json.dumps(row))
         return 0
     if args.daemon:
-        from robotd import bench_daemon
+        from robotd.bench import daemon as bench_daemon
 
         specs = bench_daemon.DEFAULT_SPECS[:1] if args.slow_subscriber else bench_daemon.DEFAULT_SPECS
         for row in bench_daemon.main(args.workdir, specs, slow_subscriber_ms=args.slow_subscriber or 0.0):

@@ -6,7 +6,7 @@ import math
 
 import numpy as np
 
-from robotd.geometry import between, wrap_angle
+from robotd.estimator.se2 import between, wrap_angle
 from robotd.tum import Trajectory
 
 

@@ -37,47 +37,16 @@ from __future__ import annotations
 
 import math
 from collections import deque
-from dataclasses import dataclass
 
 import numpy as np
 
-from robotd.geometry import between, wrap_angle
+from robotd.estimator.params import FusionParams
+from robotd.estimator.se2 import between, wrap_angle
+from robotd.estimator.wheel import ROBOT_WHEEL
 
 X, Y, TH, V, K, S, XK, YK, THK = range(9)
 N = 9
 LAG_S = 0.02  # encoder samples are used once they are this old (see the module docstring)
-
-
-@dataclass(frozen=True)
-class FusionParams:
-    accel_sigma: float = 1.0  # m/s², forward acceleration as process noise
-    curvature_sigma: float = 2.0  # 1/m per √m driven: how fast the steering may change while the flow sees it
-    # ... and while it does not: the steering is held. At least this loosely; more when it was changing.
-    dropout_curvature_sigma: float = 0.005
-    # The chassis model's errors (tyre scrub sideways, heading). While the floor is seen they are set well above
-    # the flow's per-frame errors: every frame's fit is against the same keyframe, so its errors are nearly
-    # the same from frame to frame, and a tight model would average them as if they were independent (the
-    # covariance came out several times too small on curves). Through a dropout the model is all there is,
-    # and a held steering wheel on a floor without slip is good to these.
-    lateral_sigma: float = 0.005  # m/√s
-    yaw_sigma: float = 0.005  # rad/√s
-    dropout_lateral_sigma: float = 0.0005
-    dropout_yaw_sigma: float = 0.0005
-    wheel_sigma: float = 0.001  # m/√s: how far the wheel's distance may creep from the floor's (tyres, small slip)
-    count_m: float = math.pi * 0.058 / 128  # one encoder count
-    slip_gate: float = 25.0  # chi-square, one degree of freedom: 5σ (a backstop; the window below comes first)
-    slip_window_s: float = 0.15  # wheel and floor distances are compared over this much time…
-    slip_tol_m: float = 0.004  # …and may differ by this (two counts and a half)…
-    slip_tol_frac: float = 0.1  # …plus this share of the distance, before it is a slip
-    slip_hold_s: float = 0.25  # the wheel stays distrusted this long after the last disagreement
-    min_flow_quality: float = 0.3  # below this a flow step is treated as a dropout
-    flow_gate: float = 16.3  # chi-square, three degrees of freedom: 99.9 %; applied to weak fits only
-    flow_gate_below_quality: float = 0.6  # a strong fit is the floor's word; the wheel is what gets gated
-    flow_gate_patience: int = 5  # after this many rejections in a row the flow is believed again
-    reanchor_yaw_sigma: float = math.radians(2.0)  # a dropout that leaves the heading less sure than this re-anchors
-    flow_cov_floor_m: float = 2e-6  # the smallest per-axis flow standard deviation believed
-    flow_scale_sigma: float = 0.001  # the flow's unmodelled error: this share of each keyframe's travel...
-    flow_yaw_sigma_per_m: float = 0.005  # ...and this many radians per metre of it
 
 
 class SteeringMemory:
@@ -142,8 +111,9 @@ def _line(s: np.ndarray, th: np.ndarray) -> tuple[float, float] | None:
 
 
 class Ekf:
-    def __init__(self, params: FusionParams | None = None) -> None:
+    def __init__(self, params: FusionParams | None = None, count_m: float = ROBOT_WHEEL.metres_per_count) -> None:
         self.p = params or FusionParams()
+        self.count_m = count_m  # one encoder count
         self.x = np.zeros(N)
         self.P = np.zeros((N, N))
         self.P[V, V] = 0.01
@@ -303,7 +273,7 @@ class Ekf:
         short window the two must agree, or the wheel is slipping or skidding.
         """
         p = self.p
-        r = np.array([[p.count_m**2 / 12.0 + (speed_sigma * age_s) ** 2]])
+        r = np.array([[self.count_m**2 / 12.0 + (speed_sigma * age_s) ** 2]])
         distance_m = distance_m + wheel_speed * age_s  # where the wheel is now
         if not self._s_anchored:
             self._anchor(distance_m, r)

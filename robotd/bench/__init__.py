@@ -1,0 +1,1 @@
+"""Benchmarks on simulated drives; never imported by the daemon."""
