@@ -221,6 +221,9 @@ def build_parser() -> argparse.ArgumentParser:
     from robotd.sim.trajectory import SCENARIOS  # pure Python, no image libraries
 
     p = argparse.ArgumentParser(prog="robotd", description="Optical-flow odometry for a ground robot.")
+    from robotd.logs import LEVELS
+
+    p.add_argument("--log-level", choices=LEVELS, default="info", help="what reaches stderr (the journal)")
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
     r = sub.add_parser("replay", help="run the estimator over a recording and write its trajectory (TUM)")
@@ -336,6 +339,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         args = parser.parse_args(argv)
     except SystemExit as e:  # argparse has printed its message
         return EXIT_USAGE if e.code not in (0, None) else EXIT_OK
+    from robotd import logs
+
+    logs.setup(args.log_level)
     try:
         return args.func(args)
     except RobotdError as e:

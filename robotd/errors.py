@@ -52,3 +52,8 @@ class OutputError(RobotdError):
     """An output cannot be written (or the daemon refused to write it)."""
 
     exit_code = EXIT_CANTCREAT
+
+
+class DeviceUnavailable(Unavailable):
+    """A device the daemon needs cannot be opened, and it cannot run without it. The message names the config key
+    to change and what to do (e.g. 'illuminator.mock: true' off a Pi)."""
