@@ -57,3 +57,21 @@ class OutputError(RobotdError):
 class DeviceUnavailable(Unavailable):
     """A device the daemon needs cannot be opened, and it cannot run without it. The message names the config key
     to change and what to do (e.g. 'illuminator.mock: true' off a Pi)."""
+
+
+class UsageError(RobotdError, ValueError):
+    """The command line is wrong in a way argparse cannot see (e.g. a malformed zenoh endpoint)."""
+
+    exit_code = EXIT_USAGE
+
+
+class InputMissing(RobotdError, FileNotFoundError):
+    """An input file the command was given does not exist."""
+
+    exit_code = EXIT_NOINPUT
+
+
+class ConfigMissing(ConfigError, FileNotFoundError):
+    """The configuration file does not exist."""
+
+    exit_code = EXIT_NOINPUT
