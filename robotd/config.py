@@ -6,11 +6,14 @@ from pathlib import Path
 from typing import Any, Literal
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
-from robotd.errors import ConfigError
+from robotd.errors import ConfigError, ConfigMissing
 from robotd.estimator.params import FusionParams, KeyframeParams
 from robotd.estimator.wheel import COUNTS_PER_REV, WHEEL_DIAMETER_M, WheelEncoder
+
+# The numbers of distortion coefficients OpenCV's camera model takes: k1 k2 p1 p2 [k3 [k4 k5 k6 [s1..s4 [τx τy]]]].
+DISTORTION_LENGTHS = (4, 5, 8, 12, 14)
 
 
 class _Strict(BaseModel):
@@ -45,9 +48,17 @@ class Calibration(_Strict):
     """The camera model at the configured output size (`robotd calibrate` refines height and mount yaw)."""
 
     intrinsics: Intrinsics = Intrinsics()
-    distortion: list[float] = Field(default_factory=lambda: [0.0] * 5, min_length=4, max_length=8)
+    distortion: list[float] = Field(default_factory=lambda: [0.0] * 5)
     mount: Mount = Mount()
     readout_s: float = Field(0.0, ge=0, lt=0.1)
+
+    @field_validator("distortion")
+    @classmethod
+    def _opencv_takes_it(cls, v: list[float]) -> list[float]:
+        if len(v) not in DISTORTION_LENGTHS:
+            raise ValueError(f"OpenCV takes 4, 5, 8, 12 or 14 distortion coefficients (k1, k2, p1, p2[, k3…]), "
+                             f"not {len(v)}")  # fmt: skip
+        return v
 
 
 class SimSection(_Strict):
@@ -136,9 +147,11 @@ class Config(_Strict):
     zenoh: dict[str, Any] = Field(default_factory=dict)
 
     @model_validator(mode="after")
-    def _sim_goes_together(self) -> Config:
+    def _drivers_have_what_they_need(self) -> Config:
         if self.encoder.driver == "sim" and self.camera.driver != "sim":
             raise ValueError("encoder.driver 'sim' needs camera.driver 'sim': they share one simulated drive")
+        if self.camera.driver == "replay" and self.camera.recording is None:
+            raise ValueError("camera.driver 'replay' needs camera.recording: the recording to play")
         return self
 
 
@@ -162,7 +175,8 @@ def parse(doc: Any, source: str = "config") -> Config:
         key = _where(err["loc"])
         if err["type"] == "extra_forbidden":
             raise ConfigError(f"{source}: unknown key '{key}'; check its spelling against config.yaml") from None
-        raise ConfigError(f"{source}: '{key}': {err['msg']} (got {err.get('input')!r})") from None
+        msg = err["msg"].removeprefix("Value error, ")
+        raise ConfigError(f"{source}: '{key}': {msg} (got {err.get('input')!r})") from None
 
 
 def load(path: str | Path) -> Config:
@@ -170,7 +184,7 @@ def load(path: str | Path) -> Config:
     try:
         text = path.read_text(encoding="utf-8")
     except FileNotFoundError:
-        raise ConfigError(f"{path}: no such configuration file") from None
+        raise ConfigMissing(f"{path}: no such configuration file; give the path of an existing config.yaml") from None
     except (OSError, UnicodeDecodeError) as e:
         raise ConfigError(f"{path}: cannot read it ({e})") from None
     try:
