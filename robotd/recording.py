@@ -17,13 +17,15 @@ from typing import Any
 import numpy as np
 import yaml
 
+from robotd.config import DISTORTION_LENGTHS
 from robotd.errors import RecordingError, RecordingMissing
 from robotd.estimator.camera_model import CameraModel, Intrinsics, Mount
-from robotd.estimator.wheel import COUNTS_PER_REV, WHEEL_DIAMETER_M, WheelEncoder, shortest_step
+from robotd.estimator.wheel import WheelEncoder, shortest_step
 from robotd.tum import Trajectory, read_tum
 
 FORMAT = "robotd-recording/1"
 NPY_HEADER_BYTES = 128  # fixed, so the frame count can be rewritten in place while appending
+MOUNT_KEYS = ("x_m", "y_m", "height_m", "pitch_rad", "yaw_rad")  # camera.mount in recording.yaml, all required
 
 
 @dataclass(frozen=True)
@@ -113,18 +115,15 @@ def camera_from_yaml(path: Path, cam: dict) -> tuple[CameraModel, float]:
     dist = cam.get("distortion", [0.0] * 5)
     if (
         not isinstance(dist, list)
-        or len(dist) not in (4, 5, 8)
+        or len(dist) not in DISTORTION_LENGTHS
         or not all(isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v) for v in dist)
     ):
-        raise _fail(path, f"camera.distortion must be a list of 4, 5 or 8 numbers (k1, k2, p1, p2[, k3…]), not {dist}")
+        raise _fail(path, f"camera.distortion must be a list of 4, 5, 8, 12 or 14 numbers (k1, k2, p1, p2[, k3…]), "
+                          f"not {dist}")  # fmt: skip
+    # The mount is the calibration the floor's scale and direction come from: every key is required (the
+    # writer always writes all five), never guessed.
     m = _mapping(path, cam, "mount", "camera.")
-    mount = Mount(
-        x_m=_number(path, m, "x_m", "camera.mount", 0.0),
-        y_m=_number(path, m, "y_m", "camera.mount", 0.0),
-        height_m=_number(path, m, "height_m", "camera.mount"),
-        pitch_rad=_number(path, m, "pitch_rad", "camera.mount", 0.0),
-        yaw_rad=_number(path, m, "yaw_rad", "camera.mount", 0.0),
-    )
+    mount = Mount(**{k: _number(path, m, k, "camera.mount") for k in MOUNT_KEYS})
     if mount.height_m <= 0 or abs(mount.pitch_rad) >= math.radians(80):
         raise _fail(path, "camera.mount.height_m must be > 0 and |pitch_rad| < 80°")
     model = CameraModel(
@@ -228,11 +227,10 @@ def load(path: str | os.PathLike, *, with_truth: bool = True) -> Recording:
     encoder = None
     enc_path = root / "encoder.csv"
     if enc_path.exists():
-        e = doc.get("encoder", {})
-        if not isinstance(e, dict):
-            raise _fail(meta_path, "encoder must be a mapping")
-        cpr = _number(meta_path, e, "counts_per_rev", "encoder", float(COUNTS_PER_REV))
-        diameter = _number(meta_path, e, "wheel_diameter_m", "encoder", WHEEL_DIAMETER_M)
+        # The wheel's geometry turns counts into metres: with encoder.csv it must be stated (the writer does).
+        e = _mapping(meta_path, doc, "encoder", "")
+        cpr = _number(meta_path, e, "counts_per_rev", "encoder")
+        diameter = _number(meta_path, e, "wheel_diameter_m", "encoder")
         if cpr != int(cpr) or cpr < 2 or diameter <= 0:
             raise _fail(meta_path, "encoder.counts_per_rev must be a whole number ≥ 2 and wheel_diameter_m > 0")
         info = WheelEncoder(int(cpr), diameter)
@@ -276,7 +274,7 @@ def camera_to_yaml(camera: CameraModel, fps: float) -> dict:
         "readout_s": float(camera.readout_s),
         "intrinsics": {"fx": i.fx, "fy": i.fy, "cx": i.cx, "cy": i.cy},
         "distortion": [float(v) for v in camera.distortion],
-        "mount": {"x_m": m.x_m, "y_m": m.y_m, "height_m": m.height_m, "pitch_rad": m.pitch_rad, "yaw_rad": m.yaw_rad},
+        "mount": {k: getattr(m, k) for k in MOUNT_KEYS},
     }
 
 
