@@ -8,32 +8,41 @@ only inbound path is the status query, answered from a string the event loop pre
 from __future__ import annotations
 
 import contextlib
-import json
 from typing import Any
 
-from robotd.errors import ConfigError
-from robotd.messages import key
+from robotd import __version__
+from robotd.errors import Unavailable
+from robotd.messages import Status, key
+from robotd.zenoh_config import describe, from_section
 
 
 class Publisher:
-    def __init__(self, robot_id: str, zenoh_config: dict[str, Any]) -> None:
+    """Args:
+    robot_id: the config's robot_id, in every key.
+    zenoh_config: the config's `zenoh:` section (ConfigError, exit 78, when zenoh refuses it).
+    config: the effective configuration the status query reports until set_status() gives a newer Status.
+
+    Raises Unavailable (exit 69, retried by systemd) when zenoh cannot open a session with a valid section:
+    a router that is not there in client mode, a listen port in use, a certificate file missing.
+    """
+
+    def __init__(self, robot_id: str, zenoh_config: dict[str, Any], *, config: dict[str, Any] | None = None) -> None:
         import zenoh
 
-        try:
-            conf = zenoh.Config.from_json5(json.dumps(zenoh_config))
-        except Exception as e:  # zenoh raises its own ZError for unknown or malformed keys
-            raise ConfigError(f"zenoh: zenoh rejected the section: {e}") from None
+        conf = from_section(zenoh_config)
         try:
             self._session = zenoh.open(conf)
-        except Exception as e:
-            raise ConfigError(f"zenoh: cannot open a session with this section: {e}") from None
+        except Exception as e:  # zenoh.ZError
+            raise Unavailable(f"zenoh: cannot open a session: {describe(e)}; check the zenoh section's endpoints, "
+                              "certificates and that the router is running") from None  # fmt: skip
         json_enc = zenoh.Encoding.APPLICATION_JSON
         # Drop rather than block when the network is congested: a slow subscriber must never stall the loop.
         drop = zenoh.CongestionControl.DROP
         self._pose = self._session.declare_publisher(key(robot_id, "pose"), encoding=json_enc, congestion_control=drop)
         self._health = self._session.declare_publisher(key(robot_id, "health"), encoding=json_enc)
         self._status_key = key(robot_id, "status")
-        self._status_json = "{}"
+        first = Status(robot_id=robot_id, version=__version__, health=None, config=config or {"robot_id": robot_id})
+        self._status_json = first.model_dump_json()
         self._queryable = self._session.declare_queryable(self._status_key, self._answer)
         self._token = self._session.liveliness().declare_token(key(robot_id, "alive"))
         self._encoding = json_enc
