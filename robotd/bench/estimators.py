@@ -226,6 +226,14 @@ def table4(reps: int, workdir: Path) -> str:
     return "\n".join(lines)
 
 
+def _print_daemon_rows(bench_daemon, rows: list[dict], markdown: bool) -> None:
+    """The daemon bench's rows: JSON lines, or with --markdown the table (which goes to stderr otherwise)."""
+    if not markdown:
+        for row in rows:
+            print(json.dumps(row))
+    print(bench_daemon.table(rows), file=sys.stdout if markdown else sys.stderr)
+
+
 def main(args: argparse.Namespace) -> int:
     if args.fusion:
         from robotd.bench import fusion as bench_fusion
@@ -238,15 +246,14 @@ def main(args: argparse.Namespace) -> int:
         # The 61 s patrol at 320×240 and 120 fps, played over and over for the minutes asked.
         spec = bench_daemon.DEFAULT_SPECS[0]
         loops = max(2, round(args.soak * 60 / 61))
-        for row in bench_daemon.main(args.workdir, [spec], loops=loops):
-            print(json.dumps(row))
+        _print_daemon_rows(bench_daemon, bench_daemon.main(args.workdir, [spec], loops=loops), args.markdown)
         return 0
     if args.daemon:
         from robotd.bench import daemon as bench_daemon
 
         specs = bench_daemon.DEFAULT_SPECS[:1] if args.slow_subscriber else bench_daemon.DEFAULT_SPECS
-        for row in bench_daemon.main(args.workdir, specs, slow_subscriber_ms=args.slow_subscriber or 0.0):
-            print(json.dumps(row))
+        rows = bench_daemon.main(args.workdir, specs, slow_subscriber_ms=args.slow_subscriber or 0.0)
+        _print_daemon_rows(bench_daemon, rows, args.markdown)
         return 0
     if args.table4:
         if args.workdir:
