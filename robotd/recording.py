@@ -144,6 +144,8 @@ def _read_int_csv(path: Path, header: list[str], *, interrupted: bool = False) -
         text = path.read_text(encoding="utf-8", errors="strict")
     except UnicodeDecodeError:
         raise _fail(path, "is not UTF-8 text") from None
+    except OSError as e:
+        raise _fail(path, f"cannot read it ({e.strerror or e})") from None
     if interrupted and not text.endswith("\n"):
         text = text[: text.rfind("\n") + 1]
     lines = text.splitlines()
@@ -174,13 +176,19 @@ def _strictly_increasing(path: Path, t: np.ndarray, what: str) -> None:
 def load(path: str | os.PathLike, *, with_truth: bool = True) -> Recording:
     """Opens and validates a recording; frames stay memory-mapped. Raises RecordingError."""
     root = Path(path)
-    if not root.is_dir():
+    try:
+        found = root.is_dir()
+    except OSError:  # a name too long to exist
+        found = False
+    if not found:
         raise RecordingMissing(f"{root}: no such recording directory")
     meta_path = root / "recording.yaml"
     if not meta_path.is_file():
         raise RecordingMissing(f"{meta_path}: missing; a recording needs recording.yaml, frames.npy and frames.csv")
     try:
         doc = yaml.safe_load(meta_path.read_text(encoding="utf-8"))
+    except OSError as e:
+        raise _fail(meta_path, f"cannot read it ({e.strerror or e})") from None
     except (yaml.YAMLError, UnicodeDecodeError) as e:
         where = getattr(e, "problem_mark", None)
         at = f" at line {where.line + 1}" if where is not None else ""
