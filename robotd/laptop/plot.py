@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-from robotd.errors import Unavailable
+from robotd.errors import OutputError, Unavailable
 from robotd.offline.evaluate import relative_to_start, truth_at
 from robotd.tum import Trajectory
 
@@ -77,7 +77,12 @@ def plot(out: Path, tracks: dict[str, Trajectory], truth: Trajectory | None = No
         ax.legend(fontsize=8, loc="best")
     out = Path(out)
     tmp = out.with_name(f".{out.name}.tmp")
-    fig.savefig(tmp, dpi=110, format="png")
-    plt.close(fig)
-    os.replace(tmp, out)
+    try:
+        fig.savefig(tmp, dpi=110, format="png")
+        os.replace(tmp, out)
+    except OSError as e:
+        tmp.unlink(missing_ok=True)  # never leave the half-way file behind
+        raise OutputError(f"cannot write {out}: {e.strerror or e}; name a PNG file in a writable directory") from None
+    finally:
+        plt.close(fig)
     return out
