@@ -24,9 +24,10 @@ from typing import TextIO
 import numpy as np
 from pydantic import ValidationError
 
-from robotd.errors import OutputError
+from robotd.errors import ConfigError, InputMissing, OutputError, Unavailable, UsageError
 from robotd.messages import Health, Pose, key
 from robotd.tum import Trajectory, format_pose
+from robotd.zenoh_config import describe
 
 VIEW_EVERY_S = 0.25  # terminal redraw
 LOG_EVERY_S = 1.0  # the same lines when the output is not a terminal
@@ -38,24 +39,37 @@ CSV_FIELDS = ["robot", "t_ns", "seq", "x_m", "y_m", "yaw_rad", "vx_mps", "yaw_ra
 def zenoh_config(connect: list[str], config_file: Path | None):
     """zenoh's own defaults (peer, multicast discovery) unless told otherwise: --zenoh FILE is zenoh's own
     JSON5 configuration (TLS, access control...); --connect names where to go, in client mode, with multicast
-    discovery off."""
+    discovery off. A missing FILE is InputMissing (66), one zenoh refuses ConfigError (78), a malformed
+    endpoint UsageError (64)."""
     import zenoh
 
-    from robotd.errors import ConfigError
-
+    if config_file is not None and not config_file.is_file():
+        raise InputMissing(f"--zenoh {config_file}: no such file; give zenoh's JSON5 configuration file")
     try:
         conf = zenoh.Config.from_file(str(config_file)) if config_file is not None else zenoh.Config()
-    except Exception as e:
-        raise ConfigError(f"{config_file}: zenoh cannot read it as its configuration: {e}") from None
+    except Exception as e:  # zenoh.ZError
+        raise ConfigError(f"--zenoh {config_file}: zenoh rejects it as its configuration: {describe(e)}") from None
     if connect:
         try:
-            if config_file is None:
-                conf.insert_json5("mode", '"client"')
             conf.insert_json5("connect/endpoints", json.dumps(connect))
-            conf.insert_json5("scouting/multicast/enabled", "false")
-        except Exception as e:
-            raise ConfigError(f"--connect {' '.join(connect)}: zenoh rejects it: {e}") from None
+        except Exception as e:  # zenoh.ZError: the endpoints are what the user typed
+            raise UsageError(f"--connect {' '.join(connect)}: {describe(e)} (e.g. tcp/192.168.1.20:7447)") from None
+        if config_file is None:
+            conf.insert_json5("mode", '"client"')
+        conf.insert_json5("scouting/multicast/enabled", "false")
     return conf
+
+
+def open_session(conf):
+    """A zenoh session, or Unavailable (69) when zenoh cannot open one: nobody at the --connect endpoints,
+    a listen port in use, a certificate that is not there."""
+    import zenoh
+
+    try:
+        return zenoh.open(conf)
+    except Exception as e:  # zenoh.ZError
+        raise Unavailable(f"zenoh cannot open a session: {describe(e)}; check that the robot or router is "
+                          "running and reachable") from None  # fmt: skip
 
 
 @dataclass(eq=False)  # identity: kept in sets
@@ -251,8 +265,6 @@ class _View:
 
 def listen(*, robot: str, connect: list[str], zenoh_file: Path | None, tum: Path | None, csv_path: Path | None,
            duration_s: float | None, plot_path: Path | None) -> dict:  # fmt: skip
-    import zenoh
-
     conf = zenoh_config(connect, zenoh_file)
     listener = Listener(robot, tum=tum, csv_path=csv_path, keep_track=plot_path is not None)
     stopping = False
@@ -267,12 +279,7 @@ def listen(*, robot: str, connect: list[str], zenoh_file: Path | None, tum: Path
     next_plot = t0 + PLOT_EVERY_S
     plotted_at = -1
     try:
-        try:
-            session = zenoh.open(conf)
-        except Exception as e:
-            from robotd.errors import ConfigError
-
-            raise ConfigError(f"zenoh cannot open a session: {e}") from None
+        session = open_session(conf)
         try:
             subs = [session.declare_subscriber(key(robot, topic), listener.on_sample) for topic in ("pose", "health")]
             print(f"robotd listen: subscribed to robotd/{robot}/pose and /health", file=sys.stderr, flush=True)
