@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from robotd import recording
-from robotd.errors import ConfigError, RecordingError
+from robotd.errors import ConfigError, ConfigMissing, OutputError, RecordingError
 from robotd.estimator.camera_model import CameraModel
 from robotd.estimator.flow import KeyframeFlow, KeyframeParams
 
@@ -109,12 +109,20 @@ def calibrate(
 _NUMBER = r"-?\d+(?:\.\d*)?(?:[eE][-+]?\d+)?"
 
 
-def write_into_config(path: Path, height_m: float, yaw_rad: float) -> None:
-    """Sets camera.calibration.mount height_m and yaw_rad in a config file, keeping everything else (comments
-    included) as it was; the result is validated before it replaces the file."""
+def _updated_config(path: Path, height_m: float, yaw_rad: float) -> str:
+    """The config file's text with camera.calibration.mount height_m and yaw_rad set, everything else (comments
+    included) as it was; validated. ConfigMissing (66) if there is no such file, ConfigError (78) otherwise."""
+    import yaml
+
     from robotd.config import parse
 
-    text = path.read_text(encoding="utf-8")
+    try:
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise ConfigMissing(f"{path}: no such config file to write the calibration into; give an existing "
+                            "config.yaml (copy the one in the checkout)") from None  # fmt: skip
+    except (OSError, UnicodeDecodeError) as e:
+        raise ConfigError(f"{path}: cannot read it ({e})") from None
     lines = text.splitlines(keepends=True)
     # The camera section runs from its top-level key to the next top-level key.
     start = next((i for i, ln in enumerate(lines) if re.match(r"camera\s*:", ln)), None)
@@ -131,7 +139,30 @@ def write_into_config(path: Path, height_m: float, yaw_rad: float) -> None:
     if done != {"height_m", "yaw_rad"}:
         raise ConfigError(f"{path}: camera.calibration.mount must spell out height_m and yaw_rad to be updated")
     updated = "".join(lines)
-    import yaml
+    try:
+        doc = yaml.safe_load(updated)
+    except yaml.YAMLError:
+        raise ConfigError(f"{path}: is not valid YAML; fix it before writing the calibration into it") from None
+    parse(doc, str(path))
+    return updated
 
-    parse(yaml.safe_load(updated), str(path))
-    path.write_text(updated, encoding="utf-8")
+
+def check_config_to_write(path: Path) -> None:
+    """Everything write_into_config needs, checked before a calibration runs: the file exists, can be updated
+    (it spells out the keys and stays valid) and may be written (OutputError, 73)."""
+    _updated_config(path, 0.2, 0.0)
+    try:
+        with open(path, "a", encoding="utf-8"):
+            pass
+    except OSError as e:
+        raise OutputError(f"cannot write {path}: {e.strerror or e}") from None
+
+
+def write_into_config(path: Path, height_m: float, yaw_rad: float) -> None:
+    """Sets camera.calibration.mount height_m and yaw_rad in a config file, keeping everything else (comments
+    included) as it was; the result is validated before it replaces the file."""
+    updated = _updated_config(path, height_m, yaw_rad)
+    try:
+        path.write_text(updated, encoding="utf-8")
+    except OSError as e:
+        raise OutputError(f"cannot write {path}: {e.strerror or e}") from None
