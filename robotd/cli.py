@@ -9,7 +9,7 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
-from robotd.errors import EXIT_CANTCREAT, EXIT_OK, EXIT_USAGE, OutputError, RobotdError
+from robotd.errors import EXIT_CANTCREAT, EXIT_OK, EXIT_USAGE, InputMissing, OutputError, RobotdError
 
 
 def _progress(label: str):
@@ -25,13 +25,35 @@ def _progress(label: str):
 
 
 def _output(path: str | None) -> Path | None:
-    """An output path whose directory exists (checked before any long work starts); OutputError otherwise."""
+    """An output file that can be written, checked before any long work starts; OutputError (73) otherwise."""
     if path is None:
         return None
     out = Path(path)
-    if not out.absolute().parent.is_dir():
-        raise OutputError(f"cannot write {out}: directory {out.parent} does not exist")
+    try:
+        if out.is_dir():
+            raise OutputError(f"cannot write {out}: it is a directory; name a file (in it, or elsewhere)")
+        if not out.absolute().parent.is_dir():
+            raise OutputError(f"cannot write {out}: directory {out.parent} does not exist")
+        existed = out.exists()
+        with open(out, "a", encoding="utf-8"):  # permissions alone do not tell (root, read-only mounts): try it
+            pass
+        if not existed:
+            out.unlink()
+    except OSError as e:  # e.g. a name too long, a read-only file system, no permission
+        raise OutputError(f"cannot write {out}: {e.strerror or e}; choose a path you may write") from None
     return out
+
+
+def _input(path: str) -> Path:
+    """An input file that exists; InputMissing (66) otherwise."""
+    p = Path(path)
+    try:
+        found = p.exists()
+    except OSError:  # a name too long to exist
+        found = False
+    if not found:
+        raise InputMissing(f"{p}: no such file")
+    return p
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -138,18 +160,22 @@ def cmd_check_config(args: argparse.Namespace) -> int:
     import yaml
 
     from robotd.config import load
+    from robotd.zenoh_config import from_section
 
     cfg = load(args.config)
+    from_section(cfg.zenoh, args.config)  # zenoh's own checks, as run makes them, without opening a session
     print(yaml.safe_dump(cfg.model_dump(mode="json"), sort_keys=False), end="")
     return EXIT_OK
 
 
 def cmd_calibrate(args: argparse.Namespace) -> int:
-    from robotd.offline.calibrate import calibrate, write_into_config
+    from robotd.offline.calibrate import calibrate, check_config_to_write, write_into_config
 
     if (args.distance is None) == (not args.encoder):
         print("robotd calibrate: give exactly one of --distance M and --encoder", file=sys.stderr)
         return EXIT_USAGE
+    if args.write:
+        check_config_to_write(Path(args.write))  # before the calibration, not after it
     result = calibrate(Path(args.recording), distance_m=args.distance, use_encoder=args.encoder)
     if args.write:
         write_into_config(Path(args.write), result["height_m"], result["mount_yaw_rad"])
@@ -180,10 +206,11 @@ def cmd_plot(args: argparse.Namespace) -> int:
     from robotd.laptop.plot import plot
     from robotd.tum import read_tum
 
-    paths = [Path(e) for e in args.est]
-    tracks = {p.stem: read_tum(p) for p in paths}
-    truth = read_tum(Path(args.truth)) if args.truth else None
+    paths = [_input(e) for e in args.est]
+    truth_path = _input(args.truth) if args.truth else None
     out = _output(args.out or str(paths[0].with_suffix(".png")))
+    tracks = {p.stem: read_tum(p) for p in paths}
+    truth = read_tum(truth_path) if truth_path else None
     title = ", ".join(p.name for p in paths) + (" against truth" if truth else "")
     plot(out, tracks, truth, title=title)
     print(out)
@@ -204,7 +231,7 @@ def cmd_export_mcap(args: argparse.Namespace) -> int:
     from robotd.laptop.export_mcap import export
 
     out = _output(args.out)
-    summary = export(Path(args.recording), out, Path(args.est) if args.est else None, fusion=not args.no_fusion,
+    summary = export(Path(args.recording), out, _input(args.est) if args.est else None, fusion=not args.no_fusion,
                      progress=_progress("frame"))  # fmt: skip
     print(json.dumps(summary))
     return EXIT_OK
@@ -293,10 +320,10 @@ def build_parser() -> argparse.ArgumentParser:
 
     li = sub.add_parser("listen", help="live view of one robot or a fleet over Zenoh; TUM/CSV/plot as it goes")
     li.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
-                    help="a zenoh endpoint such as tcp/192.168.1.20:7447 (repeatable); default: zenoh discovery")
+                    help="a zenoh endpoint such as tcp/192.168.1.20:7447 (repeatable); default: discovery")  # fmt: skip
     li.add_argument("--robot", default="*", metavar="ID", help="robot_id to follow (default: all, '*')")
     li.add_argument("--tum", metavar="FILE", help="write poses as TUM, flushed as they come (one file per robot "
-                    "when --robot is a wildcard: FILE's name with .<id> before the suffix)")
+                    "when --robot is a wildcard: FILE's name with .<id> before the suffix)")  # fmt: skip
     li.add_argument("--csv", metavar="FILE", help="write every pose, all robots, as CSV")
     li.add_argument("--duration", type=float, metavar="S", help="stop after S seconds (default: Ctrl-C)")
     li.add_argument("--plot", metavar="PNG", help="refresh this trajectory picture every 2 s while listening")

@@ -208,4 +208,3 @@ def _log_health(c: _Channels, t: int, second: list, uptime_s: float, frames: int
                uptime_s=round(uptime_s, 3), frames=frames, encoder_samples=enc, slip_events=slips,
                reason="replayed by robotd export-mcap")  # fmt: skip
     c.robotd_health.log(h.model_dump(mode="json"), log_time=t)
-

@@ -59,8 +59,9 @@ def replay(
 
     Fused with the wheel when the recording has an encoder and fusion is on; flow alone otherwise."""
     rec = recording.load(rec_path)
-    fused, odo, steps = run_odometry(rec, estimator=estimator, params=params, fusion=fusion,
-                                     online_scale=online_scale, fusion_params=fusion_params)
+    fused, odo, steps = run_odometry(
+        rec, estimator=estimator, params=params, fusion=fusion, online_scale=online_scale, fusion_params=fusion_params
+    )
     n = len(rec)
     xy = np.empty((n, 2))
     yaw = np.empty(n)
