@@ -1,6 +1,6 @@
 """The camera model that turns a pixel into a point on the floor.
 
-Frames (see ARCHITECTURE.md): the base frame has x forward, y left, z up, origin at the rear-axle centre on the
+Frames (see docs/estimator.md): the base frame has x forward, y left, z up, origin at the rear-axle centre on the
 floor. The camera frame is OpenCV's: x to the right of the image, y down the image, z along the optical axis.
 """
 
@@ -53,7 +53,7 @@ class Intrinsics:
 
 @dataclass(frozen=True)
 class Mount:
-    """Where the camera sits on the base: optical centre and orientation (ARCHITECTURE.md conventions)."""
+    """Where the camera sits on the base: optical centre and orientation (the conventions of docs/estimator.md)."""
 
     x_m: float = 0.0
     y_m: float = 0.0

@@ -2,7 +2,7 @@
 
 This module deliberately shares no projection code with robotd.estimator.camera_model: it builds the
 camera's basis vectors from pitch and yaw directly and inverts the OpenCV distortion model with its own Newton
-iteration, so a bug in the estimator's camera model cannot be hidden by the same bug here. tests/test_sim.py checks
+iteration, so a bug in the estimator's camera model cannot be hidden by the same bug here. tests/test_geometry.py checks
 that the two agree.
 """
 

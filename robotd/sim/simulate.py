@@ -56,7 +56,7 @@ class SimSpec:
     encoder_rate_hz: float = 500.0
 
     def with_all_effects(self) -> SimSpec:
-        """Every effect on, at levels seen on the real robot."""
+        """Every effect on, at realistic levels."""
         return replace(
             self,
             distortion=TYPICAL_DISTORTION,

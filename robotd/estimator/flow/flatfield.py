@@ -1,9 +1,8 @@
 """Online flat-field correction: removes the fixed illumination pattern (LED hot spot, vignetting) from frames.
 
 Lucas–Kanade assumes a floor point keeps its brightness. Under a fixed, uneven light a feature that crosses
-the image brightens and darkens, and LK mistakes part of that for motion: on simulated drives this was the
-largest single error (0.3 % of path length with it, 0.03 % without). The pattern is what stays when the moving
-floor is averaged: an exponential mean of sub-sampled frames, blurred far beyond the texture's scale. Each
+the image brightens and darkens, and LK mistakes part of that for motion. The pattern is what stays when the
+moving floor is averaged: an exponential mean of sub-sampled frames, blurred far beyond the texture's scale. Each
 frame is multiplied by the inverse of that pattern, normalised to keep the mean grey level.
 """
 

@@ -1,8 +1,8 @@
 """The default estimator: keyframe-anchored pyramidal Lucas–Kanade with robust SE(2) motion on the floor.
 
 Each keyframe's Shi-Tomasi features are tracked from the keyframe image straight into every new frame (not
-frame to frame), with the previous solution as the initial guess, so a frame's error does not carry into the
-next: drift grows once per keyframe. A forward–backward check drops unreliable tracks; tracked pixels become
+frame to frame), starting from where their pixel velocity predicts them, so a frame's error does not carry
+into the next: drift grows once per keyframe. A forward–backward check drops unreliable tracks; tracked pixels become
 floor points through the full camera model, get moved to the middle-row time when the shutter rolls, and a
 RANSAC + least-squares fit gives the planar motion since the keyframe with its covariance. A new keyframe is
 taken when the overlap, the inliers or the rotation run out.
@@ -164,12 +164,8 @@ class KeyframeFlow:
         return out
 
     def _new_keyframe(self, frame: np.ndarray) -> None:
-        """Makes frame the keyframe, with fresh features.
-
-        Carrying the live tracks over as the new keyframe's features (and only topping them up) was tried:
-        it saves detections but chains each track's error through keyframes, and came out no better in
-        accuracy or time on the tuning drives.
-        """
+        """Makes frame the keyframe, with fresh features: live tracks carried over would chain their error
+        through keyframes."""
         self._kf_pose, self._kf_cov = self._pose, self._cov
         self._rel, self._rel_cov = (0.0, 0.0, 0.0), ZERO3.copy()
         p = self.p
