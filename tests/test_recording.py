@@ -13,7 +13,7 @@ from robotd import recording
 from robotd.errors import EXIT_DATAERR, EXIT_NOINPUT, RecordingError
 from robotd.estimator.camera_model import CameraModel, Intrinsics, Mount
 from robotd.estimator.wheel import WheelEncoder
-from robotd.recording import RecordingWriter
+from robotd.recording import MOUNT_KEYS, RecordingWriter
 
 CAM = CameraModel(32, 24, Intrinsics(30.0, 30.0, 15.5, 11.5), Mount(0.1, 0.0, 0.2, 0.0, 0.0), readout_s=0.001)
 
@@ -55,6 +55,17 @@ def _edit_yaml(rec: Path, change) -> None:
     (rec / "recording.yaml").write_text(yaml.safe_dump(doc))
 
 
+def _without(*keys: str):
+    """A breakage that deletes recording.yaml's key at this path."""
+
+    def remove(doc: dict) -> None:
+        for k in keys[:-1]:
+            doc = doc[k]
+        doc.pop(keys[-1])
+
+    return lambda r: _edit_yaml(r, remove)
+
+
 def _truncate(path: Path, keep: int) -> None:
     data = path.read_bytes()
     path.write_bytes(data[:keep])
@@ -78,7 +89,35 @@ BREAKAGES = {
     "bad header": (lambda r: (r / "frames.csv").write_text("time\n1\n2\n3\n4\n5\n"), "the header must be"),
     "encoder out of range": (lambda r: (r / "encoder.csv").write_text("t_ns,position\n1,5\n2,128\n"), "outside 0…127"),
     "encoder bad fields": (lambda r: (r / "encoder.csv").write_text("t_ns,position\n1,5,6\n"), "has 3 fields"),
+    # Missing calibration is rejected, never read as zeros (the writer always writes every key).
+    **{f"mount without {k}": (_without("camera", "mount", k), f"camera.mount.{k} is missing") for k in MOUNT_KEYS},
+    "encoder.csv without its geometry": (_without("encoder"), "encoder is missing"),
+    "encoder without its diameter": (_without("encoder", "wheel_diameter_m"), "encoder.wheel_diameter_m is missing"),
+    "distortion of 6": (lambda r: _edit_yaml(r, lambda d: d["camera"].update(distortion=[0] * 6)), "4, 5, 8, 12 or 14"),
 }
+
+
+def test_the_writer_writes_every_key_the_reader_requires(rec: Path):
+    doc = yaml.safe_load((rec / "recording.yaml").read_text())
+    assert set(doc["camera"]["mount"]) == set(MOUNT_KEYS)
+    assert set(doc["encoder"]) == {"counts_per_rev", "wheel_diameter_m"}
+
+
+@pytest.mark.parametrize("n", [4, 5, 8, 12, 14])
+def test_every_distortion_length_opencv_takes_round_trips(tmp_path: Path, n: int):
+    from dataclasses import replace
+
+    cam = replace(CAM, distortion=tuple(0.001 * i for i in range(n)))
+    with RecordingWriter(tmp_path / "r", cam, 60.0) as w:
+        w.add_frame(np.zeros((24, 32), np.uint8), 1)
+    assert recording.load(tmp_path / "r").camera == cam
+
+
+def test_a_recording_without_an_encoder_needs_no_encoder_section(tmp_path: Path):
+    with RecordingWriter(tmp_path / "r", CAM, 60.0) as w:
+        w.add_frame(np.zeros((24, 32), np.uint8), 1)
+    assert "encoder" not in yaml.safe_load((tmp_path / "r" / "recording.yaml").read_text())
+    assert recording.load(tmp_path / "r").encoder is None
 
 
 @pytest.mark.parametrize("name", list(BREAKAGES))
@@ -91,7 +130,8 @@ def test_reader_rejects(rec: Path, name: str):
     assert str(rec) in str(err.value)
 
 
-@pytest.mark.parametrize(("name", "code"), [("truncated frames", EXIT_DATAERR), ("missing yaml", EXIT_NOINPUT)])
+@pytest.mark.parametrize(("name", "code"), [("truncated frames", EXIT_DATAERR), ("missing yaml", EXIT_NOINPUT),
+                                           ("mount without x_m", EXIT_DATAERR)])  # fmt: skip
 def test_replay_exits_with_one_sentence(rec: Path, tmp_path: Path, name: str, code: int):
     BREAKAGES[name][0](rec)
     proc = subprocess.run([sys.executable, "-m", "robotd.cli", "replay", str(rec), "--out", str(tmp_path / "e.tum")],
