@@ -294,7 +294,12 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--force", action="store_true", help="write into a non-empty OUT")
     s.set_defaults(func=cmd_simulate)
 
-    d = sub.add_parser("run", help="the daemon: camera, encoder, LED, flow worker, Zenoh publishing")
+    # --log-level after the sub-command too (`robotd run --log-level debug`); SUPPRESS keeps the top-level one.
+    logging_opts = argparse.ArgumentParser(add_help=False)
+    logging_opts.add_argument("--log-level", choices=LEVELS, default=argparse.SUPPRESS,
+                              help="what reaches stderr (the journal)")  # fmt: skip
+    d = sub.add_parser("run", parents=[logging_opts],
+                       help="the daemon: camera, encoder, LED, flow worker, Zenoh publishing")  # fmt: skip
     d.add_argument("--config", required=True, metavar="FILE", help="config.yaml")
     d.add_argument("--replay", metavar="REC", help="play a recording in real time instead of the camera and encoder")
     d.set_defaults(func=cmd_run)

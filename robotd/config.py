@@ -122,6 +122,10 @@ class IlluminatorSection(_Strict):
 class WorkerSection(_Strict):
     # 32 frames: 0.27 s at 120 fps that the worker may fall behind (a scheduling hiccup) before frames are lost.
     ring_slots: int = Field(32, ge=3, le=256)
+    # A worker that dies is restarted after 0.1 s, doubling with each death in the window; this many deaths
+    # within failure_window_s and it is left down: health says "failed" with the reason.
+    max_failures: int = Field(5, ge=1, le=1000)
+    failure_window_s: float = Field(60.0, gt=0, le=86400)
 
 
 class HealthSection(_Strict):

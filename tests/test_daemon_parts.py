@@ -8,6 +8,7 @@ import contextlib
 import numpy as np
 
 from robotd.config import parse
+from robotd.daemon.drivers import build_drivers
 from robotd.daemon.notify import Notifier
 from robotd.daemon.ring import FrameRing
 from robotd.daemon.service import Service
@@ -40,14 +41,15 @@ def test_a_replay_run_lights_the_led_and_leaves_it_off(short_drive):
     cfg = parse({"robot_id": "inproc", "encoder": {"driver": "none"}, "illuminator": {"mock": True},
                  "control": {"socket": None},
                  "zenoh": loopback_config()})  # fmt: skip
-    svc = Service(cfg, replay=short_drive)
-    assert asyncio.run(svc.run()) == 0
+    with build_drivers(cfg, replay=short_drive) as drivers:
+        svc = Service(cfg, drivers=drivers)
+        assert asyncio.run(svc.run()) == 0
     assert svc.exit_reason == "end of recording"
     assert svc.counters.frames_processed + svc.counters.frames_dropped == svc.counters.frames_captured
     assert svc.counters.frames_processed > 300
-    pin = svc.pin_factory.pin(cfg.illuminator.pin)
+    pin = drivers.pin_factory.pin(cfg.illuminator.pin)
     assert pin.state == 0.0
-    assert svc._health is not None and svc._health.state == "stopped"
+    assert svc.health.last is not None and svc.health.last.state == "stopped"
 
 
 def test_the_sim_drivers_drive_the_daemon_live():
@@ -56,13 +58,14 @@ def test_the_sim_drivers_drive_the_daemon_live():
                             "sim": {"scenario": "straight-1m", "speed_scale": 2.0, "all_effects": False}},
                  "encoder": {"driver": "sim", "poll_hz": 200},
                  "zenoh": loopback_config()})  # fmt: skip
-    svc = Service(cfg)
-    assert asyncio.run(svc.run()) == 0
+    with build_drivers(cfg) as drivers:
+        svc = Service(cfg, drivers=drivers)
+        assert asyncio.run(svc.run()) == 0
     assert svc.exit_reason == "end of recording"
     assert svc.counters.frames_processed > 60
-    x, y, _ = svc._last_pose
+    x, y, _ = svc.poses.last_pose
     assert abs(x - 1.0) < 0.03 and abs(y) < 0.03  # the drive is 1 m straight ahead
-    assert abs(svc._odometer.distance_m - 1.0) < 0.01  # and the wheel saw it too
+    assert abs(svc.odometer.distance_m - 1.0) < 0.01  # and the wheel saw it too
 
 
 def test_sim_encoder_without_sim_camera_is_a_config_error():
@@ -74,12 +77,11 @@ def test_sim_encoder_without_sim_camera_is_a_config_error():
         parse({"encoder": {"driver": "sim"}})
 
 
-def test_the_led_is_driven_off_before_anything_else_at_start(short_drive, monkeypatch):
+def test_the_led_is_driven_off_before_anything_else_at_start(short_drive):
     # A daemon killed with SIGKILL leaves the GPIO at its last level: the LEDs lit. The next start must put them
     # out first — here the pin starts high, and the daemon's very next step (opening Zenoh) already sees it low.
     from gpiozero.pins.mock import MockFactory, MockPWMPin
 
-    from robotd.daemon import service
     from robotd.errors import ConfigError
 
     factory = MockFactory(pin_class=MockPWMPin)
@@ -88,17 +90,17 @@ def test_the_led_is_driven_off_before_anything_else_at_start(short_drive, monkey
     pin.state = 1.0
     seen = []
 
-    class NoNetwork:
-        def __init__(self, *a, **k) -> None:
-            seen.append(pin.state)
-            raise ConfigError("zenoh: refused for this test")
+    def no_network(*a, **k):
+        seen.append(pin.state)
+        raise ConfigError("zenoh: refused for this test")
 
-    monkeypatch.setattr(service, "Publisher", NoNetwork)
     cfg = parse({"robot_id": "led", "encoder": {"driver": "none"}, "control": {"socket": None}})
-    svc = Service(cfg, replay=short_drive, pin_factory=factory)
+    drivers = build_drivers(cfg, replay=short_drive, pin_factory=factory)
+    svc = Service(cfg, drivers=drivers, open_publisher=no_network)
     with contextlib.suppress(ConfigError):
         asyncio.run(svc.run())
     assert seen == [0.0]
+    assert drivers.illuminator.closed  # the failed start closed the LED it was given
     assert pin.state == 0.0
 
 
@@ -109,6 +111,7 @@ def test_the_watchdog_stops_when_the_event_loop_is_blocked(short_drive, notify_s
     path, server = notify_socket
     server.settimeout(0.2)
     pings: list[float] = []
+    five_pings = threading.Event()
     done = threading.Event()
 
     def listen() -> None:  # systemd's side: when did WATCHDOG=1 come
@@ -119,23 +122,26 @@ def test_the_watchdog_stops_when_the_event_loop_is_blocked(short_drive, notify_s
                 continue
             if msg == b"WATCHDOG=1":
                 pings.append(time.monotonic())
+                if len(pings) >= 5:
+                    five_pings.set()
 
     cfg = parse({"robot_id": "wd", "encoder": {"driver": "none"}, "illuminator": {"mock": True},
                  "control": {"socket": None}, "zenoh": loopback_config()})  # fmt: skip
-    svc = Service(cfg, replay=short_drive, notifier=Notifier({"NOTIFY_SOCKET": path, "WATCHDOG_USEC": "300000"}))
+    drivers = build_drivers(cfg, replay=short_drive)
+    svc = Service(cfg, drivers=drivers, notifier=Notifier({"NOTIFY_SOCKET": path, "WATCHDOG_USEC": "300000"}))
     blocked_at: list[float] = []
 
     def block_the_loop() -> None:
-        while len(pings) < 5:
-            time.sleep(0.01)
+        assert five_pings.wait(60)
         blocked_at.append(time.monotonic())
-        svc._loop.call_soon_threadsafe(time.sleep, 1.5)  # something hogs the loop for 1.5 s
+        svc.loop.call_soon_threadsafe(time.sleep, 1.5)  # something hogs the loop for 1.5 s
 
     threads = [threading.Thread(target=listen), threading.Thread(target=block_the_loop)]
     for t in threads:
         t.start()
     try:
-        assert asyncio.run(svc.run()) == 0
+        with drivers:
+            assert asyncio.run(svc.run()) == 0
     finally:
         done.set()
         for t in threads:

@@ -18,7 +18,7 @@ from robotd.estimator.wheel import WheelOdometer
 from robotd.hardware import ace128
 from robotd.hardware.camera import Picamera2Camera
 from robotd.hardware.encoder import GpioAce128, SerialAce128, format_line, parse_line
-from robotd.hardware.illuminator import Illuminator
+from robotd.hardware.illuminator import PwmIlluminator
 
 PINS = [5, 6, 12, 13, 16, 19, 20, 26]
 
@@ -145,7 +145,7 @@ def test_serial_encoder_reads_pyserial_loop_url():
 # -- illuminator with mock PWM pins ---------------------------------------------------------------------------
 def test_illuminator_loop_holds_the_band_under_its_ceiling_and_ends_dark():
     factory = MockFactory(pin_class=MockPWMPin)
-    led = Illuminator(18, band=(100, 140), max_duty=0.6, start_duty=0.3, pin_factory=factory)
+    led = PwmIlluminator(18, band=(100, 140), max_duty=0.6, start_duty=0.3, pin_factory=factory)
     pin = factory.pin(18)
     assert pin.state == 0.0  # off until asked
     led.on()

@@ -1,27 +1,82 @@
 """The flow worker: a separate process (spawned, not forked) running the Odometry object on ring frames.
 
-It receives frame sequence numbers on one pipe, copies each frame out of the shared-memory ring, steps the
-odometry and sends a small result tuple back on another. The parent restarts it if it dies.
+It receives a FrameMessage per frame on one pipe (the frame itself stays in the shared-memory ring), steps the
+odometry and answers on another pipe with one of the WorkerReply types below. Those NamedTuples are the one
+definition of what crosses the process boundary; the parent never unpacks a positional tuple.
 """
 
 from __future__ import annotations
 
 import contextlib
+import gc
 import multiprocessing as mp
 import os
 import signal
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
 from robotd.estimator.camera_model import CameraModel
 from robotd.estimator.flow import KeyframeParams
 from robotd.estimator.fusion import FusionParams
+from robotd.estimator.se2 import compose
 from robotd.estimator.wheel import ROBOT_WHEEL, WheelEncoder
+from robotd.messages import Pose
 
-RESULT_POSE = 0
-RESULT_DROPPED = 1
-RESULT_READY = 2
+SE2 = tuple[float, float, float]
+NO_SAMPLES: tuple[tuple[int, int], ...] = ()  # sent with every frame that came without wheel samples
+
+
+class FrameMessage(NamedTuple):
+    """Parent → worker: frame seq is in the ring; wheel holds the (t_ns, position) samples since the last one."""
+
+    seq: int
+    wheel: Sequence[tuple[int, int]]
+
+
+class WorkerReady(NamedTuple):
+    """Worker → parent, once: imports and set-up are done, frames can come."""
+
+    pid: int
+
+
+class FrameDropped(NamedTuple):
+    """Worker → parent: frame seq was overwritten in the ring before the worker could copy it."""
+
+    seq: int
+
+
+class PoseResult(NamedTuple):
+    """Worker → parent: the pose after frame seq, in the frame this worker started from."""
+
+    seq: int
+    t_ns: int
+    arrival_ns: int  # when the capture thread committed the frame (CLOCK_MONOTONIC), for latency
+    x_m: float
+    y_m: float
+    yaw_rad: float
+    vx_mps: float
+    yaw_rate_rps: float
+    cov: list[float]
+    quality: float
+    source: str
+    grey_level: float  # the frame's mean, for the illuminator's loop
+    slip: bool
+    slip_events: int  # since this worker started
+    flow_scale: float
+
+    def to_pose(self, origin: SE2 = (0.0, 0.0, 0.0)) -> Pose:
+        """The published Pose: this worker's pose composed onto origin (the last pose before it started)."""
+        x, y, yaw = compose(origin, (self.x_m, self.y_m, self.yaw_rad)) if origin != (0.0, 0.0, 0.0) else (
+            self.x_m, self.y_m, self.yaw_rad)  # fmt: skip
+        return Pose(t_ns=self.t_ns, seq=self.seq, x_m=x, y_m=y, yaw_rad=yaw, vx_mps=self.vx_mps,
+                    yaw_rate_rps=self.yaw_rate_rps, cov=self.cov, quality=min(1.0, max(0.0, self.quality)),
+                    source=self.source, slip=self.slip)  # type: ignore[arg-type]  # fmt: skip
+
+
+WorkerReply = PoseResult | FrameDropped | WorkerReady
 
 
 @dataclass(frozen=True)
@@ -55,29 +110,31 @@ def worker_main(spec: WorkerSpec, frames, results) -> None:
     odo.seed_velocity(*spec.initial_velocity)
     buf = np.empty((cam.height, cam.width), np.uint8)
     wheel: list[tuple[int, int]] = []  # samples of dropped frames are kept for the next one
-    results.send((RESULT_READY, -1))  # imports and set-up done: frames can come
+    gc.collect()
+    gc.freeze()  # what set-up made lives on: keep it out of the collector's way on every frame
+    results.send(WorkerReady(os.getpid()))
     try:
         while True:
             try:
-                seq = frames.recv()
+                msg: FrameMessage | None = frames.recv()
             except EOFError:
                 return
-            if seq is None:
+            if msg is None:
                 return
-            seq, samples = seq  # a frame's number and the wheel samples that came since the last frame
-            wheel.extend(samples)
+            seq = msg.seq
+            if msg.wheel:
+                wheel.extend(msg.wheel)
             got = ring.read(seq, buf)
             if got is None:
-                results.send((RESULT_DROPPED, seq))
+                results.send(FrameDropped(seq))
                 continue
             t_ns, arrival_ns = got
             p = odo.step(buf, t_ns, wheel)
-            wheel = []
-            grey = cv2.mean(buf)[0]
-            results.send(
-                (RESULT_POSE, seq, t_ns, arrival_ns, p.x_m, p.y_m, p.yaw_rad, p.vx_mps, p.yaw_rate_rps,
-                 p.cov.ravel().tolist(), p.quality, p.source, grey, p.slip, odo.slip_events, odo.flow_scale)
-            )
+            if wheel:
+                wheel = []
+            results.send(PoseResult(seq, t_ns, arrival_ns, p.x_m, p.y_m, p.yaw_rad, p.vx_mps, p.yaw_rate_rps,
+                                    p.cov.ravel().tolist(), p.quality, p.source, cv2.mean(buf)[0], p.slip,
+                                    odo.slip_events, odo.flow_scale))  # fmt: skip
     finally:
         ring.close()
 
@@ -85,8 +142,7 @@ def worker_main(spec: WorkerSpec, frames, results) -> None:
 @contextlib.contextmanager
 def _single_threaded_math():
     """The worker's environment: one BLAS/OpenMP thread. The filter's matrices are 9×9; a BLAS thread pool
-    could only compete with the capture thread and the event loop for the Pi's cores. (A precaution: on this
-    machine it made no measurable difference to the daemon's CPU share or latency.)"""
+    could only compete with the capture thread and the event loop for the Pi's cores."""
     names = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
     saved = {n: os.environ.get(n) for n in names}
     os.environ.update(dict.fromkeys(names, "1"))
@@ -100,14 +156,20 @@ def _single_threaded_math():
                 os.environ[n] = v
 
 
-class WorkerProcess:
-    """One worker process and its two pipes; close() stops it (politely, then by force) and is idempotent."""
+WorkerMain = Callable[[WorkerSpec, object, object], None]
 
-    def __init__(self, spec: WorkerSpec) -> None:
+
+class WorkerProcess:
+    """One worker process and its two pipes; close() stops it (politely, then by force) and is idempotent.
+
+    target is the process's entry point: worker_main, or in tests one that misbehaves on purpose.
+    """
+
+    def __init__(self, spec: WorkerSpec, target: WorkerMain = worker_main) -> None:
         ctx = mp.get_context("spawn")
         frames_rx, self.frames = ctx.Pipe(duplex=False)
         self.results, results_tx = ctx.Pipe(duplex=False)
-        self.process = ctx.Process(target=worker_main, args=(spec, frames_rx, results_tx), name="robotd-flow")
+        self.process = ctx.Process(target=target, args=(spec, frames_rx, results_tx), name="robotd-flow")
         self.process.daemon = True
         with _single_threaded_math():
             self.process.start()
@@ -117,11 +179,11 @@ class WorkerProcess:
         os.set_blocking(self.frames.fileno(), False)
         self.closed = False
 
-    def send_frame(self, seq: int, wheel: list[tuple[int, int]]) -> bool:
+    def send_frame(self, seq: int, wheel: Sequence[tuple[int, int]]) -> bool:
         """Tells the worker a frame is ready, with the wheel samples since the last one; False if it cannot
         take it (far behind, or gone)."""
         try:
-            self.frames.send((seq, wheel))
+            self.frames.send(FrameMessage(seq, wheel))
             return True
         except (BlockingIOError, BrokenPipeError, OSError):
             return False
@@ -129,6 +191,10 @@ class WorkerProcess:
     @property
     def alive(self) -> bool:
         return self.process.is_alive()
+
+    @property
+    def exitcode(self) -> int | None:
+        return self.process.exitcode
 
     def close(self, timeout_s: float = 1.0) -> None:
         if self.closed:

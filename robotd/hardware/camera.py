@@ -8,12 +8,15 @@ sensor's, not the arrival time); replay keeps the recording's own times.
 from __future__ import annotations
 
 import time
-from typing import Any, Protocol
+from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
 
+@runtime_checkable
 class Camera(Protocol):
+    """A camera driver: open() may be called again after close() (the daemon restarts a camera that fails)."""
+
     width: int
     height: int
 
@@ -128,14 +131,24 @@ class Picamera2Camera:
         self._cam: Any = None
         self.closed = False
 
+    NOT_INSTALLED = ("picamera2 is not installed; on Raspberry Pi OS install python3-picamera2 (robotd's `pi` "
+                     "extra), elsewhere use the replay or sim camera driver")  # fmt: skip
+
+    @staticmethod
+    def installed() -> bool:
+        """Whether picamera2 can be imported here, found without importing it (that would start libcamera)."""
+        import importlib.util
+
+        try:
+            return importlib.util.find_spec("picamera2") is not None
+        except ValueError:  # sys.modules["picamera2"] is None: imports of it are blocked
+            return False
+
     def open(self) -> None:
         try:
             from picamera2 import Picamera2
         except ImportError as e:
-            raise CameraError(
-                "picamera2 is not installed; on Raspberry Pi OS install python3-picamera2, elsewhere use the "
-                "replay or sim camera driver"
-            ) from e
+            raise CameraError(self.NOT_INSTALLED) from e
         frame_us = round(1e6 / self.fps)
         try:
             cam = Picamera2()

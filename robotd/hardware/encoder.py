@@ -1,9 +1,9 @@
 """Wheel encoder drivers: the ACE-128 on eight GPIO inputs, a microcontroller on a serial line, and a replay.
 
-Every driver runs its own thread and hands each sample to a callback: EncoderSample(t_ns, position), with
-t_ns from time.monotonic_ns() — CLOCK_MONOTONIC, the clock libcamera's SensorTimestamp uses — so frames and
-wheel share one time line (replay keeps the recording's own times). Invalid readings are counted, never
-passed on. robotd.estimator.wheel turns positions into metres.
+Every driver is an `Encoder` (the Protocol below): it runs its own thread and hands each sample to a
+callback as EncoderSample(t_ns, position), with t_ns from time.monotonic_ns() — CLOCK_MONOTONIC, the clock
+libcamera's SensorTimestamp uses — so frames and wheel share one time line (replay keeps the recording's own
+times). Invalid readings are counted, never passed on. robotd.estimator.wheel turns positions into metres.
 
 Serial line protocol (one line per reading, ASCII, NMEA-style checksum):
 
@@ -18,12 +18,16 @@ back-off.
 from __future__ import annotations
 
 import contextlib
+import logging
 import threading
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from typing import Protocol, runtime_checkable
 
 from robotd.hardware import ace128
+
+log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
@@ -44,8 +48,31 @@ class EncoderStats:
 SampleCallback = Callable[[EncoderSample], None]
 
 
-class _Threaded:
-    """A driver thread with a stop event and a bounded join; close() is idempotent."""
+@runtime_checkable
+class Encoder(Protocol):
+    """What the daemon needs of a wheel encoder driver.
+
+    start() runs the driver's own thread, which calls callback with every sample; close() stops it (idempotent).
+    `problem` is None while the driver works, else one sentence for health (e.g. a serial port that is gone).
+    """
+
+    stats: EncoderStats
+    closed: bool
+
+    @property
+    def problem(self) -> str | None: ...
+
+    def start(self, callback: SampleCallback) -> None: ...
+
+    def close(self) -> None: ...
+
+
+class EncoderThread:
+    """The common shape of a threaded driver: a stop event, a bounded join and an idempotent close().
+
+    Subclasses implement _run() (which calls _emit for each sample until _stop is set) and, if they hold a
+    device, _release().
+    """
 
     name = "encoder"
 
@@ -55,6 +82,10 @@ class _Threaded:
         self._thread: threading.Thread | None = None
         self._callback: SampleCallback | None = None
         self.closed = False
+
+    @property
+    def problem(self) -> str | None:
+        return None
 
     def start(self, callback: SampleCallback) -> None:
         self._callback = callback
@@ -88,7 +119,7 @@ class _Threaded:
         self.close()
 
 
-class GpioAce128(_Threaded):
+class GpioAce128(EncoderThread):
     """The ACE-128 wired to eight GPIO inputs (P1…P8 in `pins`), polled at poll_hz through gpiozero.
 
     The contacts close to ground, so the inputs use pull-ups and read active-low. A sample is passed on when
@@ -105,7 +136,13 @@ class GpioAce128(_Threaded):
 
         if len(pins) != 8:
             raise ValueError(f"the ACE-128 has 8 contacts; got {len(pins)} pins")
-        self._inputs = [DigitalInputDevice(p, pull_up=True, pin_factory=pin_factory) for p in pins]
+        self._inputs: list[DigitalInputDevice] = []
+        try:
+            for p in pins:
+                self._inputs.append(DigitalInputDevice(p, pull_up=True, pin_factory=pin_factory))
+        except Exception:  # no GPIO here, or a pin in use: release the ones already claimed
+            self._release()
+            raise
         self._period = 1.0 / poll_hz
         self._heartbeat_ns = int(heartbeat_s * 1e9)
 
@@ -165,8 +202,12 @@ def parse_line(line: bytes) -> tuple[int, int] | None:
         return None
 
 
-class SerialAce128(_Threaded):
-    """ACE-128 readings from a microcontroller on a serial line (any pyserial URL: /dev/ttyACM0, loop://)."""
+class SerialAce128(EncoderThread):
+    """ACE-128 readings from a microcontroller on a serial line (any pyserial URL: /dev/ttyACM0, loop://).
+
+    A port that is absent (at start or later) is reopened with back-off; meanwhile `problem` says so and the
+    daemon goes on with the flow alone.
+    """
 
     name = "encoder-serial"
 
@@ -175,11 +216,18 @@ class SerialAce128(_Threaded):
         self.port, self.baudrate = port, baudrate
         self._reopen_max_s = reopen_max_s
         self._serial = None
+        self._why_closed = "not opened yet"
         self.connected = threading.Event()
 
     @property
     def port_open(self) -> bool:
         return self.connected.is_set()
+
+    @property
+    def problem(self) -> str | None:
+        if self.connected.is_set():
+            return None
+        return f"serial port {self.port} is not open ({self._why_closed}); reopening it"
 
     def _open(self):
         import serial
@@ -191,20 +239,34 @@ class SerialAce128(_Threaded):
 
         backoff = 0.1
         last_seq = None
+        told = False  # one log line per outage, not one per retry
         while not self._stop.is_set():
             if self._serial is None:
                 try:
                     self._serial = self._open()
-                    self.connected.set()
-                    backoff = 0.1
-                except (serial.SerialException, OSError):
+                except (serial.SerialException, OSError) as e:
+                    self._why_closed = str(e) or type(e).__name__
+                    if not told:
+                        log.warning("encoder: cannot open serial port %s (%s); retrying (check encoder.port)",
+                                    self.port, self._why_closed)  # fmt: skip
+                        told = True
                     self._stop.wait(backoff)
                     backoff = min(self._reopen_max_s, backoff * 2)
                     continue
+                self.connected.set()
+                if told:
+                    log.info("encoder: serial port %s is open again", self.port)
+                else:
+                    log.info("encoder: reading serial port %s", self.port)
+                told = False
+                backoff = 0.1
             try:
                 line = self._serial.readline()
-            except (serial.SerialException, OSError, TypeError):
+            except (serial.SerialException, OSError, TypeError) as e:
                 # The port vanished (USB unplugged, EOF): reopen it when it comes back.
+                self._why_closed = f"it went away: {e}" if str(e) else "it went away"
+                log.warning("encoder: serial port %s went away; reopening it", self.port)
+                told = True
                 self._drop_port()
                 self.stats.reconnects += 1
                 continue
@@ -235,26 +297,31 @@ class SerialAce128(_Threaded):
         self._drop_port()
 
 
-class ReplayEncoder(_Threaded):
-    """A recording's encoder.csv played in real time at its own timestamps (t0_mono: when the replay began)."""
+class ReplayEncoder(EncoderThread):
+    """A recording's encoder.csv played in real time at its own timestamps.
+
+    origin() gives the CLOCK_MONOTONIC time at which the replay began (the replay camera's, read when the
+    encoder starts, after the camera has opened), so frames and wheel stay in step.
+    """
 
     name = "encoder-replay"
 
-    def __init__(self, t_ns, positions, *, rec_t0_ns: int, mono_t0_ns: int, loops: int = 1,
+    def __init__(self, t_ns, positions, *, rec_t0_ns: int, origin: Callable[[], int], loops: int = 1,
                  period_ns: int = 0) -> None:  # fmt: skip
         super().__init__()
         self._t = [int(t) for t in t_ns]
         self._p = [int(p) for p in positions]
-        self._rec_t0, self._mono_t0 = rec_t0_ns, mono_t0_ns
+        self._rec_t0, self._origin = rec_t0_ns, origin
         self._loops, self._period = loops, period_ns  # as the replay camera's, so both stay in step
 
     def _run(self) -> None:
+        mono_t0 = self._origin()
         for k in range(self._loops):
             shift = k * self._period
             for t, p in zip(self._t, self._p, strict=True):
                 if k < self._loops - 1 and t - self._rec_t0 >= self._period:
                     break  # belongs after the pass's last frame: the next pass starts there
-                due = self._mono_t0 + (t + shift - self._rec_t0)
+                due = mono_t0 + (t + shift - self._rec_t0)
                 delay = (due - time.monotonic_ns()) / 1e9
                 if delay > 0 and self._stop.wait(delay):
                     return

@@ -8,8 +8,31 @@ it on only until the next start — and whenever it is closed.
 
 from __future__ import annotations
 
+from typing import Protocol, runtime_checkable
 
-class Illuminator:
+
+@runtime_checkable
+class Illuminator(Protocol):
+    """What the daemon needs of the light: a duty in 0…1, on/off, one loop step per frame level, close()."""
+
+    closed: bool
+
+    @property
+    def duty(self) -> float: ...
+
+    def on(self) -> None: ...
+
+    def off(self) -> None: ...
+
+    def update(self, grey_level: float) -> float: ...
+
+    def close(self) -> None: ...
+
+
+class PwmIlluminator:
+    """The LEDs on a PWM GPIO through gpiozero; pass gpiozero's MockFactory(pin_class=MockPWMPin) as pin_factory
+    for the fake (off a Pi, and in tests)."""
+
     def __init__(
         self,
         pin: int | str,
@@ -63,7 +86,7 @@ class Illuminator:
             self._led.close()
             self.closed = True
 
-    def __enter__(self) -> Illuminator:
+    def __enter__(self) -> PwmIlluminator:
         return self
 
     def __exit__(self, *exc: object) -> None:

@@ -11,7 +11,7 @@ import time
 
 import numpy as np
 
-from robotd.hardware.encoder import _Threaded
+from robotd.hardware.encoder import EncoderThread
 from robotd.sim.simulate import SimSpec, build, encoder_positions
 
 
@@ -67,7 +67,7 @@ class SimCamera:
         self.closed = True
 
 
-class SimEncoder(_Threaded):
+class SimEncoder(EncoderThread):
     name = "encoder-sim"
 
     def __init__(self, rig: SimRig, rate_hz: float) -> None:

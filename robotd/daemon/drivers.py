@@ -1,0 +1,200 @@
+"""The daemon's devices, chosen and built once from the config: the illuminator, the camera, the encoder.
+
+build_drivers() is the only place that reads the drivers' config keys. A device the daemon cannot run
+without and that cannot open here (no GPIO off a Raspberry Pi, picamera2 not installed) is one
+DeviceUnavailable sentence naming the key to change; a device that may come back (a serial port that is
+absent) is built anyway and reports its problem to health while it retries.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import warnings
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, TypeVar
+
+from robotd import recording
+from robotd.config import Config
+from robotd.errors import ConfigError, DeviceUnavailable
+from robotd.estimator.camera_model import CameraModel, Intrinsics, Mount
+from robotd.hardware.camera import Camera, Picamera2Camera, ReplayCamera
+from robotd.hardware.encoder import Encoder, GpioAce128, ReplayEncoder, SerialAce128
+from robotd.hardware.illuminator import Illuminator, PwmIlluminator
+from robotd.recording import Recording
+
+log = logging.getLogger(__name__)
+
+T = TypeVar("T")
+
+
+def camera_model_from_config(cfg: Config) -> CameraModel:
+    c = cfg.camera.calibration
+    i, m = c.intrinsics, c.mount
+    return CameraModel(
+        cfg.camera.width,
+        cfg.camera.height,
+        Intrinsics(i.fx, i.fy, i.cx, i.cy),
+        Mount(m.x_m, m.y_m, m.height_m, m.pitch_rad, m.yaw_rad),
+        tuple(c.distortion),
+        c.readout_s,
+    )
+
+
+@dataclass
+class Drivers:
+    """The devices a Service runs, and what the rest of the daemon must know about them.
+
+    camera_model is the calibration the frames need (a recording's or the simulator's own, else the config's);
+    fuse_wheel says whether wheel samples will come, decided before the worker starts. close() closes every
+    device, in the reverse of the order they were built (the LED last, so it goes dark last of all).
+    """
+
+    illuminator: Illuminator
+    camera: Camera
+    camera_model: CameraModel
+    nominal_fps: float
+    encoder: Encoder | None = None
+    fuse_wheel: bool = False
+    pin_factory: Any = None  # the gpiozero pin factory the LED is on (MockFactory when mocked)
+
+    def close(self) -> None:
+        for close in (self.encoder.close if self.encoder else None, self.camera.close, self.illuminator.close):
+            if close is not None:
+                with contextlib.suppress(Exception):
+                    close()
+
+    def __enter__(self) -> Drivers:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+@contextlib.contextmanager
+def _quiet_gpiozero() -> Iterator[None]:
+    """gpiozero warns once per pin factory it falls back from; the one sentence we raise says it all."""
+    with warnings.catch_warnings():
+        with contextlib.suppress(ImportError):
+            from gpiozero.exc import PinFactoryFallback
+
+            warnings.simplefilter("ignore", PinFactoryFallback)
+        yield
+
+
+def _open_gpio(what: str, remedy: str, make: Callable[[], T]) -> T:
+    """make(), with any failure to reach the pins turned into one DeviceUnavailable sentence."""
+    try:
+        with _quiet_gpiozero():
+            return make()
+    except Exception as e:  # gpiozero's BadPinFactory, a pin in use, lgpio's own errors
+        log.debug("%s", what, exc_info=True)
+        raise DeviceUnavailable(f"{what} ({type(e).__name__}: {e}); {remedy}") from None
+
+
+def load_replay(cfg: Config, replay: Path | Recording | None) -> Recording | None:
+    """The recording --replay names (or camera.driver: replay), loaded once, before anything starts."""
+    source = replay if replay is not None else (cfg.camera.recording if cfg.camera.driver == "replay" else None)
+    if cfg.camera.driver == "replay" and source is None:
+        raise ConfigError("camera.recording: the replay camera driver needs a recording (or use --replay)")
+    if source is None or isinstance(source, Recording):
+        return source
+    return recording.load(source)
+
+
+def build_drivers(cfg: Config, *, replay: Path | Recording | None = None, pin_factory: Any = None) -> Drivers:
+    """Builds the devices cfg names: the LED first (and off), then the camera, then the encoder.
+
+    --replay (replay) plays camera and encoder from the recording; camera.driver: replay alone plays only the
+    camera, with whatever encoder.driver names (replay: the same recording's encoder.csv). pin_factory is
+    gpiozero's for the LED; None takes gpiozero's default, or its MockFactory with --replay or illuminator.mock.
+    """
+    rec = load_replay(cfg, replay)
+    wheel_from_recording = rec is not None and (replay is not None or cfg.encoder.driver == "replay")
+    with contextlib.ExitStack() as built:
+        i = cfg.illuminator
+        if pin_factory is None and (replay is not None or i.mock):
+            from gpiozero.pins.mock import MockFactory, MockPWMPin
+
+            pin_factory = MockFactory(pin_class=MockPWMPin)
+        factory = pin_factory
+
+        def led() -> PwmIlluminator:
+            return PwmIlluminator(i.pin, band=i.band, max_duty=i.max_duty, start_duty=i.start_duty,
+                                  frequency_hz=i.frequency_hz, pin_factory=factory)  # fmt: skip
+
+        illuminator = _open_gpio(
+            f"illuminator: cannot drive the LED on GPIO {i.pin}",
+            "on a machine that is not a Raspberry Pi set illuminator.mock: true",
+            led,
+        )
+        built.callback(illuminator.close)
+
+        c = cfg.camera
+        camera_model = camera_model_from_config(cfg)
+        nominal_fps = c.fps
+        replay_camera: ReplayCamera | None = None
+        rig = None
+        camera: Camera
+        if rec is not None:
+            camera_model, nominal_fps = rec.camera, rec.fps  # the recording's calibration, as `robotd replay`'s
+            # Beside a live encoder the frames carry CLOCK_MONOTONIC, the clock of its samples.
+            camera = replay_camera = ReplayCamera(rec.frames, rec.t_ns, loops=c.replay_loops,
+                                                  monotonic=not wheel_from_recording)  # fmt: skip
+        elif c.driver == "sim":
+            from robotd.hardware.sim import SimRig
+            from robotd.sim.simulate import SimSpec
+
+            s = c.sim
+            spec = SimSpec(s.scenario, c.width, c.height, c.fps, (s.texture,), s.seed, s.speed_scale)
+            rig = SimRig(spec.with_all_effects() if s.all_effects else spec)
+            camera_model = rig.camera_model  # the simulator's exact calibration
+            camera = rig.camera()
+        else:
+            if not Picamera2Camera.installed():
+                raise DeviceUnavailable("camera.driver: picamera2 is not installed; on Raspberry Pi OS install "
+                                        "python3-picamera2 (robotd's `pi` extra), elsewhere set camera.driver to "
+                                        "replay or sim")  # fmt: skip
+            camera = Picamera2Camera(c.width, c.height, c.fps, exposure_us=c.exposure_us,
+                                     analogue_gain=c.analogue_gain, sensor_size=c.sensor_size)  # fmt: skip
+        if c.faults:
+            from robotd.hardware.faults import FaultyCamera
+
+            camera = FaultyCamera(camera, c.faults)
+        built.callback(camera.close)
+
+        e = cfg.encoder
+        encoder: Encoder | None = None
+        if wheel_from_recording:
+            assert rec is not None and replay_camera is not None
+            fuse_wheel = rec.encoder is not None
+            if rec.encoder is not None:
+                rc = replay_camera
+                encoder = ReplayEncoder(rec.encoder.t_ns, rec.encoder.position, rec_t0_ns=int(rec.t_ns[0]),
+                                        origin=lambda: rc.mono_t0_ns, loops=rc.loops,
+                                        period_ns=rc.period_ns)  # fmt: skip
+        else:
+            fuse_wheel = e.driver != "none"
+            if e.driver == "sim":
+                if rig is None:
+                    raise ConfigError("encoder.driver: 'sim' needs camera.driver: 'sim' (they share one drive)")
+                encoder = rig.encoder(e.poll_hz)
+            elif e.driver == "gpio":
+                encoder = _open_gpio(
+                    "encoder.driver: gpio cannot read the ACE-128's pins",
+                    "on a machine that is not a Raspberry Pi set encoder.driver to serial, sim or none",
+                    lambda: GpioAce128(e.pins, poll_hz=e.poll_hz),
+                )
+            elif e.driver == "serial":
+                encoder = SerialAce128(e.port, baudrate=e.baudrate)  # opened, and reopened, by its thread
+            elif e.driver == "replay":
+                raise ConfigError("encoder.driver: 'replay' needs a recording (camera.driver: replay or --replay)")
+        if encoder is not None:
+            built.callback(encoder.close)
+        built.pop_all()
+    log.info("drivers: camera %s, encoder %s, illuminator on GPIO %s%s", type(camera).__name__,
+             type(encoder).__name__ if encoder is not None else "none", cfg.illuminator.pin,
+             " (mock)" if replay is not None or cfg.illuminator.mock else "")  # fmt: skip
+    return Drivers(illuminator, camera, camera_model, nominal_fps, encoder, fuse_wheel, pin_factory)
