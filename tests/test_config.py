@@ -39,3 +39,32 @@ def test_check_config_exits_78_with_one_line(tmp_path):
     good = subprocess.run([sys.executable, "-m", "robotd.cli", "check-config", str(REPO / "config.yaml")],
                           capture_output=True, text=True)  # fmt: skip
     assert good.returncode == 0 and "max_features" in good.stdout
+
+
+@pytest.mark.parametrize(("n", "ok"), [(3, False), (4, True), (5, True), (6, False), (8, True), (12, True), (14, True)])
+def test_distortion_takes_the_lengths_opencv_takes(n, ok):
+    doc = {"camera": {"calibration": {"distortion": [0.0] * n}}}
+    if ok:
+        assert len(parse(doc).camera.calibration.distortion) == n
+    else:
+        with pytest.raises(ConfigError, match=r"'camera\.calibration\.distortion': OpenCV takes 4, 5, 8, 12 or 14"):
+            parse(doc, "cfg.yaml")
+
+
+def test_the_replay_camera_needs_its_recording():
+    with pytest.raises(ConfigError, match=r"camera\.recording"):
+        parse({"camera": {"driver": "replay"}})
+    assert parse({"camera": {"driver": "replay", "recording": "/rec"}}).camera.recording == "/rec"
+
+
+def test_a_missing_config_file_is_66_not_78(tmp_path):
+    from robotd.errors import EXIT_NOINPUT
+
+    with pytest.raises(ConfigError) as e:
+        load(tmp_path / "nope.yaml")
+    assert e.value.exit_code == EXIT_NOINPUT and "nope.yaml: no such configuration file" in str(e.value)
+
+
+def test_loading_the_config_imports_neither_opencv_nor_zenoh():
+    code = "import robotd.config, sys; assert not {'cv2', 'zenoh'} & set(sys.modules), sys.modules.keys()"
+    subprocess.run([sys.executable, "-c", code], check=True)
