@@ -5,6 +5,8 @@ from __future__ import annotations
 import contextlib
 import io
 import shutil
+import subprocess
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -37,9 +39,16 @@ FUZZ = settings(max_examples=300, deadline=None, derandomize=True, suppress_heal
 
 
 def _run_cli(argv: list[str]) -> tuple[int, str]:
+    """main() in-process: an exception escaping it (what would be a traceback in a terminal) fails the test by
+    name; anything it did report must be one line naming the command."""
     err = io.StringIO()
-    with contextlib.redirect_stderr(err), contextlib.redirect_stdout(io.StringIO()):
-        code = cli.main(argv)  # any exception but the handled ones escapes here and fails the test
+    try:
+        with contextlib.redirect_stderr(err), contextlib.redirect_stdout(io.StringIO()):
+            code = cli.main(argv)
+    except BaseException as e:  # SystemExit and KeyboardInterrupt must not escape main() either
+        pytest.fail(f"robotd {' '.join(argv)}: {type(e).__name__} escaped main() (a traceback for the user): {e!r}")
+    if code != 0:
+        assert err.getvalue().startswith(f"robotd {argv[0]}: ") and err.getvalue().count("\n") == 1, err.getvalue()
     return code, err.getvalue()
 
 
@@ -62,7 +71,7 @@ def test_any_text_as_a_config_file_validates_or_exits_78(text):
         path = Path(d) / "cfg.yaml"
         path.write_bytes(text.encode("utf-8", errors="replace"))
         code, err = _run_cli(["check-config", str(path)])
-    assert code in (0, 78) and "Traceback" not in err
+    assert code in (0, 78), err
 
 
 @pytest.fixture(scope="module")
@@ -104,7 +113,23 @@ def test_corrupt_or_truncated_recordings_give_a_clear_error(tiny_recording, whic
         except RecordingError as e:
             assert str(e).startswith(str(rec)) and "\n" not in str(e)
         code, err = _run_cli(["replay", str(rec), "--out", str(Path(d) / "out.tum"), "--no-fusion"])
-        assert code in (0, 65, 66) and "Traceback" not in err
+        assert code in (0, 65, 66), err
+
+
+def test_a_sample_of_bad_inputs_as_real_processes_prints_no_traceback(tiny_recording, tmp_path):
+    """The in-process runs above cannot see a traceback printed; real processes can."""
+    bad_yaml = tmp_path / "bad.yaml"
+    bad_yaml.write_text("camera: {fps: [1, {a: }\nzenoh: 3\n")
+    zenoh_bad = tmp_path / "zenoh.yaml"
+    zenoh_bad.write_text("zenoh: {mode: peer, scouting: {multicast: {enabled: maybe}}}\n")
+    rec = tmp_path / "rec"
+    shutil.copytree(tiny_recording, rec)
+    (rec / "frames.npy").write_bytes((rec / "frames.npy").read_bytes()[:200])
+    for argv, code in [(["check-config", str(bad_yaml)], 78), (["check-config", str(zenoh_bad)], 78),
+                       (["replay", str(rec), "--out", str(tmp_path / "o.tum")], 65)]:  # fmt: skip
+        proc = subprocess.run([sys.executable, "-m", "robotd.cli", *argv], capture_output=True, text=True, timeout=120)
+        assert proc.returncode == code and "Traceback" not in proc.stderr, proc.stderr
+        assert proc.stderr.startswith(f"robotd {argv[0]}: ") and proc.stderr.count("\n") == 1, proc.stderr
 
 
 @settings(max_examples=300, deadline=None, derandomize=True)
