@@ -23,13 +23,33 @@ from robotd.hardware.illuminator import PwmIlluminator
 PINS = [5, 6, 12, 13, 16, 19, 20, 26]
 
 
-def wait_until(predicate, timeout=5.0) -> bool:
+class Samples:
+    """An encoder callback that wakes the test at each sample instead of the test sleeping."""
+
+    def __init__(self) -> None:
+        self.items: list = []
+        self._cond = threading.Condition()
+
+    def __call__(self, sample) -> None:
+        with self._cond:
+            self.items.append(sample)
+            self._cond.notify_all()
+
+    def wait_for(self, predicate, timeout: float = 30.0) -> bool:
+        with self._cond:
+            return self._cond.wait_for(lambda: predicate(self.items), timeout)
+
+
+def wait_until(predicate, timeout=30.0) -> bool:
+    """For a driver's counters, which no callback announces: checked each time the driver's thread could have
+    moved on (the stop event's wait gives the others the core)."""
+    nudge = threading.Event()
     deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if predicate():
-            return True
-        time.sleep(0.005)
-    return predicate()
+    while not predicate():
+        if time.monotonic() > deadline:
+            return False
+        nudge.wait(0.002)
+    return True
 
 
 # -- ACE-128 -------------------------------------------------------------------------------------------------
@@ -74,23 +94,23 @@ def drive(factory: MockFactory, reading: int) -> None:
 
 def test_gpio_encoder_decodes_and_counts_invalid_codes():
     factory = MockFactory()
-    samples = []
+    samples = Samples()
     enc = GpioAce128(PINS, poll_hz=2000, pin_factory=factory)
     drive(factory, ace128.encode(0))
-    enc.start(samples.append)
+    enc.start(samples)
     try:
         for p in (1, 2, 3):
             drive(factory, ace128.encode(p))
-            assert wait_until(lambda p=p: samples and samples[-1].position == p)
+            assert samples.wait_for(lambda s, p=p: s and s[-1].position == p)
         drive(factory, 0xFF)  # never a valid code
         assert wait_until(lambda: enc.stats.invalid > 0)
         drive(factory, ace128.encode(4))
-        assert wait_until(lambda: samples[-1].position == 4)
+        assert samples.wait_for(lambda s: s[-1].position == 4)
     finally:
         enc.close()
         enc.close()  # idempotent
-    assert all(s.position != ace128.INVALID for s in samples)
-    assert all(b.t_ns >= a.t_ns for a, b in itertools.pairwise(samples))
+    assert all(s.position != ace128.INVALID for s in samples.items)
+    assert all(b.t_ns >= a.t_ns for a, b in itertools.pairwise(samples.items))
 
 
 # -- serial encoder -------------------------------------------------------------------------------------------
@@ -106,9 +126,9 @@ def test_line_protocol_round_trip_and_checksum():
 def test_serial_encoder_over_a_pty_counts_bad_lines_and_survives_the_port_vanishing():
     master, slave = os.openpty()
     port = os.ttyname(slave)
-    samples = []
+    samples = Samples()
     enc = SerialAce128(port, reopen_max_s=0.2)
-    enc.start(samples.append)
+    enc.start(samples)
     try:
         assert enc.connected.wait(5)
         for seq, pos in enumerate([10, 11, 12]):
@@ -117,8 +137,10 @@ def test_serial_encoder_over_a_pty_counts_bad_lines_and_survives_the_port_vanish
         os.write(master, b"\x00\xff random bytes\r\n")
         os.write(master, format_line(5, 200))  # out of range; and seq 4 was lost
         os.write(master, format_line(6, 14))
-        assert wait_until(lambda: len(samples) == 4 and enc.stats.bad_lines == 2 and enc.stats.invalid == 1)
-        assert [s.position for s in samples] == [10, 11, 12, 14]
+        # Lines are read in order: the sample of the last good line comes after every bad one was counted.
+        assert samples.wait_for(lambda s: len(s) == 4)
+        assert enc.stats.bad_lines == 2 and enc.stats.invalid == 1
+        assert [s.position for s in samples.items] == [10, 11, 12, 14]
         assert enc.stats.lost_lines == 2  # seq 3 arrived corrupted, seq 4 never came
         os.close(master)  # the port vanishes
         master = None
@@ -132,12 +154,12 @@ def test_serial_encoder_over_a_pty_counts_bad_lines_and_survives_the_port_vanish
 
 def test_serial_encoder_reads_pyserial_loop_url():
     enc = SerialAce128("loop://")
-    samples = []
-    enc.start(samples.append)
+    samples = Samples()
+    enc.start(samples)
     try:
         assert enc.connected.wait(5)
         enc._serial.write(format_line(0, 99))
-        assert wait_until(lambda: samples and samples[-1].position == 99)
+        assert samples.wait_for(lambda s: s and s[-1].position == 99)
     finally:
         enc.close()
 
@@ -221,13 +243,13 @@ def test_picamera2_driver_configures_yuv_fixed_exposure_and_releases_buffers(mon
     module.Picamera2 = FakePicamera2
     monkeypatch.setitem(sys.modules, "picamera2", module)
     FakePicamera2.h, FakePicamera2.w = 240, 320
-    cam = Picamera2Camera(320, 240, 120.0, exposure_us=1500, analogue_gain=2.5, sensor_size=(640, 480))
-    assert not FakePicamera2.instances or FakePicamera2.instances[-1] is not None  # nothing opened yet
     n_before = len(FakePicamera2.instances)
+    cam = Picamera2Camera(320, 240, 120.0, exposure_us=1500, analogue_gain=2.5, sensor_size=(640, 480))
+    assert len(FakePicamera2.instances) == n_before  # constructing the driver opens nothing; open() does
     cam.open()
     fake = FakePicamera2.instances[-1]
     assert len(FakePicamera2.instances) == n_before + 1
-    (_, kw), = [e for e in fake.log if e[0] == "create_video_configuration"]
+    ((_, kw),) = [e for e in fake.log if e[0] == "create_video_configuration"]
     assert kw["main"] == {"size": (320, 240), "format": "YUV420"}
     assert kw["sensor"] == {"output_size": (640, 480)}
     assert kw["controls"]["AeEnable"] is False
@@ -250,5 +272,50 @@ def test_picamera2_missing_is_a_clear_error(monkeypatch):
         Picamera2Camera(320, 240, 120.0, exposure_us=1000, analogue_gain=1.0).open()
 
 
-def test_threads_are_not_left_behind():
-    assert not [t for t in threading.enumerate() if t.name.startswith("encoder-")]
+def test_closing_an_encoder_joins_its_thread():
+    # Each driver kind, started and closed here: whatever ran before, none of the threads it started survives.
+    from robotd.hardware.encoder import Encoder, ReplayEncoder
+
+    factory = MockFactory()
+    gpio = GpioAce128(PINS, poll_hz=500, pin_factory=factory)
+    drive(factory, ace128.encode(0))  # after the inputs exist: creating them pulls the pins up
+    now = time.monotonic_ns()
+    drivers = [
+        gpio,
+        SerialAce128("loop://"),
+        ReplayEncoder([now, now + 60 * 10**9], [0, 1], rec_t0_ns=now, origin=time.monotonic_ns),  # 2nd: in 60 s
+    ]
+    for enc in drivers:
+        assert isinstance(enc, Encoder)
+        before = set(threading.enumerate())
+        samples = Samples()
+        enc.start(samples)
+        mine = [t for t in threading.enumerate() if t not in before]
+        assert [t.name for t in mine] == [enc.name]
+        if isinstance(enc, SerialAce128):
+            assert enc.connected.wait(30)  # it runs (a quiet line gives no sample)
+        else:
+            assert samples.wait_for(lambda s: s)  # it runs
+        enc.close()
+        assert enc.closed and not any(t.is_alive() for t in mine)
+        enc.close()  # idempotent
+
+
+def test_the_drivers_meet_their_protocols():
+    from robotd.hardware.camera import Camera, ReplayCamera
+    from robotd.hardware.illuminator import Illuminator
+    from robotd.hardware.imu import Imu, ImuSample, ScriptedImu
+
+    assert isinstance(Picamera2Camera(320, 240, 60.0, exposure_us=1000, analogue_gain=1.0), Camera)
+    assert isinstance(ReplayCamera(np.zeros((2, 4, 4), np.uint8), np.array([0, 1])), Camera)
+    led = PwmIlluminator(18, pin_factory=MockFactory(pin_class=MockPWMPin))
+    assert isinstance(led, Illuminator)
+    led.close()
+    imu = ScriptedImu()
+    assert isinstance(imu, Imu)
+    got = []
+    imu.start(got.append)
+    imu.inject(ImuSample(1, (0.0, 0.0, 0.1), (0.0, 0.0, 9.81)))
+    imu.close()
+    imu.inject(ImuSample(2, (0.0, 0.0, 0.1), (0.0, 0.0, 9.81)))  # after close: nothing
+    assert [s.t_ns for s in got] == [1] and imu.stats.samples == 1
