@@ -88,7 +88,8 @@ def test_listen_keeps_up_with_four_robots_at_120_hz(tmp_path):
             t0 = time.monotonic()
             for seq in range(per_robot):
                 pose = Pose(t_ns=1_000_000_000 + seq * 8_333_333, seq=seq, x_m=0.001 * seq, y_m=float(rid),
-                            yaw_rad=0.0, vx_mps=0.12, yaw_rate_rps=0.0, cov=[0.0] * 9, quality=0.9, source="fused")
+                            yaw_rad=0.0, vx_mps=0.12, yaw_rate_rps=0.0, cov=[0.0] * 9, quality=0.9,
+                            source="fused")  # fmt: skip
                 pub.publish_pose(pose.model_dump_json())
                 time.sleep(max(0.0, t0 + (seq + 1) / rate_hz - time.monotonic()))  # fmt: skip
 
@@ -165,7 +166,9 @@ def test_plot_draws_a_trajectory_against_truth(short_drive, tmp_path):
     assert img.shape[0] > 500 and img.shape[1] > 1000
     assert img[..., :3].std() > 0.05  # not a blank page
     missing = subprocess.run(ROBOTD + ["plot", str(tmp_path / "nope.tum")], capture_output=True, text=True)
-    assert missing.returncode == 65 and "no such trajectory" in missing.stderr and "Traceback" not in missing.stderr
+    # An input that does not exist is 66 in the README's table (it was 65, "malformed").
+    assert missing.returncode == 66 and "nope.tum: no such file" in missing.stderr and "Traceback" not in missing.stderr
+    assert missing.stderr.count("\n") == 1
 
 
 def _daemon_with_control(tmp_path: Path, rec: Path) -> tuple[subprocess.Popen, Path]:
