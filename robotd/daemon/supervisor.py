@@ -160,7 +160,7 @@ class WorkerSupervisor:
                               "not restarted")  # fmt: skip
             else:
                 delay = min(self.backoff_max_s, self.backoff_s * 2 ** (n - 1))
-                log.warning("flow worker died (%s); restarting it in %.1f s", how, delay)
+                log.warning("flow worker died (%s); restarting it in %.2f s", how, delay)
                 self._restart = self._loop.call_later(delay, self._respawn)
         self._on_progress()
 
