@@ -1,0 +1,153 @@
+"""ScaleEstimator (robotd/estimator/scale.py): the wheel's distance against the floor's, on good stretches.
+
+The estimator is fed as Odometry feeds it: each frame's floor distance (flow) at the frame's time, then the
+wheel's latest sample that is LAG old, at the sample's own time — so the wheel's reading has to be matched to
+the floor's distance at that earlier time, not the frame's.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+
+import numpy as np
+import pytest
+
+from robotd.estimator import scale
+from robotd.estimator.scale import ScaleEstimator
+
+FPS = 120.0
+WHEEL_HZ = 500.0
+LAG_NS = 20_000_000
+T0 = 1_000_000_000
+
+
+def feed(est, wheel_m, floor_m, duration_s, *, good=lambda t: True, start_s=0.0, on_frame=lambda est: None):
+    """Drives est over duration_s: wheel_m(t), floor_m(t) are the two distances; good(t) False interrupts."""
+    te = np.arange(0.0, start_s + duration_s + 1.0, 1.0 / WHEEL_HZ)
+    te_ns = T0 + np.round(te * 1e9).astype(np.int64)
+    n = round(duration_s * FPS)
+    for i in range(n):
+        t_s = start_s + i / FPS
+        t_ns = T0 + round(t_s * 1e9)
+        if good(t_s):
+            est.floor_seen(t_ns, floor_m(t_s))
+        else:
+            est.interrupt()
+        # The latest wheel sample old enough to be used, as Odometry hands it over.
+        k = int(np.searchsorted(te_ns, t_ns - LAG_NS, side="right")) - 1
+        if k >= 0:
+            est.wheel_seen(int(te_ns[k]), wheel_m(te[k]))
+        on_frame(est)
+
+
+def test_without_data_the_scale_is_one():
+    est = ScaleEstimator()
+    assert est.scale == 1.0
+    assert est.windows == 0
+    est.wheel_seen(T0, 0.5)  # a wheel but no floor
+    est.interrupt()
+    assert est.scale == 1.0
+    assert est.windows == 0
+
+
+def test_floor_alone_or_wheel_alone_leaves_the_scale_at_one():
+    only_floor = ScaleEstimator()
+    for i in range(300):
+        only_floor.floor_seen(T0 + i * 8_333_333, 0.0025 * i)
+    assert (only_floor.scale, only_floor.windows) == (1.0, 0)
+    only_wheel = ScaleEstimator()
+    for i in range(300):
+        only_wheel.wheel_seen(T0 + i * 2_000_000, 0.0006 * i)
+    assert (only_wheel.scale, only_wheel.windows) == (1.0, 0)
+
+
+@pytest.mark.parametrize("true_scale", [0.92, 1.0, 1.05, 1.12])
+def test_finds_a_known_scale_between_wheel_and_floor(true_scale):
+    # The wheel measures the truth; the flow's distances are short (or long) by the scale error.
+    v = 0.3
+    est = ScaleEstimator()
+    feed(est, lambda t: v * t, lambda t: v * t / true_scale, duration_s=4.0)  # 1.2 m: four windows or so
+    assert est.windows >= 3
+    # Linear distances make the interpolation at the wheel sample's time exact: only float rounding remains.
+    assert est.scale == pytest.approx(true_scale, abs=1e-6)
+
+
+def test_finds_the_scale_driving_backward():
+    est = ScaleEstimator()
+    feed(est, lambda t: -0.3 * t, lambda t: -0.3 * t / 1.05, duration_s=4.0)
+    assert est.windows >= 3
+    assert est.scale == pytest.approx(1.05, abs=1e-6)
+
+
+def test_the_wheel_reading_is_matched_at_its_own_time():
+    # Speed changing all the time. The ratio of two distances over a window cancels a constant time offset, so
+    # reading the floor at the frame's time instead of the wheel sample's (20 ms earlier) costs only ~5e-4 here;
+    # interpolating at the sample's time leaves the curve's error between frames at 120 Hz, below 1e-5.
+    def s(t):
+        return 0.3 * t + 0.08 * math.sin(2 * math.pi * t / 0.9)
+
+    est = ScaleEstimator()
+    feed(est, s, lambda t: s(t) / 1.1, duration_s=5.0)
+    assert est.windows >= 4
+    assert est.scale == pytest.approx(1.1, abs=5e-5)
+
+
+def test_no_update_before_a_whole_window_of_floor():
+    est = ScaleEstimator()
+    travel_s = 0.8 * scale.WINDOW_M / 0.3
+    feed(est, lambda t: 0.3 * t, lambda t: 0.3 * t / 1.1, duration_s=travel_s)
+    assert est.windows == 0
+    assert est.scale == 1.0
+
+
+def test_a_ratio_outside_the_bounds_is_not_a_scale():
+    est = ScaleEstimator()
+    feed(est, lambda t: 0.45 * t, lambda t: 0.3 * t, duration_s=4.0)  # the wheel claims 1.5×: it spins
+    assert est.windows == 0
+    assert est.scale == 1.0
+    opposite = ScaleEstimator()
+    feed(opposite, lambda t: -0.3 * t, lambda t: 0.3 * t, duration_s=4.0)  # disagree on the direction
+    assert opposite.windows == 0
+    assert opposite.scale == 1.0
+
+
+def test_interruptions_keep_their_stretch_out_of_the_ratio():
+    # 1.05 everywhere except inside two interruptions (a turn, a slip), where the wheel gains 3 cm on the
+    # floor: a window spanning one would read about 1.17, still inside the bounds.
+    true_scale, v = 1.05, 0.3
+    bad = [(1.0, 1.3), (2.4, 2.7)]
+
+    def extra(t):
+        return sum(0.03 * min(max((t - a) / (b - a), 0.0), 1.0) for a, b in bad)
+
+    def good(t):
+        return not any(a <= t <= b for a, b in bad)
+
+    est = ScaleEstimator()
+    feed(est, lambda t: v * t + extra(t), lambda t: v * t / true_scale, duration_s=4.5, good=good)
+    assert est.windows >= 2
+    assert est.scale == pytest.approx(true_scale, abs=1e-6)
+
+    # The same data without the interruptions: the slips get in, which is what interrupt() is there to prevent.
+    unguarded = ScaleEstimator()
+    feed(unguarded, lambda t: v * t + extra(t), lambda t: v * t / true_scale, duration_s=4.5)
+    assert abs(unguarded.scale - true_scale) > 0.01
+
+
+def test_a_changed_scale_is_followed_smoothly():
+    # Scale 1.0 for 3 s, then the flow starts reading 1.1 short (a heavier load lowered the camera).
+    def floor(t):
+        return 0.3 * t if t < 3.0 else 0.9 + 0.3 * (t - 3.0) / 1.1
+
+    est = ScaleEstimator()
+    feed(est, lambda t: 0.3 * t, floor, duration_s=3.0)
+    assert est.scale == pytest.approx(1.0, abs=1e-9)
+    seen = []
+    feed(est, lambda t: 0.3 * t, floor, duration_s=8.0, start_s=3.0, on_frame=lambda e: seen.append(e.scale))
+    updates = [b for a, b in itertools.pairwise(seen) if b != a]
+    assert len(updates) >= 8
+    assert 1.0 < updates[0] <= 1.0 + scale.GAIN * 0.1 + 1e-9  # one window moves it by GAIN of the way, no more
+    assert all(b > a for a, b in itertools.pairwise(updates))  # straight towards the new ratio
+    assert updates[-1] == pytest.approx(1.1, abs=0.01)
+    assert updates[-1] <= 1.1 + 1e-9
