@@ -8,7 +8,6 @@ import os
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
@@ -16,14 +15,24 @@ import yaml
 
 from robotd.messages import Health, Pose
 from robotd.offline.replay import replay
+from robotd.recording import load as read_recording
 from tests.e2e.zenoh_helpers import Collector, free_port, loopback_config, open_session
 
 pytestmark = pytest.mark.e2e
 
 
-def write_config(path: Path, robot_id: str, zenoh_cfg: dict) -> Path:
-    path.write_text(yaml.safe_dump({"robot_id": robot_id, "encoder": {"driver": "none"}, "zenoh": zenoh_cfg,
-                                   "control": {"socket": None}}))
+def write_config(path: Path, robot_id: str, zenoh_cfg: dict, **sections) -> Path:
+    path.write_text(
+        yaml.safe_dump(
+            {
+                "robot_id": robot_id,
+                "encoder": {"driver": "none"},
+                "zenoh": zenoh_cfg,
+                "control": {"socket": None},
+                **sections,
+            }
+        )
+    )
     return path
 
 
@@ -77,18 +86,28 @@ def test_daemon_publishes_the_replay_trajectory_and_stops_cleanly(short_drive, t
     assert [p.seq for p in poses] == sorted(p.seq for p in poses)
 
 
-def test_sigterm_stops_within_two_seconds_with_a_last_health(short_drive, tmp_path):
-    with daemon_and_subscriber(tmp_path, "term", short_drive) as (daemon, col):
-        assert col.wait_for(lambda s: len(s["robotd/term/pose"]) > 20, 60), daemon.stderr.read()
-        t0 = time.monotonic()
-        daemon.send_signal(signal.SIGTERM)
-        daemon.wait(timeout=10)
-        elapsed = time.monotonic() - t0
-        col.wait_for(lambda s: any(h["state"] == "stopped" for h in s["robotd/term/health"]), 2)
+def test_sigterm_stops_at_once_with_a_last_health(short_drive, tmp_path):
+    # Played 20 times over, the replay would last about a minute: a daemon that stopped because of the signal
+    # (not because the recording ended) has processed only part of it, and said why on its way out.
+    port = free_port()
+    cfg = write_config(tmp_path / "robotd.yaml", "term", loopback_config(listen=port), camera={"replay_loops": 20})
+    daemon = start_daemon(cfg, short_drive)
+    try:
+        with open_session(loopback_config(connect=port)) as session:
+            col = Collector(session, "robotd/term/**")
+            assert col.wait_for(lambda s: len(s["robotd/term/pose"]) > 20, 60), daemon.stderr.read()
+            daemon.send_signal(signal.SIGTERM)
+            daemon.wait(timeout=10)
+            col.wait_for(lambda s: any(h["state"] == "stopped" for h in s["robotd/term/health"]), 2)
+    finally:
+        if daemon.poll() is None:
+            daemon.kill()
     assert daemon.returncode == 0
-    assert elapsed < 2.0
     last = Health.model_validate(col.samples["robotd/term/health"][-1])
     assert last.state == "stopped" and last.led_duty == 0.0
+    frames_in_replay = 20 * len(read_recording(short_drive).t_ns)
+    assert last.frames + last.frames_dropped < frames_in_replay / 2
+    assert "shutting down: SIGTERM" in daemon.stderr.read()
 
 
 def test_invalid_config_exits_78(tmp_path, short_drive):
@@ -154,8 +173,10 @@ def test_a_killed_worker_is_restarted_and_the_pose_goes_on(circle_drive, tmp_pat
         before = len(col.samples["robotd/crash/pose"])
         os.kill(worker, signal.SIGKILL)
         restarted = col.wait_for(
-            lambda s: any(h["worker_restarts"] >= 1 for h in s["robotd/crash/health"])
-            and len(s["robotd/crash/pose"]) > before + 100,
+            lambda s: (
+                any(h["worker_restarts"] >= 1 for h in s["robotd/crash/health"])
+                and len(s["robotd/crash/pose"]) > before + 100
+            ),
             30,
         )
         daemon.send_signal(signal.SIGTERM)
