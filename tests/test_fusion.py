@@ -188,7 +188,7 @@ def test_a_dropout_holds_the_memory_unless_a_turn_has_just_begun():
 @pytest.fixture(scope="module")
 def s_bend_drive(tmp_path_factory):
     """The steering reverses on a 0.6 m featureless stretch: where the dropout left the robot is not knowable."""
-    from robotd.bench.estimators.fusion import drive_spec
+    from robotd.bench.fusion import drive_spec
 
     out = tmp_path_factory.mktemp("s-bend") / "rec"
     simulate(out, drive_spec("s-curve", "gravel", 44, hard=True))  # bench --fusion's hard drive, a tuning floor
@@ -196,7 +196,7 @@ def s_bend_drive(tmp_path_factory):
 
 
 def test_the_returning_floor_does_not_talk_the_heading_variance_down(s_bend_drive):
-    from robotd.bench.estimators.fusion import NEES_BAND, pose_nees
+    from robotd.bench.fusion import NEES_BAND, pose_nees
 
     from robotd import recording
     from robotd.offline.evaluate import relative_to_start, truth_at
