@@ -1,5 +1,11 @@
 """The robotd-recording/1 format: a directory with recording.yaml, frames.npy, frames.csv and optionally
-encoder.csv and truth.tum. See the README for the exact layout.
+encoder.csv, imu.csv and truth.tum. See the README for the exact layout.
+
+imu.csv (optional) has the header `t_ns,gx,gy,gz,ax,ay,az`: angular rate in rad/s and specific force in m/s² in
+the IMU's own axes, t_ns on the frames' and encoder's clock. With it, recording.yaml has
+`imu: {rate_hz: 200.0, mount: {roll_rad: 0.0, pitch_rad: 0.0, yaw_rad: 0.0}}`, the IMU's axes relative to the
+base frame (REP-103: x forward, y left, z up; base = R_z(yaw) R_y(pitch) R_x(roll) · imu); one without the
+other is an error.
 
 The reader checks everything it can before any frame is used and reports the first problem as one sentence
 naming the file; the writer appends frames so that long drives never sit in memory.
@@ -9,10 +15,10 @@ from __future__ import annotations
 
 import math
 import os
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 import yaml
@@ -26,6 +32,8 @@ from robotd.tum import Trajectory, read_tum
 FORMAT = "robotd-recording/1"
 NPY_HEADER_BYTES = 128  # fixed, so the frame count can be rewritten in place while appending
 MOUNT_KEYS = ("x_m", "y_m", "height_m", "pitch_rad", "yaw_rad")  # camera.mount in recording.yaml, all required
+IMU_HEADER = ["t_ns", "gx", "gy", "gz", "ax", "ay", "az"]
+IMU_MOUNT_KEYS = ("roll_rad", "pitch_rad", "yaw_rad")  # imu.mount in recording.yaml, all required
 
 
 @dataclass(frozen=True)
@@ -46,6 +54,45 @@ class EncoderStream:
 
 
 @dataclass(frozen=True)
+class ImuInfo:
+    """The IMU's nominal sample rate and its axes relative to the base frame (REP-103, ZYX Euler angles)."""
+
+    rate_hz: float = 200.0
+    roll_rad: float = 0.0
+    pitch_rad: float = 0.0
+    yaw_rad: float = 0.0
+
+    def rotation(self) -> np.ndarray:
+        """R (3×3) with v_base = R @ v_imu."""
+        cr, sr = math.cos(self.roll_rad), math.sin(self.roll_rad)
+        cp, sp = math.cos(self.pitch_rad), math.sin(self.pitch_rad)
+        cy, sy = math.cos(self.yaw_rad), math.sin(self.yaw_rad)
+        rz = np.array([[cy, -sy, 0.0], [sy, cy, 0.0], [0.0, 0.0, 1.0]])
+        ry = np.array([[cp, 0.0, sp], [0.0, 1.0, 0.0], [-sp, 0.0, cp]])
+        rx = np.array([[1.0, 0.0, 0.0], [0.0, cr, -sr], [0.0, sr, cr]])
+        return rz @ ry @ rx
+
+
+class ImuSample(NamedTuple):
+    t_ns: int
+    gyro: tuple[float, float, float]  # rad/s, IMU axes
+    accel: tuple[float, float, float]  # specific force, m/s², IMU axes
+
+
+@dataclass(frozen=True)
+class ImuStream:
+    """IMU samples: t_ns (M,) int64, gyro (M, 3) rad/s and accel (M, 3) m/s², both float64 in the IMU's axes."""
+
+    t_ns: np.ndarray
+    gyro: np.ndarray
+    accel: np.ndarray
+    info: ImuInfo
+
+    def __len__(self) -> int:
+        return len(self.t_ns)
+
+
+@dataclass(frozen=True)
 class Recording:
     path: Path
     camera: CameraModel
@@ -55,6 +102,7 @@ class Recording:
     encoder: EncoderStream | None
     truth: Trajectory | None
     metadata: dict[str, Any]
+    imu: ImuStream | None = None
 
     def __len__(self) -> int:
         return len(self.t_ns)
@@ -70,6 +118,23 @@ class Recording:
             while j < len(t) and t[j] <= frame_t:
                 j += 1
             yield list(zip(t[k:j], p[k:j], strict=True))
+
+    def imu_by_frame(self) -> Iterator[list[ImuSample]]:
+        """For each frame in turn, the IMU samples taken since the previous frame and up to its own time (like
+        wheel_by_frame); empty lists throughout when the recording has no IMU."""
+        if self.imu is None:
+            for _ in range(len(self.t_ns)):
+                yield []
+            return
+        t = self.imu.t_ns.tolist()
+        g = [tuple(r) for r in self.imu.gyro.tolist()]
+        a = [tuple(r) for r in self.imu.accel.tolist()]
+        j = 0
+        for frame_t in self.t_ns.tolist():
+            k = j
+            while j < len(t) and t[j] <= frame_t:
+                j += 1
+            yield [ImuSample(t[i], g[i], a[i]) for i in range(k, j)]
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -137,9 +202,8 @@ def camera_from_yaml(path: Path, cam: dict) -> tuple[CameraModel, float]:
     return model, fps
 
 
-def _read_int_csv(path: Path, header: list[str], *, interrupted: bool = False) -> np.ndarray:
-    """Integer CSV with an exact header; (rows, len(header)) int64. In an interrupted recording a last line
-    without its newline was cut off mid-write and is not read."""
+def _csv_lines(path: Path, header: list[str], interrupted: bool) -> list[str]:
+    """The lines of a CSV file after checking its exact header."""
     try:
         text = path.read_text(encoding="utf-8", errors="strict")
     except UnicodeDecodeError:
@@ -152,6 +216,13 @@ def _read_int_csv(path: Path, header: list[str], *, interrupted: bool = False) -
     if not lines or [h.strip() for h in lines[0].split(",")] != header:
         got = lines[0] if lines else "nothing"
         raise _fail(path, f"the header must be '{','.join(header)}', found {got!r}")
+    return lines
+
+
+def _read_int_csv(path: Path, header: list[str], *, interrupted: bool = False) -> np.ndarray:
+    """Integer CSV with an exact header; (rows, len(header)) int64. In an interrupted recording a last line
+    without its newline was cut off mid-write and is not read."""
+    lines = _csv_lines(path, header, interrupted)
     rows = []
     for lineno, line in enumerate(lines[1:], start=2):
         if not line.strip():
@@ -164,6 +235,45 @@ def _read_int_csv(path: Path, header: list[str], *, interrupted: bool = False) -
         except ValueError:
             raise _fail(path, f"line {lineno} is not whole numbers: {line!r}") from None
     return np.array(rows, dtype=np.int64).reshape(-1, len(header))
+
+
+def _read_imu_csv(path: Path, *, interrupted: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    """imu.csv: whole-number t_ns (M,) int64 and six finite numbers per row, (M, 6) float64."""
+    lines = _csv_lines(path, IMU_HEADER, interrupted)
+    times, values = [], []
+    for lineno, line in enumerate(lines[1:], start=2):
+        if not line.strip():
+            continue
+        fields = line.split(",")
+        if len(fields) != len(IMU_HEADER):
+            raise _fail(path, f"line {lineno} has {len(fields)} fields, expected {len(IMU_HEADER)}: {line!r}")
+        try:
+            times.append(int(fields[0]))
+        except ValueError:
+            raise _fail(path, f"line {lineno}: t_ns is not a whole number: {line!r}") from None
+        try:
+            row = [float(f) for f in fields[1:]]
+        except ValueError:
+            raise _fail(path, f"line {lineno} is not numbers: {line!r}") from None
+        bad = [name for name, v in zip(IMU_HEADER[1:], row, strict=True) if not math.isfinite(v)]
+        if bad:
+            raise _fail(path, f"line {lineno}: {bad[0]} is not finite: {line!r}")
+        values.append(row)
+    return np.array(times, dtype=np.int64), np.array(values, dtype=np.float64).reshape(-1, 6)
+
+
+def imu_from_yaml(path: Path, doc: dict) -> ImuInfo:
+    """The ImuInfo of a recording.yaml `imu:` section; every key is required."""
+    section = _mapping(path, doc, "imu", "")
+    rate = _number(path, section, "rate_hz", "imu")
+    if rate <= 0:
+        raise _fail(path, f"imu.rate_hz must be > 0, not {rate}")
+    m = _mapping(path, section, "mount", "imu.")
+    return ImuInfo(rate, *(_number(path, m, k, "imu.mount") for k in IMU_MOUNT_KEYS))
+
+
+def imu_to_yaml(info: ImuInfo) -> dict:
+    return {"rate_hz": float(info.rate_hz), "mount": {k: float(getattr(info, k)) for k in IMU_MOUNT_KEYS}}
 
 
 def _strictly_increasing(path: Path, t: np.ndarray, what: str) -> None:
@@ -250,11 +360,22 @@ def load(path: str | os.PathLike, *, with_truth: bool = True) -> Recording:
             raise _fail(enc_path, f"row {i + 2}: position {rows[i, 1]} is outside 0…{info.counts_per_rev - 1}")
         encoder = EncoderStream(rows[:, 0].copy(), rows[:, 1].copy(), info)
 
+    imu = None
+    imu_path = root / "imu.csv"
+    if imu_path.exists():
+        # The IMU's axes turn its readings into the base frame: with imu.csv they must be stated (the writer does).
+        imu_info = imu_from_yaml(meta_path, doc)
+        imu_t, imu_v = _read_imu_csv(imu_path, interrupted=interrupted)
+        _strictly_increasing(imu_path, imu_t, "t_ns")
+        imu = ImuStream(imu_t, imu_v[:, :3].copy(), imu_v[:, 3:].copy(), imu_info)
+    elif "imu" in doc:
+        raise _fail(meta_path, f"has an imu: section but {imu_path.name} is missing")
+
     truth = None
     truth_path = root / "truth.tum"
     if with_truth and truth_path.exists():
         truth = read_tum(truth_path)
-    return Recording(root, camera, fps, frames, t_ns, encoder, truth, doc)
+    return Recording(root, camera, fps, frames, t_ns, encoder, truth, doc, imu)
 
 
 def _complete_frames(frames_path: Path, camera: CameraModel, t_ns: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -308,6 +429,7 @@ class RecordingWriter:
         fps: float,
         *,
         encoder: WheelEncoder | None = None,
+        imu: ImuInfo | None = None,
         metadata: dict[str, Any] | None = None,
     ) -> None:
         self.path = Path(path)
@@ -316,9 +438,12 @@ class RecordingWriter:
         self.count = 0
         self._last_t: int | None = None
         self._last_enc_t: int | None = None
+        self._last_imu_t: int | None = None
         doc: dict[str, Any] = {"format": FORMAT, "complete": False, "camera": camera_to_yaml(camera, fps)}
         if encoder is not None:
             doc["encoder"] = {"counts_per_rev": encoder.counts_per_rev, "wheel_diameter_m": encoder.wheel_diameter_m}
+        if imu is not None:
+            doc["imu"] = imu_to_yaml(imu)
         doc.update(metadata or {})
         self._doc = doc
         self._write_meta()
@@ -330,6 +455,10 @@ class RecordingWriter:
         if encoder is not None:
             self._encoder = open(self.path / "encoder.csv", "w", encoding="utf-8")  # noqa: SIM115
             self._encoder.write("t_ns,position\n")
+        self._imu = None
+        if imu is not None:
+            self._imu = open(self.path / "imu.csv", "w", encoding="utf-8")  # noqa: SIM115
+            self._imu.write(",".join(IMU_HEADER) + "\n")
         self.closed = False
 
     def add_frame(self, frame: np.ndarray, t_ns: int) -> None:
@@ -355,6 +484,22 @@ class RecordingWriter:
         self._encoder.write(f"{int(t_ns)},{int(position)}\n")
         self._last_enc_t = int(t_ns)
 
+    @property
+    def has_imu(self) -> bool:
+        return self._imu is not None
+
+    def add_imu(self, t_ns: int, gyro: Sequence[float], accel: Sequence[float]) -> None:
+        """One IMU sample: angular rate (rad/s) and specific force (m/s²), three each, in the IMU's axes."""
+        if self._imu is None:
+            raise ValueError("this recording was opened without an imu section")
+        if self._last_imu_t is not None and t_ns <= self._last_imu_t:
+            raise ValueError(f"imu timestamps must increase: {t_ns} after {self._last_imu_t}")
+        values = [float(v) for v in gyro] + [float(v) for v in accel]
+        if len(values) != 6 or not all(math.isfinite(v) for v in values):
+            raise ValueError(f"imu sample must be three finite rates and three finite forces, got {gyro}, {accel}")
+        self._imu.write(f"{int(t_ns)}," + ",".join(repr(v) for v in values) + "\n")
+        self._last_imu_t = int(t_ns)
+
     def flush(self) -> None:
         """Makes everything written so far a valid recording on disk."""
         self._frames.flush()
@@ -366,6 +511,8 @@ class RecordingWriter:
         self._times.flush()
         if self._encoder is not None:
             self._encoder.flush()
+        if self._imu is not None:
+            self._imu.flush()
 
     def _write_meta(self) -> None:
         # Written aside and renamed, so recording.yaml is never half written.
@@ -381,6 +528,8 @@ class RecordingWriter:
         self._times.close()
         if self._encoder is not None:
             self._encoder.close()
+        if self._imu is not None:
+            self._imu.close()
         self._doc["complete"] = True
         self._write_meta()
         self.closed = True
