@@ -92,7 +92,9 @@ def _floats(text: str, n: int, what: str) -> tuple[float, ...]:
 def cmd_simulate(args: argparse.Namespace) -> int:
     from dataclasses import replace
 
+    from robotd.sim.chassis import ChassisSpec
     from robotd.sim.floor import TEXTURES, Band
+    from robotd.sim.imu import ImuSpec
     from robotd.sim.render import Effects
     from robotd.sim.simulate import TYPICAL_DISTORTION, SimSpec, Slip, simulate
 
@@ -116,8 +118,14 @@ def cmd_simulate(args: argparse.Namespace) -> int:
         slips=tuple(Slip(*_floats(s, 3, "--slip")) for s in args.slip),
         encoder=not args.no_encoder,
     )
-    if args.all_effects:
+    if args.rough:
+        spec = spec.with_rough_effects()
+    elif args.all_effects:
         spec = spec.with_all_effects()
+    if args.imu and spec.imu is None:
+        spec = replace(spec, imu=ImuSpec())
+    if args.bounce and spec.chassis is None:
+        spec = replace(spec, chassis=ChassisSpec())
     fx = spec.effects
     spec = replace(
         spec,
@@ -291,6 +299,10 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--slip", action="append", default=[], metavar="S0:S1:EXTRA",
                    help="the wheel turns EXTRA m more than the floor between distances S0 and S1")  # fmt: skip
     s.add_argument("--no-encoder", action="store_true", help="write no encoder.csv")
+    s.add_argument("--imu", action="store_true", help="write imu.csv: a 200 Hz MEMS gyro and accelerometer")
+    s.add_argument("--bounce", action="store_true",
+                   help="chassis motion: height, pitch and roll from acceleration and an uneven floor")  # fmt: skip
+    s.add_argument("--rough", action="store_true", help="--all-effects plus --imu and --bounce")
     s.add_argument("--force", action="store_true", help="write into a non-empty OUT")
     s.set_defaults(func=cmd_simulate)
 

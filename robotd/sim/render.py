@@ -9,6 +9,7 @@ that the two agree.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import cv2
@@ -107,6 +108,25 @@ def floor_under_pixels(lens: Lens, place: Placement) -> tuple[np.ndarray, np.nda
     return place.x_m + scale * rays[..., 0], place.y_m + scale * rays[..., 1]
 
 
+def posed_floor_under_pixels(
+    grid: tuple[np.ndarray, np.ndarray], place: Placement, dz_m: float, roll_rad: float, pitch_rad: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """floor_under_pixels for a body lifted by dz_m and turned by roll and pitch (REP-103: pitch positive nose
+    down, roll positive left side up) about the floor point under the rear axle; `grid` is undistort_grid(lens)."""
+    cp, sp, cr, sr = math.cos(pitch_rad), math.sin(pitch_rad), math.cos(roll_rad), math.sin(roll_rad)
+    rot = np.array([[cp, 0.0, sp], [0.0, 1.0, 0.0], [-sp, 0.0, cp]]) @ np.array(
+        [[1.0, 0.0, 0.0], [0.0, cr, -sr], [0.0, sr, cr]]
+    )
+    ex, ey, ez = (rot @ a for a in camera_axes(place))
+    centre = rot @ np.array([place.x_m, place.y_m, place.height_m]) + np.array([0.0, 0.0, dz_m])
+    xn, yn = grid
+    rays = xn[..., None] * ex + yn[..., None] * ey + ez
+    if np.any(rays[..., 2] >= -1e-6) or centre[2] <= 0:
+        raise ValueError("the tilted camera sees above the horizon or sits below the floor")
+    scale = centre[2] / -rays[..., 2]
+    return centre[0] + scale * rays[..., 0], centre[1] + scale * rays[..., 1]
+
+
 def illumination(lens: Lens, strength: float) -> np.ndarray:
     """A fixed brightness pattern: cos⁴-like falloff plus an LED hot spot left of and above the centre."""
     v, u = np.mgrid[0 : lens.height, 0 : lens.width].astype(np.float32)
@@ -120,7 +140,11 @@ def illumination(lens: Lens, strength: float) -> np.ndarray:
 
 
 class Renderer:
-    """Frames of a drive over a floor: render(t) gives the uint8 image whose middle row is captured at t."""
+    """Frames of a drive over a floor: render(t) gives the uint8 image whose middle row is captured at t.
+
+    `chassis(t)` (optional) gives the body's (height change m, roll rad, pitch rad) relative to the floor the
+    camera sees at t; the camera's pose then follows it frame by frame (one pose per frame, rolling shutter and
+    exposure included)."""
 
     def __init__(
         self,
@@ -132,13 +156,17 @@ class Renderer:
         *,
         brightness: float = 150.0,
         seed: int = 0,
+        chassis: Callable[[float], tuple[float, float, float]] | None = None,
     ) -> None:
         self.lens = lens
         self.floor = floor
         self.drive = drive
         self.effects = effects
         self.brightness = brightness
+        self.place = place
+        self.chassis = chassis
         self.bx, self.by = floor_under_pixels(lens, place)
+        self.grid = undistort_grid(lens) if chassis is not None else None
         self.light = illumination(lens, effects.vignetting) * brightness if effects.vignetting else None
         rows = np.arange(lens.height, dtype=np.float64)
         self.row_offset_s = (rows / max(lens.height - 1, 1) - 0.5) * effects.readout_s
@@ -146,15 +174,20 @@ class Renderer:
         # The footprint of a pixel on the floor, for deciding how many sub-exposures blur needs.
         self.pixel_m = place.height_m / lens.fx
 
-    def _sample_at(self, t_rows: np.ndarray) -> np.ndarray:
+    def _sample_at(self, t_rows: np.ndarray, footprint: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
+        bx, by = footprint
         x, y, yaw = self.drive.pose(t_rows)
         c, s = np.cos(yaw)[:, None], np.sin(yaw)[:, None]
-        wx = x[:, None] + c * self.bx - s * self.by
-        wy = y[:, None] + s * self.bx + c * self.by
+        wx = x[:, None] + c * bx - s * by
+        wy = y[:, None] + s * bx + c * by
         return self.floor.sample(wx, wy)
 
     def render(self, t_s: float) -> np.ndarray:
         e = self.effects
+        if self.chassis is None:
+            footprint = (self.bx, self.by)
+        else:
+            footprint = posed_floor_under_pixels(self.grid, self.place, *self.chassis(t_s))
         t_rows = t_s + self.row_offset_s
         if e.exposure_s > 0:
             blur_px = abs(float(self.drive.speed(np.array([t_s]))[0])) * e.exposure_s / self.pixel_m
@@ -162,10 +195,10 @@ class Renderer:
             offsets = (np.arange(k) + 0.5) / k - 0.5 if k > 1 else np.zeros(1)
             img = np.zeros((self.lens.height, self.lens.width), np.float32)
             for o in offsets:
-                img += self._sample_at(t_rows + o * e.exposure_s)
+                img += self._sample_at(t_rows + o * e.exposure_s, footprint)
             img /= k
         else:
-            img = self._sample_at(t_rows)
+            img = self._sample_at(t_rows, footprint)
         img = img * (self.light if self.light is not None else self.brightness)
         if e.gain_jitter:
             img *= float(1.0 + self.rng.normal(0.0, e.gain_jitter))

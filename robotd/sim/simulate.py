@@ -1,4 +1,11 @@
-"""`robotd simulate`: a drive over a photographic floor, written as a robotd-recording/1 plus truth.tum."""
+"""`robotd simulate`: a drive over a photographic floor, written as a robotd-recording/1 plus truth.tum.
+
+Optional, off by default (so that every existing drive renders the same frames): an IMU written as imu.csv
+(`imu=ImuSpec()`, see sim/imu.py) and chassis motion, a bouncing, pitching and rolling body over an uneven floor
+that moves the rendered camera and that the IMU feels (`chassis=ChassisSpec()`, see sim/chassis.py).
+`with_rough_effects()` turns on both on top of `with_all_effects()`. The IMU and the chassis draw from their own
+seeded streams, so turning them on changes none of the other random draws (drops, jitter, image noise).
+"""
 
 from __future__ import annotations
 
@@ -12,7 +19,9 @@ import numpy as np
 from robotd.estimator.camera_model import CameraModel, Intrinsics, Mount
 from robotd.estimator.wheel import ROBOT_WHEEL
 from robotd.recording import RecordingWriter
+from robotd.sim.chassis import ChassisMotion, ChassisSpec
 from robotd.sim.floor import Band, Floor
+from robotd.sim.imu import ImuSpec, sample_imu
 from robotd.sim.render import Effects, Lens, Placement, Renderer
 from robotd.sim.trajectory import Drive, make_drive
 from robotd.tum import write_tum
@@ -54,6 +63,8 @@ class SimSpec:
     slips: tuple[Slip, ...] = ()
     encoder: bool = True
     encoder_rate_hz: float = 500.0
+    imu: ImuSpec | None = None
+    chassis: ChassisSpec | None = None
 
     def with_all_effects(self) -> SimSpec:
         """Every effect on, at realistic levels."""
@@ -65,6 +76,16 @@ class SimSpec:
             drop_rate=self.drop_rate or 0.02,
             jitter_s=self.jitter_s or 50e-6,
         )
+
+    def with_rough_effects(self) -> SimSpec:
+        """with_all_effects() plus what a real chassis adds: the IMU and the chassis' bounce over an uneven floor."""
+        return replace(self.with_all_effects(), imu=self.imu or ImuSpec(), chassis=self.chassis or ChassisSpec())
+
+    def chassis_motion(self, drive: Drive) -> ChassisMotion | None:
+        if self.chassis is None:
+            return None
+        return ChassisMotion(self.chassis, drive, mount_x_m=self.mount_x_m, mount_y_m=self.mount_y_m,
+                             seed=_substream(self.seed, 3))  # fmt: skip
 
     def lens(self) -> Lens:
         f = (self.width / 2.0) / math.tan(math.radians(HFOV_DEG) / 2.0)
@@ -92,6 +113,11 @@ class SimSpec:
         )
 
 
+def _substream(seed: int, which: int) -> int:
+    """A seed for one effect's own random stream, independent of the main one."""
+    return int(np.random.SeedSequence([seed, which]).generate_state(1)[0])
+
+
 def wheel_distance(drive: Drive, t: np.ndarray, slips: tuple[Slip, ...]) -> np.ndarray:
     """What the encoder wheel has rolled: the rear-axle distance plus any slip."""
     s = drive.distance(t)
@@ -110,7 +136,7 @@ def encoder_positions(drive: Drive, t: np.ndarray, spec: SimSpec, phase: float =
     return np.floor(turns * cpr + phase * cpr).astype(np.int64) % cpr
 
 
-def build(spec: SimSpec) -> tuple[Drive, Renderer]:
+def build(spec: SimSpec, motion: ChassisMotion | None = None) -> tuple[Drive, Renderer]:
     """The drive and the renderer of a simulation, as the recorder and the live sim drivers both use them."""
     drive = make_drive(spec.scenario, speed_scale=spec.speed_scale)
     lens = spec.lens()
@@ -121,13 +147,18 @@ def build(spec: SimSpec) -> tuple[Drive, Renderer]:
         pixel_m=spec.camera_height_m / lens.fx,
         seed=spec.seed,
     )
-    return drive, Renderer(lens, spec.placement(), floor, drive, spec.effects, seed=spec.seed + 1)
+    if motion is None:
+        motion = spec.chassis_motion(drive)
+    chassis = motion.camera_attitude if motion is not None else None
+    return drive, Renderer(lens, spec.placement(), floor, drive, spec.effects, seed=spec.seed + 1, chassis=chassis)
 
 
 def simulate(out: Path, spec: SimSpec, progress: Callable[[int, int], None] | None = None) -> dict:
     """Renders the drive into a recording at `out`; returns a summary."""
     rng = np.random.default_rng(spec.seed)
-    drive, renderer = build(spec)
+    drive = make_drive(spec.scenario, speed_scale=spec.speed_scale)
+    motion = spec.chassis_motion(drive)
+    drive, renderer = build(spec, motion)
 
     period = 1.0 / spec.fps
     n = int(drive.duration_s / period)
@@ -153,8 +184,20 @@ def simulate(out: Path, spec: SimSpec, progress: Callable[[int, int], None] | No
             "repetitive": spec.repetitive,
         }
     }
+    imu = None
+    if spec.imu is not None:
+        imu = sample_imu(drive, spec.imu, motion, seed=_substream(spec.seed, 2))
+        meta["simulation"]["imu"] = {
+            **{k: list(v) if isinstance(v, tuple) else v for k, v in vars(spec.imu).items()},
+            "gyro_bias_rps": imu.gyro_bias.tolist(),
+            "gyro_scale": imu.gyro_scale.tolist(),
+            "accel_bias_mps2": imu.accel_bias.tolist(),
+        }
+    if spec.chassis is not None:
+        meta["simulation"]["chassis"] = dict(vars(spec.chassis))
     camera = spec.camera_model()
-    with RecordingWriter(out, camera, spec.fps, encoder=info, metadata=meta) as rec:
+    imu_info = spec.imu.info() if spec.imu is not None else None
+    with RecordingWriter(out, camera, spec.fps, encoder=info, imu=imu_info, metadata=meta) as rec:
         for i, (t, ts) in enumerate(zip(true_t, stamp_ns, strict=True)):
             rec.add_frame(renderer.render(float(t)), int(ts))
             if progress is not None and (i % 200 == 0 or i == len(true_t) - 1):
@@ -166,6 +209,12 @@ def simulate(out: Path, spec: SimSpec, progress: Callable[[int, int], None] | No
             te_ns = t0_ns + np.round(te * 1e9).astype(np.int64)
             for t, p in zip(te_ns, pos, strict=True):
                 rec.add_encoder(int(t), int(p))
+        if imu is not None:
+            ti_ns = t0_ns + np.round(imu.stamp_s * 1e9).astype(np.int64)
+            k = np.arange(len(ti_ns))
+            ti_ns = np.maximum.accumulate(ti_ns - k) + k  # strictly increasing; unchanged where it already is
+            for t, g, a in zip(ti_ns.tolist(), imu.gyro.tolist(), imu.accel.tolist(), strict=True):
+                rec.add_imu(t, g, a)
     x, y, yaw = drive.pose(true_t)
     write_tum(out / "truth.tum", stamp_ns, np.column_stack([x, y]), yaw)
     return {
@@ -174,4 +223,3 @@ def simulate(out: Path, spec: SimSpec, progress: Callable[[int, int], None] | No
         "duration_s": round(drive.duration_s, 3),
         "path_m": round(drive.path_length(), 4),
     }
-

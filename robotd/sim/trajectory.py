@@ -108,6 +108,15 @@ class Drive:
     def speed(self, t: np.ndarray) -> np.ndarray:
         return np.interp(t, self.t_s[1:], np.diff(self.s) / np.diff(self.t_s))
 
+    def acceleration(self, t: np.ndarray) -> np.ndarray:
+        """Signed acceleration along the heading, m/s²."""
+        v = np.diff(self.s) / np.diff(self.t_s)
+        return np.interp(t, self.t_s[1:-1], np.diff(v) / np.diff(self.t_s[1:]))
+
+    def yaw_rate(self, t: np.ndarray) -> np.ndarray:
+        """The heading's rate of change, rad/s (what an ideal gyro about the vertical reads)."""
+        return np.interp(t, self.t_s[1:], np.diff(self.yaw) / np.diff(self.t_s))
+
     def path_length(self) -> float:
         return float(np.sum(np.abs(np.diff(self.s))))
 
@@ -156,6 +165,8 @@ SCENARIOS: dict[str, Callable[[], list[Leg]]] = {
     "s-curve": _s_curve,
     "square": _square,
     "patrol": lambda: _square() * 4,  # four laps of the square, about a minute: for soak and daemon benchmarks
+    # Three laps of a 1.5 m square, 17.1 m in 75 s: a long drive for heading drift (15 m+).
+    "patrol-17m": lambda: _square(side=1.5) * 3,
 }
 
 
