@@ -12,9 +12,12 @@ roll (REP-103: x forward, y left, z up; pitch positive nose down, roll positive 
 
 Two attitudes come out. The *absolute* one (relative to gravity) is what the IMU feels. The *relative* one is the
 camera's pose over the patch of floor it sees, taken locally flat: the absolute attitude less the local floor
-slope, the height less the local floor height. The body turns about the floor point under the rear axle (the base
-frame's origin); with sub-degree angles the difference from the true pivot is a fraction of a millimetre.
-Everything is computed once on a 1 ms grid and interpolated.
+slope, the height less the local floor height. The body turns about a pivot `pivot_height_m` above the rear-axle
+centre (by default at the camera's height, so 1° of pitch moves the camera's view 3.5 mm as turning the camera
+about itself would, and lowers the camera 2 mm by its 12 cm lever); the IMU sits at the pivot, so its
+accelerometer sees the rear-axle centre's horizontal acceleration with no lever-arm term. Pivot and floor point
+differ by 0.2 m × the floor slope (sub-millimetre), which is neglected. Everything is computed once on a 1 ms grid
+and interpolated.
 """
 
 from __future__ import annotations
@@ -45,6 +48,7 @@ class ChassisSpec:
     wheelbase_m: float = 0.16
     track_m: float = 0.14
     fade_speed_mps: float = 0.05  # the wobbles reach full amplitude at this speed
+    pivot_height_m: float = 0.20  # the body turns about this point above the rear-axle centre; the IMU is there
 
 
 def _bumps(rng: np.random.Generator, rms_m: float, n: int = 8) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -149,7 +153,7 @@ class ChassisMotion:
         )
 
     def specific_force(self, t: np.ndarray, gravity: float) -> np.ndarray:
-        """What an accelerometer at the base origin reads in body axes, (len(t), 3) m/s²."""
+        """What an accelerometer at the pivot (above the rear-axle centre) reads in body axes, (len(t), 3) m/s²."""
         r, p = np.interp(t, self.t, self.roll), np.interp(t, self.t, self.pitch)
         level = np.column_stack(
             [

@@ -2,7 +2,8 @@
 
 Truth: the yaw rate of the drive (trajectory.py), plus the pitch and roll rates of the chassis motion when there is
 one (chassis.py); the specific force of the rear-axle centre (forward acceleration, centripetal acceleration, the
-body's vertical motion) plus gravity, in body axes. The IMU sits at the base origin, its axes turned by `mount_deg`
+body's vertical motion) plus gravity, in body axes. The IMU sits above the rear-axle centre at the chassis' pivot
+(so rotation adds no lever-arm acceleration), its axes turned by `mount_deg`
 (roll, pitch, yaw, REP-103) from the base frame.
 
 Errors, per axis and drawn from the seed:

@@ -109,16 +109,23 @@ def floor_under_pixels(lens: Lens, place: Placement) -> tuple[np.ndarray, np.nda
 
 
 def posed_floor_under_pixels(
-    grid: tuple[np.ndarray, np.ndarray], place: Placement, dz_m: float, roll_rad: float, pitch_rad: float
+    grid: tuple[np.ndarray, np.ndarray],
+    place: Placement,
+    dz_m: float,
+    roll_rad: float,
+    pitch_rad: float,
+    pivot_z_m: float = 0.0,
 ) -> tuple[np.ndarray, np.ndarray]:
     """floor_under_pixels for a body lifted by dz_m and turned by roll and pitch (REP-103: pitch positive nose
-    down, roll positive left side up) about the floor point under the rear axle; `grid` is undistort_grid(lens)."""
+    down, roll positive left side up) about the point pivot_z_m above the rear-axle centre's floor point;
+    `grid` is undistort_grid(lens)."""
     cp, sp, cr, sr = math.cos(pitch_rad), math.sin(pitch_rad), math.cos(roll_rad), math.sin(roll_rad)
     rot = np.array([[cp, 0.0, sp], [0.0, 1.0, 0.0], [-sp, 0.0, cp]]) @ np.array(
         [[1.0, 0.0, 0.0], [0.0, cr, -sr], [0.0, sr, cr]]
     )
     ex, ey, ez = (rot @ a for a in camera_axes(place))
-    centre = rot @ np.array([place.x_m, place.y_m, place.height_m]) + np.array([0.0, 0.0, dz_m])
+    pivot = np.array([0.0, 0.0, pivot_z_m])
+    centre = rot @ (np.array([place.x_m, place.y_m, place.height_m]) - pivot) + pivot + np.array([0.0, 0.0, dz_m])
     xn, yn = grid
     rays = xn[..., None] * ex + yn[..., None] * ey + ez
     if np.any(rays[..., 2] >= -1e-6) or centre[2] <= 0:
@@ -144,7 +151,7 @@ class Renderer:
 
     `chassis(t)` (optional) gives the body's (height change m, roll rad, pitch rad) relative to the floor the
     camera sees at t; the camera's pose then follows it frame by frame (one pose per frame, rolling shutter and
-    exposure included)."""
+    exposure included), the body turning about the point `pivot_z_m` above the rear-axle centre."""
 
     def __init__(
         self,
@@ -157,6 +164,7 @@ class Renderer:
         brightness: float = 150.0,
         seed: int = 0,
         chassis: Callable[[float], tuple[float, float, float]] | None = None,
+        pivot_z_m: float = 0.0,
     ) -> None:
         self.lens = lens
         self.floor = floor
@@ -165,6 +173,7 @@ class Renderer:
         self.brightness = brightness
         self.place = place
         self.chassis = chassis
+        self.pivot_z_m = pivot_z_m
         self.bx, self.by = floor_under_pixels(lens, place)
         self.grid = undistort_grid(lens) if chassis is not None else None
         self.light = illumination(lens, effects.vignetting) * brightness if effects.vignetting else None
@@ -187,7 +196,7 @@ class Renderer:
         if self.chassis is None:
             footprint = (self.bx, self.by)
         else:
-            footprint = posed_floor_under_pixels(self.grid, self.place, *self.chassis(t_s))
+            footprint = posed_floor_under_pixels(self.grid, self.place, *self.chassis(t_s), self.pivot_z_m)
         t_rows = t_s + self.row_offset_s
         if e.exposure_s > 0:
             blur_px = abs(float(self.drive.speed(np.array([t_s]))[0])) * e.exposure_s / self.pixel_m

@@ -150,7 +150,11 @@ def build(spec: SimSpec, motion: ChassisMotion | None = None) -> tuple[Drive, Re
     if motion is None:
         motion = spec.chassis_motion(drive)
     chassis = motion.camera_attitude if motion is not None else None
-    return drive, Renderer(lens, spec.placement(), floor, drive, spec.effects, seed=spec.seed + 1, chassis=chassis)
+    pivot = spec.chassis.pivot_height_m if spec.chassis is not None else 0.0
+    renderer = Renderer(
+        lens, spec.placement(), floor, drive, spec.effects, seed=spec.seed + 1, chassis=chassis, pivot_z_m=pivot
+    )
+    return drive, renderer
 
 
 def simulate(out: Path, spec: SimSpec, progress: Callable[[int, int], None] | None = None) -> dict:
