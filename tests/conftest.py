@@ -6,8 +6,12 @@ import socket
 from pathlib import Path
 
 import cv2
+import numpy as np
 import pytest
 
+from robotd import recording
+from robotd.estimator.camera_model import CameraModel, Intrinsics, Mount
+from robotd.estimator.wheel import ROBOT_WHEEL
 from robotd.sim.simulate import SimSpec, simulate
 
 cv2.setNumThreads(1)
@@ -39,3 +43,16 @@ def notify_socket(tmp_path: Path):
     server.bind(path)
     yield path, server
     server.close()
+
+
+@pytest.fixture(scope="session")
+def tiny_recording(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """Six 16×12 frames of noise with an encoder: for the format's and the CLI's error paths."""
+    out = tmp_path_factory.mktemp("tiny") / "rec"
+    cam = CameraModel(16, 12, Intrinsics(20.0, 20.0, 7.5, 5.5), Mount())
+    with recording.RecordingWriter(out, cam, 120.0, encoder=ROBOT_WHEEL) as w:
+        rng = np.random.default_rng(0)
+        for i in range(6):
+            w.add_frame(rng.integers(0, 255, (12, 16), dtype=np.uint8), 1_000_000 + i * 8_333_333)
+            w.add_encoder(1_000_000 + i * 8_333_333, i)
+    return out

@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 import yaml
 
-from robotd import cli, recording
+from robotd import cli
 from robotd.errors import (
     EXIT_CANTCREAT,
     EXIT_CONFIG,
@@ -26,8 +26,6 @@ from robotd.errors import (
     ConfigError,
     Unavailable,
 )
-from robotd.estimator.camera_model import CameraModel, Intrinsics, Mount
-from robotd.estimator.wheel import ROBOT_WHEEL
 from robotd.loopback import free_port, loopback_config, open_session
 from robotd.messages import Status, key
 from robotd.tum import write_tum
@@ -50,18 +48,6 @@ def one_line(err: str, command: str) -> str:
     assert err.count("\n") == 1 and err.startswith(f"robotd {command}: "), err
     assert ".rs:" not in err and "Json5Err" not in err and "Traceback" not in err, err
     return err
-
-
-@pytest.fixture(scope="module")
-def tiny_recording(tmp_path_factory) -> Path:
-    out = tmp_path_factory.mktemp("tiny") / "rec"
-    cam = CameraModel(16, 12, Intrinsics(20.0, 20.0, 7.5, 5.5), Mount())
-    with recording.RecordingWriter(out, cam, 120.0, encoder=ROBOT_WHEEL) as w:
-        rng = np.random.default_rng(0)
-        for i in range(6):
-            w.add_frame(rng.integers(0, 255, (12, 16), dtype=np.uint8), 1_000_000 + i * 8_333_333)
-            w.add_encoder(1_000_000 + i * 8_333_333, i)
-    return out
 
 
 @pytest.fixture

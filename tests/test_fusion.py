@@ -196,9 +196,8 @@ def s_bend_drive(tmp_path_factory):
 
 
 def test_the_returning_floor_does_not_talk_the_heading_variance_down(s_bend_drive):
-    from robotd.bench.fusion import NEES_BAND, pose_nees
-
     from robotd import recording
+    from robotd.bench.fusion import NEES_BAND, pose_nees
     from robotd.offline.evaluate import relative_to_start, truth_at
     from robotd.offline.replay import run_odometry
 

@@ -19,8 +19,6 @@ from hypothesis import strategies as st
 
 from robotd import cli, recording
 from robotd.errors import RecordingError
-from robotd.estimator.camera_model import CameraModel, Intrinsics, Mount
-from robotd.estimator.wheel import ROBOT_WHEEL
 from robotd.hardware.encoder import SerialAce128, format_line, parse_line
 
 # Keys people really write, so that the fuzzer reaches the validators rather than stopping at "unknown key".
@@ -72,18 +70,6 @@ def test_any_text_as_a_config_file_validates_or_exits_78(text):
         path.write_bytes(text.encode("utf-8", errors="replace"))
         code, err = _run_cli(["check-config", str(path)])
     assert code in (0, 78), err
-
-
-@pytest.fixture(scope="module")
-def tiny_recording(tmp_path_factory) -> Path:
-    out = tmp_path_factory.mktemp("tiny") / "rec"
-    cam = CameraModel(16, 12, Intrinsics(20.0, 20.0, 7.5, 5.5), Mount())
-    with recording.RecordingWriter(out, cam, 120.0, encoder=ROBOT_WHEEL) as w:
-        rng = np.random.default_rng(0)
-        for i in range(6):
-            w.add_frame(rng.integers(0, 255, (12, 16), dtype=np.uint8), 1_000_000 + i * 8_333_333)
-            w.add_encoder(1_000_000 + i * 8_333_333, i)
-    return out
 
 
 FILES = ["recording.yaml", "frames.npy", "frames.csv", "encoder.csv"]
