@@ -1,24 +1,10 @@
-"""The robotd-recording/1 format: a directory with recording.yaml, frames.npy, frames.csv and optionally
-encoder.csv, imu.csv and truth.tum. See the README for the exact layout.
-
-imu.csv (optional) has the header `t_ns,gx,gy,gz,ax,ay,az`: angular rate in rad/s and specific force in m/s² in
-the IMU's own axes, t_ns on the frames' and encoder's clock. With it, recording.yaml has
-`imu: {rate_hz: 200.0, mount: {roll_rad: 0.0, pitch_rad: 0.0, yaw_rad: 0.0}}`, the IMU's axes relative to the
-base frame (REP-103: x forward, y left, z up; base = R_z(yaw) R_y(pitch) R_x(roll) · imu); one without the
-other is an error.
-
-The reader checks everything it can before any frame is used and reports the first problem as one sentence
-naming the file; the writer appends frames so that long drives never sit in memory.
-"""
+"""Reading robotd-recording/1: every file validated before the first frame is used; one sentence per problem."""
 
 from __future__ import annotations
 
 import math
 import os
-from collections.abc import Iterator, Sequence
-from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, NamedTuple
 
 import numpy as np
 import yaml
@@ -26,119 +12,19 @@ import yaml
 from robotd.config import DISTORTION_LENGTHS
 from robotd.errors import RecordingError, RecordingMissing
 from robotd.estimator.camera_model import CameraModel, Intrinsics, Mount
-from robotd.estimator.wheel import WheelEncoder, shortest_step
-from robotd.tum import Trajectory, read_tum
-
-FORMAT = "robotd-recording/1"
-NPY_HEADER_BYTES = 128  # fixed, so the frame count can be rewritten in place while appending
-MOUNT_KEYS = ("x_m", "y_m", "height_m", "pitch_rad", "yaw_rad")  # camera.mount in recording.yaml, all required
-IMU_HEADER = ["t_ns", "gx", "gy", "gz", "ax", "ay", "az"]
-IMU_MOUNT_KEYS = ("roll_rad", "pitch_rad", "yaw_rad")  # imu.mount in recording.yaml, all required
-
-
-@dataclass(frozen=True)
-class EncoderStream:
-    """Encoder samples: t_ns (M,) int64 and the absolute positions as read, (M,) int64."""
-
-    t_ns: np.ndarray
-    position: np.ndarray
-    info: WheelEncoder
-
-    def unwrapped_counts(self) -> np.ndarray:
-        """Signed cumulative counts from the first sample; steps are taken the short way round."""
-        step = shortest_step(np.diff(self.position), self.info.counts_per_rev)
-        return np.concatenate([[0], np.cumsum(step)])
-
-    def distance_m(self) -> np.ndarray:
-        return self.unwrapped_counts() * self.info.metres_per_count
-
-
-@dataclass(frozen=True)
-class ImuInfo:
-    """The IMU's nominal sample rate and its axes relative to the base frame (REP-103, ZYX Euler angles)."""
-
-    rate_hz: float = 200.0
-    roll_rad: float = 0.0
-    pitch_rad: float = 0.0
-    yaw_rad: float = 0.0
-
-    def rotation(self) -> np.ndarray:
-        """R (3×3) with v_base = R @ v_imu."""
-        cr, sr = math.cos(self.roll_rad), math.sin(self.roll_rad)
-        cp, sp = math.cos(self.pitch_rad), math.sin(self.pitch_rad)
-        cy, sy = math.cos(self.yaw_rad), math.sin(self.yaw_rad)
-        rz = np.array([[cy, -sy, 0.0], [sy, cy, 0.0], [0.0, 0.0, 1.0]])
-        ry = np.array([[cp, 0.0, sp], [0.0, 1.0, 0.0], [-sp, 0.0, cp]])
-        rx = np.array([[1.0, 0.0, 0.0], [0.0, cr, -sr], [0.0, sr, cr]])
-        return rz @ ry @ rx
-
-
-class ImuSample(NamedTuple):
-    t_ns: int
-    gyro: tuple[float, float, float]  # rad/s, IMU axes
-    accel: tuple[float, float, float]  # specific force, m/s², IMU axes
-
-
-@dataclass(frozen=True)
-class ImuStream:
-    """IMU samples: t_ns (M,) int64, gyro (M, 3) rad/s and accel (M, 3) m/s², both float64 in the IMU's axes."""
-
-    t_ns: np.ndarray
-    gyro: np.ndarray
-    accel: np.ndarray
-    info: ImuInfo
-
-    def __len__(self) -> int:
-        return len(self.t_ns)
-
-
-@dataclass(frozen=True)
-class Recording:
-    path: Path
-    camera: CameraModel
-    fps: float
-    frames: np.ndarray  # (N, H, W) uint8, memory-mapped
-    t_ns: np.ndarray  # (N,) int64
-    encoder: EncoderStream | None
-    truth: Trajectory | None
-    metadata: dict[str, Any]
-    imu: ImuStream | None = None
-
-    def __len__(self) -> int:
-        return len(self.t_ns)
-
-    def wheel_by_frame(self) -> Iterator[list[tuple[int, int]]]:
-        """For each frame in turn, the encoder samples (t_ns, position) taken since the previous frame and up
-        to its own time: what a live daemon would have handed the odometry with that frame."""
-        t = self.encoder.t_ns.tolist() if self.encoder is not None else []
-        p = self.encoder.position.tolist() if self.encoder is not None else []
-        j = 0
-        for frame_t in self.t_ns.tolist():
-            k = j
-            while j < len(t) and t[j] <= frame_t:
-                j += 1
-            yield list(zip(t[k:j], p[k:j], strict=True))
-
-    def imu_by_frame(self) -> Iterator[list[ImuSample]]:
-        """For each frame in turn, the IMU samples taken since the previous frame and up to its own time (like
-        wheel_by_frame); empty lists throughout when the recording has no IMU."""
-        if self.imu is None:
-            for _ in range(len(self.t_ns)):
-                yield []
-            return
-        t = self.imu.t_ns.tolist()
-        g = [tuple(r) for r in self.imu.gyro.tolist()]
-        a = [tuple(r) for r in self.imu.accel.tolist()]
-        j = 0
-        for frame_t in self.t_ns.tolist():
-            k = j
-            while j < len(t) and t[j] <= frame_t:
-                j += 1
-            yield [ImuSample(t[i], g[i], a[i]) for i in range(k, j)]
-
-
-# ---------------------------------------------------------------------------------------------------------------
-# Reading
+from robotd.estimator.wheel import WheelEncoder
+from robotd.recording.model import (
+    FORMAT,
+    IMU_HEADER,
+    IMU_MOUNT_KEYS,
+    MOUNT_KEYS,
+    NPY_HEADER_BYTES,
+    EncoderStream,
+    ImuInfo,
+    ImuStream,
+    Recording,
+)
+from robotd.tum import read_tum
 
 
 def _fail(path: Path, problem: str) -> RecordingError:
@@ -272,10 +158,6 @@ def imu_from_yaml(path: Path, doc: dict) -> ImuInfo:
     return ImuInfo(rate, *(_number(path, m, k, "imu.mount") for k in IMU_MOUNT_KEYS))
 
 
-def imu_to_yaml(info: ImuInfo) -> dict:
-    return {"rate_hz": float(info.rate_hz), "mount": {k: float(getattr(info, k)) for k in IMU_MOUNT_KEYS}}
-
-
 def _strictly_increasing(path: Path, t: np.ndarray, what: str) -> None:
     bad = np.flatnonzero(np.diff(t) <= 0)
     if bad.size:
@@ -392,150 +274,3 @@ def _complete_frames(frames_path: Path, camera: CameraModel, t_ns: np.ndarray) -
 
 # ---------------------------------------------------------------------------------------------------------------
 # Writing
-
-
-def camera_to_yaml(camera: CameraModel, fps: float) -> dict:
-    i, m = camera.intrinsics, camera.mount
-    return {
-        "width": camera.width,
-        "height": camera.height,
-        "fps": float(fps),
-        "readout_s": float(camera.readout_s),
-        "intrinsics": {"fx": i.fx, "fy": i.fy, "cx": i.cx, "cy": i.cy},
-        "distortion": [float(v) for v in camera.distortion],
-        "mount": {k: getattr(m, k) for k in MOUNT_KEYS},
-    }
-
-
-def _npy_header(count: int, height: int, width: int) -> bytes:
-    body = repr({"descr": "|u1", "fortran_order": False, "shape": (count, height, width)}).encode("ascii")
-    pad = NPY_HEADER_BYTES - 10 - len(body) - 1
-    if pad < 0:
-        raise ValueError("frame count too large for the fixed .npy header")
-    return b"\x93NUMPY\x01\x00" + (NPY_HEADER_BYTES - 10).to_bytes(2, "little") + body + b" " * pad + b"\n"
-
-
-class RecordingWriter:
-    """Writes a recording frame by frame. Use as a context manager; close() is idempotent.
-
-    frames.npy keeps a fixed-size header whose frame count is rewritten on every flush, so a recording cut off
-    after a flush is valid up to that point.
-    """
-
-    def __init__(
-        self,
-        path: str | os.PathLike,
-        camera: CameraModel,
-        fps: float,
-        *,
-        encoder: WheelEncoder | None = None,
-        imu: ImuInfo | None = None,
-        metadata: dict[str, Any] | None = None,
-    ) -> None:
-        self.path = Path(path)
-        self.path.mkdir(parents=True, exist_ok=True)
-        self.camera = camera
-        self.count = 0
-        self._last_t: int | None = None
-        self._last_enc_t: int | None = None
-        self._last_imu_t: int | None = None
-        doc: dict[str, Any] = {"format": FORMAT, "complete": False, "camera": camera_to_yaml(camera, fps)}
-        if encoder is not None:
-            doc["encoder"] = {"counts_per_rev": encoder.counts_per_rev, "wheel_diameter_m": encoder.wheel_diameter_m}
-        if imu is not None:
-            doc["imu"] = imu_to_yaml(imu)
-        doc.update(metadata or {})
-        self._doc = doc
-        self._write_meta()
-        self._frames = open(self.path / "frames.npy", "wb")  # noqa: SIM115 - closed in close()
-        self._frames.write(_npy_header(0, camera.height, camera.width))
-        self._times = open(self.path / "frames.csv", "w", encoding="utf-8")  # noqa: SIM115
-        self._times.write("t_ns\n")
-        self._encoder = None
-        if encoder is not None:
-            self._encoder = open(self.path / "encoder.csv", "w", encoding="utf-8")  # noqa: SIM115
-            self._encoder.write("t_ns,position\n")
-        self._imu = None
-        if imu is not None:
-            self._imu = open(self.path / "imu.csv", "w", encoding="utf-8")  # noqa: SIM115
-            self._imu.write(",".join(IMU_HEADER) + "\n")
-        self.closed = False
-
-    def add_frame(self, frame: np.ndarray, t_ns: int) -> None:
-        if frame.shape != (self.camera.height, self.camera.width) or frame.dtype != np.uint8:
-            want = f"{self.camera.height}×{self.camera.width}"
-            raise ValueError(f"frame must be uint8 {want}, got {frame.dtype} {frame.shape}")
-        if self._last_t is not None and t_ns <= self._last_t:
-            raise ValueError(f"frame timestamps must increase: {t_ns} after {self._last_t}")
-        self._frames.write(np.ascontiguousarray(frame).data)
-        self._times.write(f"{int(t_ns)}\n")
-        self._last_t = int(t_ns)
-        self.count += 1
-
-    @property
-    def has_encoder(self) -> bool:
-        return self._encoder is not None
-
-    def add_encoder(self, t_ns: int, position: int) -> None:
-        if self._encoder is None:
-            raise ValueError("this recording was opened without an encoder section")
-        if self._last_enc_t is not None and t_ns <= self._last_enc_t:
-            raise ValueError(f"encoder timestamps must increase: {t_ns} after {self._last_enc_t}")
-        self._encoder.write(f"{int(t_ns)},{int(position)}\n")
-        self._last_enc_t = int(t_ns)
-
-    @property
-    def has_imu(self) -> bool:
-        return self._imu is not None
-
-    def add_imu(self, t_ns: int, gyro: Sequence[float], accel: Sequence[float]) -> None:
-        """One IMU sample: angular rate (rad/s) and specific force (m/s²), three each, in the IMU's axes."""
-        if self._imu is None:
-            raise ValueError("this recording was opened without an imu section")
-        if self._last_imu_t is not None and t_ns <= self._last_imu_t:
-            raise ValueError(f"imu timestamps must increase: {t_ns} after {self._last_imu_t}")
-        values = [float(v) for v in gyro] + [float(v) for v in accel]
-        if len(values) != 6 or not all(math.isfinite(v) for v in values):
-            raise ValueError(f"imu sample must be three finite rates and three finite forces, got {gyro}, {accel}")
-        self._imu.write(f"{int(t_ns)}," + ",".join(repr(v) for v in values) + "\n")
-        self._last_imu_t = int(t_ns)
-
-    def flush(self) -> None:
-        """Makes everything written so far a valid recording on disk."""
-        self._frames.flush()
-        end = self._frames.tell()
-        self._frames.seek(0)
-        self._frames.write(_npy_header(self.count, self.camera.height, self.camera.width))
-        self._frames.seek(end)
-        self._frames.flush()
-        self._times.flush()
-        if self._encoder is not None:
-            self._encoder.flush()
-        if self._imu is not None:
-            self._imu.flush()
-
-    def _write_meta(self) -> None:
-        # Written aside and renamed, so recording.yaml is never half written.
-        tmp = self.path / "recording.yaml.tmp"
-        tmp.write_text(yaml.safe_dump(self._doc, sort_keys=False), encoding="utf-8")
-        os.replace(tmp, self.path / "recording.yaml")
-
-    def close(self) -> None:
-        if self.closed:
-            return
-        self.flush()
-        self._frames.close()
-        self._times.close()
-        if self._encoder is not None:
-            self._encoder.close()
-        if self._imu is not None:
-            self._imu.close()
-        self._doc["complete"] = True
-        self._write_meta()
-        self.closed = True
-
-    def __enter__(self) -> RecordingWriter:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
