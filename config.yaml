@@ -41,13 +41,15 @@ illuminator:
 
 worker:
   ring_slots: 32              # frames in the shared-memory ring: 0.27 s at 120 fps the worker may fall behind
+  max_failures: 5             # a worker that dies this often...
+  failure_window_s: 60.0      # ...within this long is left down: health says failed (restarts back off meanwhile)
 
 health:
   period_s: 1.0
 
 estimator:
   name: keyframe              # keyframe (default) | ksigma (the ARES paper's method) | baseline (plain OpenCV)
-  keyframe:                   # every key is optional; these are the defaults the README's benchmarks measured
+  keyframe:                   # every key is optional; these are the defaults docs/benchmarks.md measured
     max_features: 64          # Shi-Tomasi features per keyframe
     window_px: 9              # Lucas–Kanade window
     fb_threshold_px: 0.3      # forward–backward disagreement that rejects a track

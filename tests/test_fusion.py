@@ -37,7 +37,7 @@ def test_fused_replay_holds_where_flow_alone_cannot(replays):
     fused, flow, _, _ = replays
     assert fused["fusion"] and not flow["fusion"]
     # Issue 4's target is 0.5 % of the path on such a drive (this one ends 0.08 % off); the benchmark in the
-    # README has the spread over more drives.
+    # docs/benchmarks.md has the spread over more drives.
     assert fused["end_err_pct"] < 0.5
     assert flow["end_err_pct"] > 2 * fused["end_err_pct"]
 
