@@ -199,7 +199,7 @@ def test_publishing_resumes_when_the_router_goes_away_and_comes_back(short_drive
     try:
         assert w.wait_for(lambda: len(w.poses) > 100, 60), daemon.stderr
         router.close()  # the fleet's router goes away...
-        time.sleep(1.0)
+        time.sleep(1.0)  # ...for a second: the outage itself, not a wait for something to happen
         gone = len(w.poses)
         router = open_session(loopback_config(mode="router", listen=port))  # ...and comes back
         assert w.wait_for(lambda: len(w.poses) > gone + 200, 30)
