@@ -174,7 +174,8 @@ def test_plot_draws_a_trajectory_against_truth(short_drive, tmp_path):
 def _daemon_with_control(tmp_path: Path, rec: Path) -> tuple[subprocess.Popen, Path]:
     sock = tmp_path / "control.sock"
     cfg = tmp_path / "robotd.yaml"
-    cfg.write_text(yaml.safe_dump({"robot_id": "rec", "encoder": {"driver": "replay"},
+    # Looped, so the daemon outlives every client a test starts however slowly they start; tests end it by signal.
+    cfg.write_text(yaml.safe_dump({"robot_id": "rec", "encoder": {"driver": "replay"}, "camera": {"replay_loops": 20},
                                    "control": {"socket": str(sock)}, "zenoh": loopback_config()}))  # fmt: skip
     daemon = start(["run", "--config", str(cfg), "--replay", str(rec)])
     deadline = time.monotonic() + 60
