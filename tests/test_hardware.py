@@ -186,6 +186,22 @@ def test_illuminator_loop_holds_the_band_under_its_ceiling_and_ends_dark():
     led.close()
 
 
+def test_an_illuminator_switched_off_stays_off_while_dark_frames_still_arrive():
+    # At shutdown the LED goes off first while frames in flight still reach the loop: none may light it again.
+    factory = MockFactory(pin_class=MockPWMPin)
+    with PwmIlluminator(18, band=(100, 140), start_duty=0.5, pin_factory=factory) as led:
+        led.update(10.0)
+        assert factory.pin(18).state == 0.0  # not on yet: the loop does not light it
+        led.on()
+        led.off()
+        for _ in range(20):
+            led.update(10.0)  # the dark frames of an LED that is off
+        assert factory.pin(18).state == 0.0
+        led.on()
+        led.update(10.0)
+        assert factory.pin(18).state > 0.5  # on again, the loop works again
+
+
 # -- picamera2 driver against a stand-in module that records its calls ----------------------------------------
 class FakeRequest:
     def __init__(self, log, h, w):

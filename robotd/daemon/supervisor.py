@@ -71,10 +71,10 @@ class WorkerSupervisor:
     # -- the capture thread's side ---------------------------------------------------------------------------
     def send_frame(self, seq: int, wheel: Sequence[tuple[int, int]]) -> bool:
         """Hands frame seq to the worker; False if there is none or it cannot take it (the frame is dropped)."""
-        with self._lock:
+        with self._lock:  # with the send: a worker's exit in between must find this frame counted as in flight
             sent = self._worker is not None and self._worker.send_frame(seq, wheel)
-        if sent:
-            self.last_seq_sent = seq
+            if sent:
+                self.last_seq_sent = seq
         return sent
 
     # -- the loop's side -------------------------------------------------------------------------------------

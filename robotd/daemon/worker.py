@@ -200,11 +200,10 @@ class WorkerProcess:
         if self.closed:
             return
         self.closed = True
-        try:
-            os.set_blocking(self.frames.fileno(), True)
+        # Without blocking: a hung worker with a full pipe must not hang the daemon's shutdown; join and terminate
+        # below end it either way.
+        with contextlib.suppress(OSError):
             self.frames.send(None)
-        except OSError:
-            pass
         self.process.join(timeout_s)
         if self.process.is_alive():
             self.process.terminate()

@@ -7,6 +7,7 @@ sensor's, not the arrival time); replay keeps the recording's own times.
 
 from __future__ import annotations
 
+import contextlib
 import time
 from typing import Any, Protocol, runtime_checkable
 
@@ -150,6 +151,7 @@ class Picamera2Camera:
         except ImportError as e:
             raise CameraError(self.NOT_INSTALLED) from e
         frame_us = round(1e6 / self.fps)
+        cam = None
         try:
             cam = Picamera2()
             sensor = {"output_size": self.sensor_size} if self.sensor_size else {}
@@ -167,6 +169,9 @@ class Picamera2Camera:
             cam.configure(config)
             cam.start()
         except Exception as e:  # libcamera reports busy or missing cameras as assorted errors
+            if cam is not None:  # it holds the camera even when configure or start failed: every retry would be busy
+                with contextlib.suppress(Exception):
+                    cam.close()
             raise CameraError(f"cannot open the camera: {e}") from e
         self._cam = cam
         self.closed = False

@@ -51,6 +51,7 @@ class PwmIlluminator:
         self.start_duty = min(start_duty, max_duty)
         self.gain = gain_per_level
         self._led = PWMLED(pin, frequency=frequency_hz, initial_value=0.0, pin_factory=pin_factory)
+        self._lit = False
         self.closed = False
 
     @property
@@ -58,17 +59,20 @@ class PwmIlluminator:
         return 0.0 if self.closed else float(self._led.value)
 
     def on(self) -> None:
+        self._lit = True
         self._led.value = self.start_duty
 
     def off(self) -> None:
+        # Off stays off: frames still in flight at shutdown must not step the loop back up from duty 0.
+        self._lit = False
         if not self.closed:
             self._led.value = 0.0
 
     def update(self, grey_level: float) -> float:
         """One step of the loop from a frame's mean grey level; returns the new duty."""
         lo, hi = self.band
-        if self.closed:
-            return 0.0
+        if self.closed or not self._lit:
+            return float(self._led.value) if not self.closed else 0.0
         target = 0.5 * (lo + hi)
         if grey_level < lo or grey_level > hi:
             # Proportional to how far the level is from the middle of the band; brightness is about linear
