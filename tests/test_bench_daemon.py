@@ -124,3 +124,9 @@ def test_the_table_puts_the_probe_beside_the_daemon() -> None:
     assert "| drive | 3600 (0) | 2.5 | 4 / 6 / 9.5 | 4 of 30 (1) | 0.5 / 3 / 8 | 0.1 / 0.1 / 6 |" in out
     assert "| 1 (1 in 30.0 s) |" in out
     assert "other nice 0 cpus 0,1" in out
+
+
+def test_a_daemon_that_published_nothing_is_a_row_saying_so():
+    row = {"recording": "r", "frames_published": 0, "exit_code": 69, "error": "the daemon published no pose"}
+    text = table([row])
+    assert "| r | the daemon published no pose (exit 69) |" in text and "–" in text

@@ -264,6 +264,9 @@ def measure(rec: Path, workdir: Path, loops: int = 1, slow_subscriber_ms: float 
     steady = [h for h in health if h.state != "stopped" and h.frames > 0]
     span = (poses_recv[0], poses_recv[-1]) if poses_recv else ()  # while the poses flowed
     p99s = [h.latency_ms_p99 for h in steady]
+    if not samples:  # the daemon ended before its first pose: report how, rather than fail on empty figures
+        return {"recording": rec.name, "frames_published": len(poses_recv), "exit_code": proc.returncode,
+                "error": "the daemon published no pose"}  # fmt: skip
     t1, cpu1, _ = samples[-1]
     rss = [r for _, _, r in samples]
     return {
@@ -330,6 +333,9 @@ def table(rows: list[dict]) -> str:
         "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
+        if "error" in r:
+            lines.append(f"| {r['recording']} | {r['error']} (exit {r['exit_code']}) |" + " |" * 9)
+            continue
         lag, jit, slow = r["pose_lag_ms"], r["jitter_probe"], r["latency_slow_windows"]
         w = jit.get("window_p99_ms", {})
         lines.append(
@@ -342,11 +348,12 @@ def table(rows: list[dict]) -> str:
             f" | {_fmt(w.get('median'), w.get('p90'), w.get('max'))}"
             f" | {_fmt(r['cpu_share_of_one_core'])} | {_fmt(r['rss_mb_peak'])} |"
         )
+    sched = next((r["jitter_probe"]["sched"] for r in rows if "jitter_probe" in r), "–")
     lines.append(
         "\ndaemon: frame read → pose published, per 1 s health window; slow windows: daemon p99 > 5 ms, in brackets"
         " those in which the probe also woke > 5 ms late. pose lag: capture → pose at the bench's subscriber over"
         " the whole run, beyond the fastest pose. probe: a 1 ms sleep's overshoot in a process of the daemon's"
-        f" scheduling class ({rows[0]['jitter_probe']['sched'] if rows else '–'}) over the same seconds."
+        f" scheduling class ({sched}) over the same seconds."
     )
     return "\n".join(lines)
 
