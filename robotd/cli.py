@@ -256,6 +256,7 @@ def build_parser() -> argparse.ArgumentParser:
     from robotd.sim.trajectory import SCENARIOS  # pure Python, no image libraries
 
     p = argparse.ArgumentParser(prog="robotd", description="Optical-flow odometry for a ground robot.")
+    from robotd.estimator.params import ESTIMATORS
     from robotd.logs import LEVELS
 
     p.add_argument("--log-level", choices=LEVELS, default="info", help="what reaches stderr (the journal)")
@@ -268,7 +269,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--no-fusion", action="store_true", help="flow alone, without the wheel encoder")
     r.add_argument("--online-scale", action="store_true", help="correct the flow's scale by the wheel (as "
                    "estimator.online_scale)")  # fmt: skip
-    r.add_argument("--estimator", choices=("keyframe", "ksigma", "baseline"), default=None,
+    r.add_argument("--estimator", choices=ESTIMATORS, default=None,
                    help="keyframe (default), ksigma (the ARES paper's method) or baseline (plain OpenCV)")  # fmt: skip
     r.set_defaults(func=cmd_replay)
 

@@ -9,7 +9,7 @@ import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from robotd.errors import ConfigError, ConfigMissing
-from robotd.estimator.params import FusionParams, KeyframeParams
+from robotd.estimator.params import EstimatorName, FusionParams, KeyframeParams
 from robotd.estimator.wheel import COUNTS_PER_REV, WHEEL_DIAMETER_M, WheelEncoder
 
 # The numbers of distortion coefficients OpenCV's camera model takes: k1 k2 p1 p2 [k3 [k4 k5 k6 [s1..s4 [τx τy]]]].
@@ -21,7 +21,7 @@ class _Strict(BaseModel):
 
 
 class EstimatorSection(_Strict):
-    name: Literal["keyframe", "ksigma", "baseline"] = "keyframe"
+    name: EstimatorName = "keyframe"
     keyframe: KeyframeParams = KeyframeParams()
     fusion: FusionParams = FusionParams()
     # Multiply the flow's distances by the wheel's view of their scale (robotd/scale.py). Off until shown to

@@ -7,8 +7,13 @@ attribute access on the hot path. No OpenCV here: `robotd check-config` loads th
 from __future__ import annotations
 
 import math
+from typing import Literal, get_args
 
 from pydantic import BaseModel, ConfigDict, Field
+
+# The flow estimators: keyframe (default), ksigma (the ARES paper's method), baseline (plain OpenCV).
+EstimatorName = Literal["keyframe", "ksigma", "baseline"]
+ESTIMATORS: tuple[str, ...] = get_args(EstimatorName)
 
 
 class _Params(BaseModel):

@@ -6,8 +6,7 @@ from robotd.estimator.camera_model import CameraModel
 from robotd.estimator.flow.base import FlowEstimator, FlowStep
 from robotd.estimator.flow.keyframe import KeyframeFlow, KeyframeParams
 from robotd.estimator.flow.meanflow import BASELINE, KSIGMA, MeanFlow
-
-ESTIMATORS = ("keyframe", "ksigma", "baseline")
+from robotd.estimator.params import ESTIMATORS
 
 
 def make_estimator(name: str, camera: CameraModel, params: KeyframeParams | None = None) -> FlowEstimator:
