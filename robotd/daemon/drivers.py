@@ -154,9 +154,7 @@ def build_drivers(cfg: Config, *, replay: Path | Recording | None = None, pin_fa
             camera = rig.camera()
         else:
             if not Picamera2Camera.installed():
-                raise DeviceUnavailable("camera.driver: picamera2 is not installed; on Raspberry Pi OS install "
-                                        "python3-picamera2 (robotd's `pi` extra), elsewhere set camera.driver to "
-                                        "replay or sim")  # fmt: skip
+                raise DeviceUnavailable(f"camera.driver: {Picamera2Camera.NOT_INSTALLED}")
             camera = Picamera2Camera(c.width, c.height, c.fps, exposure_us=c.exposure_us,
                                      analogue_gain=c.analogue_gain, sensor_size=c.sensor_size)  # fmt: skip
         if c.faults:

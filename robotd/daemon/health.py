@@ -92,9 +92,6 @@ class HealthReporter:
         self.sink: HealthSink | None = None
         self.last: Health | None = None
 
-    def add_problem_source(self, source: ProblemSource) -> None:
-        self._problems.append(source)
-
     def health(self, state: str | None = None) -> Health:
         now = time.monotonic_ns()
         lat = self.window.last_second(now)

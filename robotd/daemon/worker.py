@@ -189,10 +189,6 @@ class WorkerProcess:
             return False
 
     @property
-    def alive(self) -> bool:
-        return self.process.is_alive()
-
-    @property
     def exitcode(self) -> int | None:
         return self.process.exitcode
 

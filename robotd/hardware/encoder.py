@@ -220,10 +220,6 @@ class SerialAce128(EncoderThread):
         self.connected = threading.Event()
 
     @property
-    def port_open(self) -> bool:
-        return self.connected.is_set()
-
-    @property
     def problem(self) -> str | None:
         if self.connected.is_set():
             return None
