@@ -31,6 +31,15 @@ encoder:
   counts_per_rev: 128
   wheel_diameter_m: 0.058     # 182.21 mm around: 1.42 mm a count
 
+imu:
+  driver: none                # none | i2c | serial ($IMU lines on the encoder's port) | replay | sim
+  bus: 1                      # i2c: /dev/i2c-1
+  address: null               # i2c: null finds it at 0x68, 0x69 (MPU-6050/6500/9250) or 0x6A, 0x6B (LSM6DS3/DSOX)
+  rate_hz: 200
+  gyro_range_dps: 500
+  accel_range_g: 4
+  mount: {roll_rad: 0.0, pitch_rad: 0.0, yaw_rad: 0.0}   # the IMU's axes in the base frame (REP-103)
+
 illuminator:
   pin: 18                     # BCM; the MOSFET's gate (hardware PWM on 12, 13, 18, 19)
   band: [100.0, 140.0]        # mean grey level to hold

@@ -110,6 +110,28 @@ class EncoderSection(_Strict):
         return WheelEncoder(self.counts_per_rev, self.wheel_diameter_m)
 
 
+class ImuMount(_Strict):
+    """The IMU's axes relative to the base frame (REP-103), as ZYX Euler angles."""
+
+    roll_rad: float = 0.0
+    pitch_rad: float = 0.0
+    yaw_rad: float = 0.0
+
+
+class ImuSection(_Strict):
+    """The gyro and accelerometer (robotd/hardware/imu*.py). Off unless configured."""
+
+    # none | i2c (smbus2: MPU-6050/6500/9250, LSM6DS3/LSM6DSOX, told apart by WHO_AM_I) | serial ($IMU lines on
+    # the encoder's microcontroller port) | replay (the camera's recording's imu.csv) | sim (the simulated drive's)
+    driver: Literal["none", "i2c", "serial", "replay", "sim"] = "none"
+    bus: int = Field(1, ge=0, description="i2c: /dev/i2c-<bus>")
+    address: int | None = Field(None, ge=0x03, le=0x77, description="i2c: null tries 0x68, 0x69, 0x6A, 0x6B")
+    rate_hz: float = Field(200.0, gt=0, le=1000)
+    gyro_range_dps: Literal[125, 250, 500, 1000, 2000] = 500
+    accel_range_g: Literal[2, 4, 8, 16] = 4
+    mount: ImuMount = ImuMount()
+
+
 class IlluminatorSection(_Strict):
     pin: int = Field(18, ge=0, le=40, description="BCM number of the MOSFET's gate (hardware PWM on 12, 13, 18, 19)")
     band: tuple[float, float] = (100.0, 140.0)
@@ -143,6 +165,7 @@ class Config(_Strict):
     camera: CameraSection = CameraSection()
     encoder: EncoderSection = EncoderSection()
     illuminator: IlluminatorSection = IlluminatorSection()
+    imu: ImuSection = ImuSection()
     worker: WorkerSection = WorkerSection()
     health: HealthSection = HealthSection()
     estimator: EstimatorSection = EstimatorSection()
@@ -154,6 +177,12 @@ class Config(_Strict):
     def _drivers_have_what_they_need(self) -> Config:
         if self.encoder.driver == "sim" and self.camera.driver != "sim":
             raise ValueError("encoder.driver 'sim' needs camera.driver 'sim': they share one simulated drive")
+        if self.imu.driver == "sim" and self.camera.driver != "sim":
+            raise ValueError("imu.driver 'sim' needs camera.driver 'sim': they share one simulated drive")
+        if self.imu.driver == "replay" and self.camera.driver != "replay":
+            raise ValueError("imu.driver 'replay' needs camera.driver 'replay': it plays the recording's imu.csv")
+        if self.imu.driver == "serial" and self.encoder.driver != "serial":
+            raise ValueError("imu.driver 'serial' needs encoder.driver 'serial': $IMU lines share its port")
         if self.camera.driver == "replay" and self.camera.recording is None:
             raise ValueError("camera.driver 'replay' needs camera.recording: the recording to play")
         return self

@@ -17,6 +17,7 @@ from robotd.estimator import scale
 from robotd.estimator.camera_model import CameraModel
 from robotd.estimator.flow import FlowEstimator, FlowStep, KeyframeParams, make_estimator
 from robotd.estimator.fusion import LAG_S, Ekf, FusionParams, K, SteeringMemory
+from robotd.estimator.imu import ImuSample
 from robotd.estimator.scale import ScaleEstimator
 from robotd.estimator.wheel import ROBOT_WHEEL, WheelEncoder, WheelOdometer
 
@@ -55,6 +56,7 @@ class Odometry:
         wheel: WheelEncoder = ROBOT_WHEEL,
         fusion_params: FusionParams | None = None,
         online_scale: bool = False,
+        imu_rotation: np.ndarray | None = None,
     ) -> None:
         self.camera = camera
         self.online_scale = online_scale
@@ -62,6 +64,8 @@ class Odometry:
         self.fusion = fusion
         self.wheel = wheel
         self._fusion_params = fusion_params
+        # v_base = imu_rotation @ v_imu; None: no IMU (imu samples given to step() are then ignored).
+        self.imu_rotation = None if imu_rotation is None else np.asarray(imu_rotation, dtype=np.float64)
         self.reset()
 
     def reset(self) -> None:
@@ -94,7 +98,13 @@ class Odometry:
             self.estimator.seed_velocity(vx, 0.0, yaw_rate)
         self._seed = (vx, yaw_rate)
 
-    def step(self, frame: np.ndarray, t_ns: int, encoder_samples: Iterable[tuple[int, int]] = ()) -> OdometryPose:
+    @property
+    def gyro_bias_rps(self) -> float | None:
+        """The gyro's yaw-rate bias as the filter has learnt it (None without an IMU)."""
+        return None
+
+    def step(self, frame: np.ndarray, t_ns: int, encoder_samples: Iterable[tuple[int, int]] = (),
+             imu_samples: Iterable[ImuSample] = ()) -> OdometryPose:  # fmt: skip
         f = self.estimator.step(frame, t_ns)
         if self.fusion:
             self._pending.extend(encoder_samples)

@@ -11,12 +11,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Protocol, runtime_checkable
 
-
-@dataclass(frozen=True)
-class ImuSample:
-    t_ns: int
-    gyro_rps: tuple[float, float, float]  # angular rate about the base frame's x, y, z (rad/s)
-    accel_mps2: tuple[float, float, float]  # specific force along x, y, z (m/s²)
+from robotd.estimator.imu import ImuSample
 
 
 @dataclass

@@ -2,15 +2,15 @@
 
 from __future__ import annotations
 
-import math
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, NamedTuple
+from typing import Any
 
 import numpy as np
 
 from robotd.estimator.camera_model import CameraModel
+from robotd.estimator.imu import ImuSample, mount_rotation
 from robotd.estimator.wheel import WheelEncoder, shortest_step
 from robotd.tum import Trajectory
 
@@ -49,19 +49,7 @@ class ImuInfo:
 
     def rotation(self) -> np.ndarray:
         """R (3×3) with v_base = R @ v_imu."""
-        cr, sr = math.cos(self.roll_rad), math.sin(self.roll_rad)
-        cp, sp = math.cos(self.pitch_rad), math.sin(self.pitch_rad)
-        cy, sy = math.cos(self.yaw_rad), math.sin(self.yaw_rad)
-        rz = np.array([[cy, -sy, 0.0], [sy, cy, 0.0], [0.0, 0.0, 1.0]])
-        ry = np.array([[cp, 0.0, sp], [0.0, 1.0, 0.0], [-sp, 0.0, cp]])
-        rx = np.array([[1.0, 0.0, 0.0], [0.0, cr, -sr], [0.0, sr, cr]])
-        return rz @ ry @ rx
-
-
-class ImuSample(NamedTuple):
-    t_ns: int
-    gyro: tuple[float, float, float]  # rad/s, IMU axes
-    accel: tuple[float, float, float]  # specific force, m/s², IMU axes
+        return mount_rotation(self.roll_rad, self.pitch_rad, self.yaw_rad)
 
 
 @dataclass(frozen=True)
