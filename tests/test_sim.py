@@ -60,3 +60,23 @@ def test_simulation_is_deterministic(tmp_path):
     simulate(tmp_path / "a", spec)
     simulate(tmp_path / "b", spec)
     assert (tmp_path / "a" / "frames.npy").read_bytes() == (tmp_path / "b" / "frames.npy").read_bytes()
+
+
+def test_wheel_scale_and_recorded_height_change_only_the_encoder_and_the_calibration(tmp_path):
+    from dataclasses import replace
+
+    plain = SimSpec("straight-1m", width=64, height=48, fps=30.0, seed=6, speed_scale=3.0).with_all_effects()
+    simulate(tmp_path / "plain", plain)
+    simulate(tmp_path / "wheel", replace(plain, wheel_scale=1.01))
+    simulate(tmp_path / "height", replace(plain, recorded_camera_height_m=0.194))
+    for name in ("frames.npy", "frames.csv", "truth.tum"):
+        for other in ("wheel", "height"):
+            assert (tmp_path / "plain" / name).read_bytes() == (tmp_path / other / name).read_bytes(), (other, name)
+    assert (tmp_path / "plain" / "encoder.csv").read_bytes() == (tmp_path / "height" / "encoder.csv").read_bytes()
+    a, w, h = (recording.load(tmp_path / n) for n in ("plain", "wheel", "height"))
+    # The true wheel is 1 % larger than the recorded 58 mm: it turns 1 % less for the same floor.
+    assert w.encoder.info == a.encoder.info
+    assert w.encoder.distance_m()[-1] == pytest.approx(1.0 / 1.01, abs=a.encoder.info.metres_per_count)
+    assert w.metadata["simulation"]["wheel_scale"] == 1.01 and "wheel_scale" not in a.metadata["simulation"]
+    assert h.camera.mount.height_m == 0.194 and a.camera.mount.height_m == 0.20
+    assert h.metadata["simulation"]["true_camera_height_m"] == 0.20

@@ -5,6 +5,11 @@ Optional, off by default (so that every existing drive renders the same frames):
 that moves the rendered camera and that the IMU feels (`chassis=ChassisSpec()`, see sim/chassis.py).
 `with_rough_effects()` turns on both on top of `with_all_effects()`. The IMU and the chassis draw from their own
 seeded streams, so turning them on changes none of the other random draws (drops, jitter, image noise).
+
+Also opt-in, and left out of `with_rough_effects()` so that `--rough` drives stay as they were: a wheel whose true
+diameter is a fraction of a per cent off the 58 mm the recording states (`wheel_scale`, as a real robot's tyre is),
+and a recording whose calibration claims a camera height other than the true one (`recorded_camera_height_m`).
+Neither draws a random number, so both change only the encoder positions or the calibration written.
 """
 
 from __future__ import annotations
@@ -65,6 +70,11 @@ class SimSpec:
     encoder_rate_hz: float = 500.0
     imu: ImuSpec | None = None
     chassis: ChassisSpec | None = None
+    # The true wheel's diameter over the recorded one (encoder.wheel_diameter_m, 58 mm): 1.002 rolls 0.2 % more
+    # floor a turn than the recording says, so the encoder reads 0.2 % short.
+    wheel_scale: float = 1.0
+    # The camera height the recording's calibration claims; None: the true one, camera_height_m.
+    recorded_camera_height_m: float | None = None
 
     def with_all_effects(self) -> SimSpec:
         """Every effect on, at realistic levels."""
@@ -101,13 +111,15 @@ class SimSpec:
         )
 
     def camera_model(self) -> CameraModel:
-        """The calibration written into the recording (what a perfect calibration would give)."""
+        """The calibration written into the recording: what a perfect calibration would give, except for the
+        camera height when `recorded_camera_height_m` says otherwise."""
         lens, p = self.lens(), self.placement()
+        height = p.height_m if self.recorded_camera_height_m is None else self.recorded_camera_height_m
         return CameraModel(
             width=self.width,
             height=self.height,
             intrinsics=Intrinsics(lens.fx, lens.fy, lens.cx, lens.cy),
-            mount=Mount(p.x_m, p.y_m, p.height_m, p.pitch_rad, p.yaw_rad),
+            mount=Mount(p.x_m, p.y_m, height, p.pitch_rad, p.yaw_rad),
             distortion=lens.distortion,
             readout_s=self.effects.readout_s,
         )
@@ -131,7 +143,8 @@ def wheel_distance(drive: Drive, t: np.ndarray, slips: tuple[Slip, ...]) -> np.n
 def encoder_positions(drive: Drive, t: np.ndarray, spec: SimSpec, phase: float = 0.0) -> np.ndarray:
     """The absolute positions the rear-wheel encoder reads at times t (phase: its angle at the start, turns)."""
     info = SIM_ENCODER
-    turns = wheel_distance(drive, t, spec.slips) / (math.pi * info.wheel_diameter_m)
+    diameter = info.wheel_diameter_m if spec.wheel_scale == 1.0 else info.wheel_diameter_m * spec.wheel_scale
+    turns = wheel_distance(drive, t, spec.slips) / (math.pi * diameter)
     cpr = info.counts_per_rev
     return np.floor(turns * cpr + phase * cpr).astype(np.int64) % cpr
 
@@ -199,6 +212,10 @@ def simulate(out: Path, spec: SimSpec, progress: Callable[[int, int], None] | No
         }
     if spec.chassis is not None:
         meta["simulation"]["chassis"] = dict(vars(spec.chassis))
+    if spec.wheel_scale != 1.0:
+        meta["simulation"]["wheel_scale"] = spec.wheel_scale
+    if spec.recorded_camera_height_m is not None:
+        meta["simulation"]["true_camera_height_m"] = spec.camera_height_m
     camera = spec.camera_model()
     imu_info = spec.imu.info() if spec.imu is not None else None
     with RecordingWriter(out, camera, spec.fps, encoder=info, imu=imu_info, metadata=meta) as rec:
