@@ -1,0 +1,311 @@
+"""The drive catalogue of issue 12: named simulated drives that the fusion is tuned on and judged on.
+
+Two disjoint sets. **TUNING** is what the filter may be tuned on: look at it as often as you like. **HELD_OUT**
+uses other seeds AND other floors and is never used for tuning: render it, run it for the figures that are
+reported (`robotd bench --fusion`), and change nothing because of what it shows.
+
+- TUNING floors: gravel, grass, chelsea, coins, astronaut (the floors the flow estimator was tuned on, and the
+  ones docs/research/fusion-findings.md looked at); seeds 1200-1299.
+- HELD_OUT floors: brick, moon, coffee, rocket, camera, hubble_deep_field; seeds 2200-2299.
+
+Every drive has every effect on (`SimSpec.with_all_effects()`: noise σ 2, 2 ms exposure, vignetting, 2 % gain
+jitter, ~10 % barrel distortion, 15° pitch, 5 ms rolling shutter, 2 % dropped frames, 50 µs timestamp jitter),
+the IMU (`ImuSpec()`: 200 Hz, gyro bias 0.1-0.5 °/s, 0.005 °/s/√Hz, ±0.5 % scale, accelerometer bias and noise;
+its mount turned on some drives, as recorded), and a wheel 0.1-0.2 % larger or smaller than the 58 mm the
+recording states (`SimSpec.wheel_scale`, drawn from the seed). 320×240. The kinds:
+
+- `clean`: the 3 m S-curve at 0.25 m/s.
+- `bounce`: the 1 m square at 0.25 m/s with chassis motion (`ChassisSpec()`: camera height ±2 mm at 1.3 Hz,
+  pitch 1° per m/s² plus 0.2° at 2.1 Hz, roll 0.3° at 1.7 Hz plus 0.5° per m/s² sideways, an uneven floor of
+  0.5 mm rms; the issue's levels).
+- `fast`: the S-curve at 1 m/s cruise (speed scale 4, 2 m/s² ramps), 3 ms exposure.
+- `long`: `patrol-17m`, three laps of a 1.5 m square, 17.05 m, 2 % of frames dropped (as on every drive).
+- `height3`: the 1 m square at 0.5 m/s; the recording claims a camera height 3 % off the true 0.20 m
+  (0.194 m in TUNING, 0.206 m in HELD_OUT).
+- `blank-slip`: there-and-back (2.5 m and back): a 0.6 m featureless stretch crossed twice, and a wheel slip
+  (10-12 cm) on seen floor.
+- `blank-sbend`: the S-curve whose steering reverses (at s = 1.5 m) while the camera sees a 0.6 m blank stretch.
+
+Each at 58.9 fps (the stock camera stack's rate) and 120 fps: `<kind>_59` and `<kind>_120`. Each set also holds
+Monte-Carlo repeats of two kinds, `fast_<fps>_mc<k>` and `bounce_<fps>_mc<k>` (k = 1..4: other seeds, the
+same floors), for consistency figures pooled over runs. The flow sees the floor throughout on every kind but the
+two `blank-*` ones (`CatalogueDrive.floor_seen`).
+
+Rendering (`python -m robotd.bench.drives render tuning|heldout [--root /work/drives]`) skips drives already
+rendered with the same spec, renders into `<name>.partial` and renames, and writes `READY_<SET>` under the root,
+a line per drive, once the set's main drives are there (the Monte-Carlo ones are appended as they finish).
+Measured on the shared 2-core development machine (2026-12-17): see `catalogue.json` in each drive, which holds
+its render time. Every drive, the 120 fps 17 m patrol included, is rendered: a set takes well under an hour.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import os
+import shutil
+import sys
+import time
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import numpy as np
+
+from robotd.sim.chassis import ChassisSpec
+from robotd.sim.floor import TEXTURES, Band
+from robotd.sim.imu import ImuSpec
+from robotd.sim.simulate import SimSpec, Slip, simulate
+
+DEFAULT_ROOT = Path("/work/drives")
+SETS = ("tuning", "heldout")
+KINDS = ("clean", "bounce", "fast", "long", "height3", "blank-slip", "blank-sbend")
+FPS = {"59": 58.9, "120": 120.0}
+MONTE_CARLO_KINDS = ("fast", "bounce")
+MONTE_CARLO_RUNS = 4
+
+TUNING_TEXTURES = ("gravel", "grass", "chelsea", "coins", "astronaut")
+HELD_OUT_TEXTURES = ("brick", "moon", "coffee", "rocket", "camera", "hubble_deep_field")
+
+# Per set: the seed base, the floors of each kind, the IMU mounts used (alternating by kind), the camera height
+# the height3 recording claims, where blank-slip's blank stretch and slip are, and blank-sbend's blank stretch.
+_SETS = {
+    "tuning": {
+        "seed": 1200,
+        "textures": {
+            "clean": ("gravel", "chelsea"),
+            "bounce": ("coins", "grass"),
+            "fast": ("chelsea", "astronaut"),
+            "long": ("astronaut", "gravel"),
+            "height3": ("grass", "coins"),
+            "blank-slip": ("gravel", "coins"),
+            "blank-sbend": ("grass", "astronaut"),
+        },
+        "imu_mounts": ((0.0, 0.0, 0.0), (0.0, 0.0, 90.0)),
+        "recorded_height_m": 0.194,
+        "blank_slip": (Band(1.0, 1.6), Slip(1.8, 2.2, 0.12)),
+        # The camera's view centre is at x = 1.50 m when the steering reverses: the band is centred on it.
+        "sbend_band": Band(1.2, 1.8),
+    },
+    "heldout": {
+        "seed": 2200,
+        "textures": {
+            "clean": ("brick", "coffee"),
+            "bounce": ("hubble_deep_field", "moon"),
+            "fast": ("camera", "rocket"),
+            "long": ("coffee", "moon"),
+            "height3": ("rocket", "brick"),
+            "blank-slip": ("moon", "camera"),
+            "blank-sbend": ("camera", "coffee"),
+        },
+        "imu_mounts": ((0.0, 0.0, 0.0), (180.0, 0.0, -90.0)),
+        "recorded_height_m": 0.206,
+        "blank_slip": (Band(1.1, 1.7), Slip(2.0, 2.35, 0.10)),
+        # The steering reverses 5 cm past the band's centre.
+        "sbend_band": Band(1.15, 1.75),
+    },
+}
+TRUE_HEIGHT_M = 0.20
+
+
+@dataclass(frozen=True)
+class CatalogueDrive:
+    name: str  # e.g. "clean_59", "fast_120_mc2"
+    kind: str
+    set: str  # "tuning" | "heldout"
+    spec: SimSpec
+    mc: int = 0  # 0: the kind's main drive; 1..: a Monte-Carlo repeat (another seed, the same floors)
+
+    @property
+    def floor_seen(self) -> bool:
+        """The flow sees the floor throughout (no featureless stretch): fused must not lose to flow here."""
+        return not self.spec.featureless
+
+    @property
+    def worst_target_pct(self) -> float:
+        """Issue 12's target for the fused worst error along the drive, % of path (the S-bend with the gyro)."""
+        return 0.5 if self.kind == "blank-sbend" else 0.3
+
+    def fingerprint(self) -> str:
+        """Changes whenever the drive's spec does: a render with another fingerprint is stale."""
+        return hashlib.sha256(repr(self.spec).encode()).hexdigest()[:16]
+
+
+def _wheel_scale(seed: int) -> float:
+    """The true wheel's diameter over the recorded 58 mm: 0.1-0.2 % off, either way, drawn from the seed."""
+    rng = np.random.default_rng([seed, 12])
+    return round(1.0 + float(rng.choice([-1.0, 1.0])) * float(rng.uniform(0.001, 0.002)), 5)
+
+
+def _spec(set_name: str, kind: str, fps: float, seed: int) -> SimSpec:
+    cfg = _SETS[set_name]
+    textures = cfg["textures"][kind]
+    k = KINDS.index(kind)
+    base = {
+        "clean": SimSpec("s-curve"),
+        "bounce": SimSpec("square", chassis=ChassisSpec()),
+        "fast": SimSpec("s-curve", speed_scale=4.0),
+        "long": SimSpec("patrol-17m"),
+        "height3": SimSpec("square", speed_scale=2.0, recorded_camera_height_m=cfg["recorded_height_m"]),
+        "blank-slip": SimSpec("there-and-back", featureless=(cfg["blank_slip"][0],), slips=(cfg["blank_slip"][1],)),
+        "blank-sbend": SimSpec("s-curve", featureless=(cfg["sbend_band"],)),
+    }[kind]
+    spec = replace(base, fps=fps, textures=textures, seed=seed, camera_height_m=TRUE_HEIGHT_M).with_all_effects()
+    if kind == "fast":
+        spec = replace(spec, effects=replace(spec.effects, exposure_s=0.003))
+    imu = ImuSpec(mount_deg=cfg["imu_mounts"][k % 2])
+    return replace(spec, imu=imu, wheel_scale=_wheel_scale(seed))
+
+
+def catalogue(set_name: str) -> list[CatalogueDrive]:
+    """The set's drives: the main ones (kind order, 58.9 then 120 fps), then the Monte-Carlo repeats."""
+    if set_name not in _SETS:
+        raise ValueError(f"unknown set {set_name!r}; choose from {', '.join(SETS)}")
+    seed0 = _SETS[set_name]["seed"]
+    drives = []
+    for k, kind in enumerate(KINDS):
+        for j, (label, fps) in enumerate(FPS.items()):
+            seed = seed0 + 2 * k + j
+            drives.append(CatalogueDrive(f"{kind}_{label}", kind, set_name, _spec(set_name, kind, fps, seed)))
+    for k, kind in enumerate(MONTE_CARLO_KINDS):
+        for j, (label, fps) in enumerate(FPS.items()):
+            for r in range(1, MONTE_CARLO_RUNS + 1):
+                seed = seed0 + 50 + 10 * k + 2 * r + j
+                spec = _spec(set_name, kind, fps, seed)
+                drives.append(CatalogueDrive(f"{kind}_{label}_mc{r}", kind, set_name, spec, mc=r))
+    return drives
+
+
+TUNING = catalogue("tuning")
+HELD_OUT = catalogue("heldout")
+
+
+def _check_disjoint() -> None:
+    tun, held = set(TUNING_TEXTURES), set(HELD_OUT_TEXTURES)
+    assert not tun & held and tun | held == set(TEXTURES)
+    assert all(set(d.spec.textures) <= tun for d in TUNING) and all(set(d.spec.textures) <= held for d in HELD_OUT)
+    assert not {d.spec.seed for d in TUNING} & {d.spec.seed for d in HELD_OUT}
+
+
+_check_disjoint()
+
+
+def by_name(set_name: str, name: str) -> CatalogueDrive:
+    for d in catalogue(set_name):
+        if d.name == name:
+            return d
+    raise KeyError(f"no drive {name!r} in {set_name}")
+
+
+def rendered(drive: CatalogueDrive, root: Path) -> bool:
+    """The drive is rendered under root with its current spec."""
+    out = root / drive.name
+    try:
+        info = json.loads((out / "catalogue.json").read_text())
+    except (OSError, ValueError):
+        return False
+    return info.get("fingerprint") == drive.fingerprint() and (out / "truth.tum").exists()
+
+
+def render_one(drive: CatalogueDrive, root: Path) -> dict:
+    """Renders one drive into root/<name> (via <name>.partial); skips it when it is there already."""
+    out = root / drive.name
+    if rendered(drive, root):
+        info = json.loads((out / "catalogue.json").read_text())
+        info["skipped"] = True
+        return info
+    partial = root / f"{drive.name}.partial"
+    shutil.rmtree(partial, ignore_errors=True)
+    t0 = time.perf_counter()
+    summary = simulate(partial, drive.spec)
+    took = time.perf_counter() - t0
+    info = {
+        "name": drive.name,
+        "set": drive.set,
+        "kind": drive.kind,
+        "mc": drive.mc,
+        "fingerprint": drive.fingerprint(),
+        "scenario": drive.spec.scenario,
+        "fps": drive.spec.fps,
+        "textures": list(drive.spec.textures),
+        "seed": drive.spec.seed,
+        "wheel_scale": drive.spec.wheel_scale,
+        "floor_seen": drive.floor_seen,
+        "worst_target_pct": drive.worst_target_pct,
+        **summary,
+        "render_s": round(took, 1),
+        "rendered_on": time.strftime("%Y-%m-%d %H:%M"),
+        "spec": repr(drive.spec),
+    }
+    (partial / "catalogue.json").write_text(json.dumps(info, indent=1) + "\n")
+    if out.exists():
+        shutil.rmtree(out)
+    os.replace(partial, out)
+    return info
+
+
+def _render_job(args: tuple[str, str, str]) -> dict:
+    set_name, name, root = args
+    return render_one(by_name(set_name, name), Path(root))
+
+
+def _ready_line(root: Path, info: dict) -> str:
+    return (
+        f"{root / info['name']}  kind={info['kind']} fps={info['fps']} frames={info['frames']} "
+        f"path_m={info['path_m']} seed={info['seed']} textures={','.join(info['textures'])}\n"
+    )
+
+
+def render(set_name: str, root: Path | None = None, jobs: int = 2, ready: bool = True) -> list[dict]:
+    """Renders a set into root/<set> (DEFAULT_ROOT by default), at most `jobs` (≤ 2) drives at once, the main
+    drives first; writes root/READY_<SET> once they are all there and appends the Monte-Carlo ones after."""
+    root = DEFAULT_ROOT if root is None else root
+    where = root / set_name
+    where.mkdir(parents=True, exist_ok=True)
+    drives = catalogue(set_name)
+    ready_file = root / f"READY_{set_name.upper()}"
+    results = []
+    with ProcessPoolExecutor(max(1, min(2, jobs))) as pool:
+        for group in ([d for d in drives if not d.mc], [d for d in drives if d.mc]):
+            for info in pool.map(_render_job, [(set_name, d.name, str(where)) for d in group]):
+                results.append(info)
+                what = "kept" if info.get("skipped") else f"rendered in {info['render_s']} s"
+                print(f"{set_name}/{info['name']}: {info['frames']} frames, {what}", file=sys.stderr, flush=True)
+            if ready:
+                mode = "w" if not group[0].mc else "a"
+                with open(ready_file, mode, encoding="utf-8") as f:
+                    f.writelines(_ready_line(where, r) for r in results[-len(group) :])
+    return results
+
+
+def resolve(arg: str, root: Path | None = None) -> list[Path]:
+    """A set name (tuning, heldout) as its rendered drives' directories under root, or a recording directory."""
+    root = DEFAULT_ROOT if root is None else root
+    if arg in SETS:
+        return [root / arg / d.name for d in catalogue(arg) if (root / arg / d.name / "truth.tum").exists()]
+    return [Path(arg)]
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m robotd.bench.drives", description=__doc__.split("\n\n")[0])
+    sub = ap.add_subparsers(dest="cmd", required=True)
+    r = sub.add_parser("render", help="render a set (skipping drives already rendered)")
+    r.add_argument("set", choices=SETS)
+    r.add_argument("--root", type=Path, default=DEFAULT_ROOT)
+    r.add_argument("--jobs", type=int, default=2, help="drives rendered at once (at most 2)")
+    ls = sub.add_parser("list", help="the set's drives and their specs")
+    ls.add_argument("set", choices=SETS)
+    args = ap.parse_args(argv)
+    if args.cmd == "render":
+        render(args.set, args.root, args.jobs)
+        return 0
+    for d in catalogue(args.set):
+        s = d.spec
+        print(f"{d.name:18} {s.scenario:15} fps={s.fps:5} seed={s.seed} textures={','.join(s.textures)} "
+              f"wheel={s.wheel_scale} floor_seen={d.floor_seen}")  # fmt: skip
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
