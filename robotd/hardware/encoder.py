@@ -13,19 +13,32 @@ seq counts readings modulo 65536 (gaps reveal lost lines), position is 0…127 (
 microcontroller read), XX is the XOR of every byte between '$' and '*' as two hex digits. Lines that do not
 parse or whose checksum fails are counted and skipped; when the port vanishes the driver reopens it with
 back-off.
+
+The same line may carry the microcontroller's IMU (docs/imu.md), with the same checksum rule and its own seq:
+
+    $IMU,<seq>,<gx>,<gy>,<gz>,<ax>,<ay>,<az>*<XX>\\r\\n
+
+angular rate in rad/s and specific force in m/s², in the IMU's own axes, as decimal numbers. SerialAce128
+hands these lines to the SerialImu it was given (robotd/hardware/imu.py), stamped on arrival like its own;
+without one, well-formed $IMU lines are skipped and corrupt ones counted as bad lines.
 """
 
 from __future__ import annotations
 
 import contextlib
 import logging
+import math
+import re
 import threading
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import Protocol, runtime_checkable
+from typing import TYPE_CHECKING, Protocol, runtime_checkable
 
 from robotd.hardware import ace128
+
+if TYPE_CHECKING:
+    from robotd.hardware.imu import SerialImu
 
 log = logging.getLogger(__name__)
 
@@ -185,15 +198,23 @@ def format_line(seq: int, position: int) -> bytes:
     return b"$" + body + f"*{checksum(body):02X}\r\n".encode("ascii")
 
 
-def parse_line(line: bytes) -> tuple[int, int] | None:
-    """(seq, position) of a well-formed line with a correct checksum, else None."""
+def _checked_body(line: bytes) -> bytes | None:
+    """What lies between '$' and '*' in a line whose checksum is right, else None."""
     line = line.strip()
     if not line.startswith(b"$") or b"*" not in line:
         return None
     body, _, tail = line[1:].rpartition(b"*")
+    if len(tail) != 2 or not all(c in b"0123456789abcdefABCDEF" for c in tail):
+        return None
+    return body if int(tail, 16) == checksum(body) else None
+
+
+def parse_line(line: bytes) -> tuple[int, int] | None:
+    """(seq, position) of a well-formed line with a correct checksum, else None."""
+    body = _checked_body(line)
+    if body is None:
+        return None
     try:
-        if int(tail, 16) != checksum(body) or len(tail) != 2:
-            return None
         tag, seq, pos = body.split(b",")
         if tag != b"ACE":
             return None
@@ -202,22 +223,61 @@ def parse_line(line: bytes) -> tuple[int, int] | None:
         return None
 
 
+IMU_PREFIX = b"$IMU,"
+_SEQ = re.compile(rb"[0-9]{1,5}")
+_NUMBER = re.compile(rb"[-+]?([0-9]+\.?[0-9]*|\.[0-9]+)([eE][-+]?[0-9]{1,3})?")
+
+Vector = tuple[float, float, float]
+
+
+def format_imu_line(seq: int, gyro: Sequence[float], accel: Sequence[float]) -> bytes:
+    """An $IMU line, as the microcontroller sends it (for fakes and tests): rad/s and m/s², six decimals."""
+    fields = ",".join(f"{v:.6f}" for v in (*gyro, *accel))
+    body = f"IMU,{seq % 65536},{fields}".encode("ascii")
+    return b"$" + body + f"*{checksum(body):02X}\r\n".encode("ascii")
+
+
+def parse_imu_line(line: bytes) -> tuple[int, Vector, Vector] | None:
+    """(seq, gyro, accel) of a well-formed $IMU line with a correct checksum, else None.
+
+    Seven fields after the tag: seq 0…65535, then six finite decimal numbers (an exponent is allowed)."""
+    body = _checked_body(line)
+    if body is None:
+        return None
+    parts = body.split(b",")
+    if len(parts) != 8 or parts[0] != b"IMU" or not _SEQ.fullmatch(parts[1]):
+        return None
+    seq = int(parts[1])
+    if seq > 65535 or not all(_NUMBER.fullmatch(p) for p in parts[2:]):
+        return None
+    v = [float(p) for p in parts[2:]]
+    if not all(math.isfinite(x) for x in v):  # 1e999 parses as inf
+        return None
+    return seq, (v[0], v[1], v[2]), (v[3], v[4], v[5])
+
+
 class SerialAce128(EncoderThread):
     """ACE-128 readings from a microcontroller on a serial line (any pyserial URL: /dev/ttyACM0, loop://).
 
     A port that is absent (at start or later) is reopened with back-off; meanwhile `problem` says so and the
-    daemon goes on with the flow alone.
+    daemon goes on with the flow alone. Given `imu`, the port's $IMU lines feed it (it shares the port's fate);
+    the encoder's thread runs both.
     """
 
     name = "encoder-serial"
 
-    def __init__(self, port: str, *, baudrate: int = 115200, reopen_max_s: float = 5.0) -> None:
+    def __init__(
+        self, port: str, *, baudrate: int = 115200, reopen_max_s: float = 5.0, imu: SerialImu | None = None
+    ) -> None:
         super().__init__()
         self.port, self.baudrate = port, baudrate
         self._reopen_max_s = reopen_max_s
         self._serial = None
         self._why_closed = "not opened yet"
         self.connected = threading.Event()
+        self.imu = imu
+        if imu is not None:
+            imu._attach(self)
 
     @property
     def problem(self) -> str | None:
@@ -249,6 +309,8 @@ class SerialAce128(EncoderThread):
                     self._stop.wait(backoff)
                     backoff = min(self._reopen_max_s, backoff * 2)
                     continue
+                if self.imu is not None:
+                    self.imu._port_opened()  # before connected: the IMU's silence is timed from here
                 self.connected.set()
                 if told:
                     log.info("encoder: serial port %s is open again", self.port)
@@ -265,10 +327,18 @@ class SerialAce128(EncoderThread):
                 told = True
                 self._drop_port()
                 self.stats.reconnects += 1
+                if self.imu is not None:
+                    self.imu._port_lost()
                 continue
             if not line:
                 continue
             now = time.monotonic_ns()
+            if line.startswith(IMU_PREFIX):
+                if self.imu is not None:
+                    self.imu.feed_line(line, now)  # counts its own bad lines
+                elif parse_imu_line(line) is None:
+                    self.stats.bad_lines += 1
+                continue
             parsed = parse_line(line)
             if parsed is None:
                 self.stats.bad_lines += 1
