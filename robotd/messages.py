@@ -35,7 +35,10 @@ class Pose(_Message):
     yaw_rate_rps: float
     cov: list[float] = Field(min_length=9, max_length=9, description="row-major 3×3 covariance of x, y, yaw")
     quality: float = Field(ge=0.0, le=1.0)
-    source: Literal["flow", "fused", "encoder"]
+    source: Literal["flow", "fused", "encoder", "encoder+gyro"] = Field(
+        description="what carried this pose: the floor's flow alone, flow and wheel fused, the wheel alone (the "
+        "floor unseen), or the wheel with the gyro carrying the heading (the floor unseen)"
+    )
     slip: bool = Field(False, description="the wheel disagrees with the floor and is not believed")
 
 
@@ -55,6 +58,11 @@ class Health(_Message):
     encoder_bad_lines: int = 0
     encoder_lost_lines: int = 0
     encoder_reconnects: int = 0
+    imu_samples: int = 0
+    imu_errors: int = Field(0, description="IMU readings the driver rejected (bus errors, bad lines)")
+    gyro_bias_rps: float | None = Field(
+        None, description="the gyro's yaw-rate bias as the filter has learnt it; null without an IMU"
+    )
     slip_events: int = 0
     camera_restarts: int = 0
     grey_level: float = 0.0

@@ -1,4 +1,5 @@
-"""The daemon's devices, chosen and built once from the config: the illuminator, the camera, the encoder.
+"""The daemon's devices, chosen and built once from the config: the illuminator, the camera, the encoder, the
+IMU.
 
 build_drivers() is the only place that reads the drivers' config keys. A device the daemon cannot run
 without and that cannot open here (no GPIO off a Raspberry Pi, picamera2 not installed) is one
@@ -10,6 +11,7 @@ from __future__ import annotations
 
 import contextlib
 import logging
+import math
 import warnings
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
@@ -23,7 +25,8 @@ from robotd.estimator.camera_model import CameraModel, Intrinsics, Mount
 from robotd.hardware.camera import Camera, Picamera2Camera, ReplayCamera
 from robotd.hardware.encoder import Encoder, GpioAce128, ReplayEncoder, SerialAce128
 from robotd.hardware.illuminator import Illuminator, PwmIlluminator
-from robotd.recording import Recording
+from robotd.hardware.imu import Imu
+from robotd.recording import ImuInfo, Recording
 
 log = logging.getLogger(__name__)
 
@@ -48,8 +51,10 @@ class Drivers:
     """The devices a Service runs, and what the rest of the daemon must know about them.
 
     camera_model is the calibration the frames need (a recording's or the simulator's own, else the config's);
-    fuse_wheel says whether wheel samples will come, decided before the worker starts. close() closes every
-    device, in the reverse of the order they were built (the LED last, so it goes dark last of all).
+    fuse_wheel says whether wheel samples will come, decided before the worker starts; imu_info is the IMU's
+    rate and mount (a recording's or the simulator's own, else the config's imu section), None without an IMU.
+    close() closes every device, in the reverse of the order they were built (the LED last, so it goes dark
+    last of all).
     """
 
     illuminator: Illuminator
@@ -59,9 +64,12 @@ class Drivers:
     encoder: Encoder | None = None
     fuse_wheel: bool = False
     pin_factory: Any = None  # the gpiozero pin factory the LED is on (MockFactory when mocked)
+    imu: Imu | None = None
+    imu_info: ImuInfo | None = None
 
     def close(self) -> None:
-        for close in (self.encoder.close if self.encoder else None, self.camera.close, self.illuminator.close):
+        for close in (self.encoder.close if self.encoder else None, self.imu.close if self.imu else None,
+                      self.camera.close, self.illuminator.close):  # fmt: skip
             if close is not None:
                 with contextlib.suppress(Exception):
                     close()
@@ -104,15 +112,55 @@ def load_replay(cfg: Config, replay: Path | Recording | None) -> Recording | Non
     return recording.load(source)
 
 
-def build_drivers(cfg: Config, *, replay: Path | Recording | None = None, pin_factory: Any = None) -> Drivers:
-    """Builds the devices cfg names: the LED first (and off), then the camera, then the encoder.
+def _config_imu_info(cfg: Config) -> ImuInfo:
+    m = cfg.imu
+    return ImuInfo(m.rate_hz, m.mount.roll_rad, m.mount.pitch_rad, m.mount.yaw_rad)
 
-    --replay (replay) plays camera and encoder from the recording; camera.driver: replay alone plays only the
-    camera, with whatever encoder.driver names (replay: the same recording's encoder.csv). pin_factory is
-    gpiozero's for the LED; None takes gpiozero's default, or its MockFactory with --replay or illuminator.mock.
+
+def _open_i2c_imu(cfg: Config) -> Imu:
+    """robotd.hardware.imu_i2c's I2cImu on imu.bus at imu.address (imported here: it needs smbus2). The driver
+    names the key itself when the bus or the chip is not there; anything else it raises is put the same way."""
+    m = cfg.imu
+    where = f"/dev/i2c-{m.bus} at " + ("0x68-0x6B" if m.address is None else f"0x{m.address:02X}")
+    try:
+        from robotd.hardware.imu_i2c import I2cImu
+
+        return I2cImu(m.bus, m.address, m.rate_hz, m.gyro_range_dps, m.accel_range_g)
+    except DeviceUnavailable:
+        raise
+    except Exception as e:
+        log.debug("imu.driver: i2c", exc_info=True)
+        raise DeviceUnavailable(f"imu.driver: i2c cannot open an IMU on {where} ({type(e).__name__}: {e}); "
+                                "check imu.bus and imu.address, or set imu.driver: none") from None  # fmt: skip
+
+
+def _serial_imu() -> Imu:
+    """The IMU whose $IMU lines come on the serial encoder's port (the encoder's thread feeds it)."""
+    try:
+        from robotd.hardware.imu import SerialImu  # type: ignore[attr-defined]
+    except ImportError:
+        try:
+            from robotd.hardware.encoder import SerialImu  # type: ignore[attr-defined,no-redef]
+        except ImportError:
+            raise DeviceUnavailable("imu.driver: serial needs the SerialImu driver, which this robotd does not "
+                                    "have; set imu.driver: none") from None  # fmt: skip
+    return SerialImu()
+
+
+def build_drivers(cfg: Config, *, replay: Path | Recording | None = None, pin_factory: Any = None) -> Drivers:
+    """Builds the devices cfg names: the LED first (and off), then the camera, then the encoder and the IMU.
+
+    --replay (replay) plays camera, encoder and IMU from the recording (those it has); camera.driver: replay
+    alone plays only the camera, with whatever encoder.driver and imu.driver name (replay: the same
+    recording's encoder.csv and imu.csv). pin_factory is gpiozero's for the LED; None takes gpiozero's default,
+    or its MockFactory with --replay or illuminator.mock.
     """
     rec = load_replay(cfg, replay)
     wheel_from_recording = rec is not None and (replay is not None or cfg.encoder.driver == "replay")
+    imu_from_recording = rec is not None and (replay is not None or cfg.imu.driver == "replay")
+    if imu_from_recording and cfg.imu.driver == "replay" and rec is not None and rec.imu is None:
+        raise ConfigError(f"imu.driver: 'replay' plays the recording's imu.csv, and {rec.path} has none "
+                          "(set imu.driver: none)")  # fmt: skip
     with contextlib.ExitStack() as built:
         i = cfg.illuminator
         if pin_factory is None and (replay is not None or i.mock):
@@ -149,6 +197,14 @@ def build_drivers(cfg: Config, *, replay: Path | Recording | None = None, pin_fa
 
             s = c.sim
             spec = SimSpec(s.scenario, c.width, c.height, c.fps, (s.texture,), s.seed, s.speed_scale)
+            if cfg.imu.driver == "sim":  # the simulator's IMU at the config's rate and mount
+                from dataclasses import replace
+
+                from robotd.sim.imu import ImuSpec
+
+                m = cfg.imu.mount
+                mount_deg = (math.degrees(m.roll_rad), math.degrees(m.pitch_rad), math.degrees(m.yaw_rad))
+                spec = replace(spec, imu=ImuSpec(rate_hz=cfg.imu.rate_hz, mount_deg=mount_deg))
             rig = SimRig(spec.with_all_effects() if s.all_effects else spec)
             camera_model = rig.camera_model  # the simulator's exact calibration
             camera = rig.camera()
@@ -162,6 +218,32 @@ def build_drivers(cfg: Config, *, replay: Path | Recording | None = None, pin_fa
 
             camera = FaultyCamera(camera, c.faults)
         built.callback(camera.close)
+
+        m = cfg.imu
+        imu: Imu | None = None
+        imu_info: ImuInfo | None = None
+        if imu_from_recording:
+            assert rec is not None and replay_camera is not None
+            if rec.imu is not None:
+                from robotd.hardware.imu_playback import ReplayImu
+
+                rc, ri = replay_camera, rec.imu
+                imu = ReplayImu(ri.t_ns, ri.gyro, ri.accel, rec_t0_ns=int(rec.t_ns[0]), origin=lambda: rc.mono_t0_ns,
+                                loops=rc.loops, period_ns=rc.period_ns, monotonic=rc.monotonic)  # fmt: skip
+                imu_info = ri.info  # the recording's own mount, as its camera model is
+        elif m.driver == "sim":
+            if rig is None:
+                raise ConfigError("imu.driver: 'sim' needs camera.driver: 'sim' (they share one drive)")
+            assert rig.spec.imu is not None
+            imu, imu_info = rig.imu(), rig.spec.imu.info()
+        elif m.driver == "i2c":
+            imu, imu_info = _open_i2c_imu(cfg), _config_imu_info(cfg)
+        elif m.driver == "serial":
+            imu, imu_info = _serial_imu(), _config_imu_info(cfg)  # fed by the serial encoder, built below
+        elif m.driver == "replay":
+            raise ConfigError("imu.driver: 'replay' needs a recording (camera.driver: replay or --replay)")
+        if imu is not None:
+            built.callback(imu.close)
 
         e = cfg.encoder
         encoder: Encoder | None = None
@@ -186,13 +268,16 @@ def build_drivers(cfg: Config, *, replay: Path | Recording | None = None, pin_fa
                     lambda: GpioAce128(e.pins, poll_hz=e.poll_hz),
                 )
             elif e.driver == "serial":
-                encoder = SerialAce128(e.port, baudrate=e.baudrate)  # opened, and reopened, by its thread
+                # Opened, and reopened, by its thread; the $IMU lines on the same port go to the IMU.
+                encoder = (SerialAce128(e.port, baudrate=e.baudrate, imu=imu) if m.driver == "serial"  # type: ignore[call-arg]
+                           else SerialAce128(e.port, baudrate=e.baudrate))  # fmt: skip
             elif e.driver == "replay":
                 raise ConfigError("encoder.driver: 'replay' needs a recording (camera.driver: replay or --replay)")
         if encoder is not None:
             built.callback(encoder.close)
         built.pop_all()
-    log.info("drivers: camera %s, encoder %s, illuminator on GPIO %s%s", type(camera).__name__,
-             type(encoder).__name__ if encoder is not None else "none", cfg.illuminator.pin,
+    log.info("drivers: camera %s, encoder %s, imu %s, illuminator on GPIO %s%s", type(camera).__name__,
+             type(encoder).__name__ if encoder is not None else "none",
+             type(imu).__name__ if imu is not None else "none", cfg.illuminator.pin,
              " (mock)" if replay is not None or cfg.illuminator.mock else "")  # fmt: skip
-    return Drivers(illuminator, camera, camera_model, nominal_fps, encoder, fuse_wheel, pin_factory)
+    return Drivers(illuminator, camera, camera_model, nominal_fps, encoder, fuse_wheel, pin_factory, imu, imu_info)

@@ -1,8 +1,10 @@
 """The daemon's health: counters kept by the other parts, turned into a messages.Health once a period.
 
 Each counter has one writer (the capture thread, the worker supervisor, the camera supervisor, the encoder
-callback); the reporter only reads them. A part that misbehaves reports (state, reason) through a problem
-source; the first source with a problem decides the state, so a failed worker outranks a stalled camera.
+and IMU callbacks); the reporter only reads them. A part that misbehaves reports (state, reason) through a problem
+source; the first source with a problem decides the state, so a failed worker outranks a stalled camera. An
+encoder or IMU whose driver reports a problem (a port or bus that went away) makes an otherwise "ok" daemon
+"degraded", the estimate going on without it.
 """
 
 from __future__ import annotations
@@ -17,6 +19,7 @@ import numpy as np
 from robotd import __version__
 from robotd.hardware.encoder import Encoder
 from robotd.hardware.illuminator import Illuminator
+from robotd.hardware.imu import Imu
 from robotd.messages import Health, Status
 
 Problem = tuple[str, str]  # (health state, reason)
@@ -42,9 +45,11 @@ class Counters:
     worker_restarts: int = 0
     camera_restarts: int = 0
     encoder_samples: int = 0
+    imu_samples: int = 0
     slip_events: int = 0
     grey_level: float = 0.0
     flow_scale: float = 1.0
+    gyro_bias_rps: float | None = None  # the filter's, from the worker's latest result
     started_ns: int = field(default_factory=time.monotonic_ns)
 
     @property
@@ -78,7 +83,7 @@ class HealthReporter:
 
     def __init__(self, *, robot_id: str, config: dict[str, Any], counters: Counters, window: LatencyWindow,
                  nominal_fps: float, illuminator: Illuminator, encoder: Encoder | None,
-                 problems: Sequence[ProblemSource] = (),
+                 imu: Imu | None = None, problems: Sequence[ProblemSource] = (),
                  finished: Callable[[], bool] = lambda: False) -> None:  # fmt: skip
         self.robot_id = robot_id
         self._config = config  # the effective configuration, as the status query shows it
@@ -87,6 +92,7 @@ class HealthReporter:
         self.nominal_fps = nominal_fps
         self._illuminator = illuminator
         self._encoder = encoder
+        self._imu = imu
         self._problems = list(problems)
         self._finished = finished  # a replay that has ended is not "degraded" for its lack of frames
         self.sink: HealthSink | None = None
@@ -109,7 +115,11 @@ class HealthReporter:
         enc = self._encoder.stats if self._encoder is not None else None
         if state == "ok" and self._encoder is not None and self._encoder.problem is not None:
             state, reason = "degraded", f"encoder: {self._encoder.problem}"
+        imu = self._imu
+        if state == "ok" and imu is not None and imu.problem is not None:
+            state, reason = "degraded", f"imu: {imu.problem}"
         c = self.counters
+        bias = c.gyro_bias_rps
         return Health(
             state=state,  # type: ignore[arg-type]
             t_ns=now,
@@ -126,6 +136,9 @@ class HealthReporter:
             uptime_s=round((now - c.started_ns) / 1e9, 3),
             frames=c.frames_processed,
             encoder_samples=c.encoder_samples,
+            imu_samples=c.imu_samples,
+            imu_errors=imu.stats.invalid if imu is not None else 0,
+            gyro_bias_rps=None if bias is None else round(bias, 7),
             slip_events=c.slip_events,
             grey_level=round(c.grey_level, 2),
             flow_scale=round(c.flow_scale, 5),

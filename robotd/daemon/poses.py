@@ -46,6 +46,7 @@ class PoseStream:
         self.last_velocity = (r.vx_mps, r.yaw_rate_rps)
         c.frames_processed += 1
         c.flow_scale = r.flow_scale
+        c.gyro_bias_rps = r.gyro_bias_rps
         c.slip_events = self._slip_events_before + r.slip_events
         c.grey_level = r.grey_level
         if c.frames_processed % ILLUMINATOR_EVERY == 0:

@@ -2,7 +2,7 @@
 
 The devices come built (drivers.py); everything that holds a resource is entered into one AsyncExitStack in
 dependency order and unwound in reverse: the LED (already off), Zenoh, the frame ring, the flow worker
-(supervisor.py), the camera (capture.py), the control socket, the encoder. The parts talk through callbacks
+(supervisor.py), the camera (capture.py), the control socket, the encoder, the IMU. The parts talk through callbacks
 wired here: capture → frame handoff → worker → pose stream (poses.py) → Zenoh; health.py reads them all.
 """
 
@@ -32,6 +32,7 @@ from robotd.daemon.recorder import Recorder
 from robotd.daemon.ring import FrameRing
 from robotd.daemon.supervisor import StartWorker, WorkerSupervisor
 from robotd.daemon.worker import NO_SAMPLES, WorkerProcess, WorkerSpec
+from robotd.estimator.imu import ImuSample
 from robotd.estimator.wheel import WheelOdometer
 from robotd.hardware.encoder import EncoderSample
 from robotd.recording import Recording
@@ -57,6 +58,7 @@ class Service:
         self.counters = Counters()
         self.odometer = WheelOdometer(cfg.encoder.wheel)  # the wheel's own distance, beside the estimate
         self._wheel: deque[tuple[int, int]] = deque()  # encoder thread → capture thread
+        self._imu: deque[ImuSample] = deque()  # IMU thread → capture thread
         self._recorder: Recorder | None = None
         self._ring: FrameRing | None = None
         self._stop = asyncio.Event()
@@ -73,21 +75,22 @@ class Service:
                                        on_end=self._maybe_finish)  # fmt: skip
         self.health = HealthReporter(robot_id=cfg.robot_id, config=cfg.model_dump(mode="json"),
                                      counters=self.counters, window=window, nominal_fps=drivers.nominal_fps,
-                                     illuminator=drivers.illuminator, encoder=drivers.encoder,
+                                     illuminator=drivers.illuminator, encoder=drivers.encoder, imu=drivers.imu,
                                      problems=(self.worker.problem, self.camera.problem),
                                      finished=lambda: self.camera.ended)  # fmt: skip
 
     # -- called from other threads ---------------------------------------------------------------------------
     def _hand_over(self, seq: int) -> None:
-        """Capture thread: frame seq is in the ring; it goes to the worker (and a recording) with the wheel
-        samples that came since the last frame."""
-        n = len(self._wheel)
-        # deque.popleft is thread-safe against the encoder thread's append; no list for a frame without samples
+        """Capture thread: frame seq is in the ring; it goes to the worker (and a recording) with the wheel and
+        IMU samples that came since the last frame."""
+        n, m = len(self._wheel), len(self._imu)
+        # deque.popleft is thread-safe against the drivers' appends; no list for a frame without samples
         wheel = [self._wheel.popleft() for _ in range(n)] if n else NO_SAMPLES
+        imu = [self._imu.popleft() for _ in range(m)] if m else NO_SAMPLES
         recorder = self._recorder  # one read: the loop may swap it meanwhile
         if recorder is not None:
-            recorder.offer(seq, wheel)
-        if not self.worker.send_frame(seq, wheel):
+            recorder.offer(seq, wheel, imu)
+        if not self.worker.send_frame(seq, wheel, imu):
             self.counters.dropped_at_capture += 1
 
     def _on_encoder(self, sample: EncoderSample) -> None:
@@ -95,6 +98,11 @@ class Service:
         self.counters.encoder_samples += 1
         self.odometer.update(sample.position)
         self._wheel.append((sample.t_ns, sample.position))  # they travel to the worker with the next frame
+
+    def _on_imu(self, sample: ImuSample) -> None:
+        """IMU thread: every reading goes to the worker's filter with the next frame."""
+        self.counters.imu_samples += 1
+        self._imu.append(sample)
 
     # -- recordings (robotd record, through the control socket) ---------------------------------------------
     def start_recording(self, path: Path, duration_s: float | None) -> Recorder:
@@ -105,7 +113,7 @@ class Service:
         meta = {"robot_id": self.cfg.robot_id, "robotd_version": __version__, "recorded_by": "robotd record",
                 "started_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}  # fmt: skip
         recorder = Recorder(path, self._ring, d.camera_model, d.nominal_fps,
-                            encoder=self.cfg.encoder.wheel if d.fuse_wheel else None,
+                            encoder=self.cfg.encoder.wheel if d.fuse_wheel else None, imu=d.imu_info,
                             duration_s=duration_s, metadata=meta)  # fmt: skip
         self._recorder = recorder
         log.info("recording to %s", path)
@@ -133,10 +141,12 @@ class Service:
     # -- the loop's side -------------------------------------------------------------------------------------
     def _worker_spec(self) -> WorkerSpec:
         assert self._ring is not None
-        e, est = self.cfg.encoder, self.cfg.estimator
-        return WorkerSpec(self._ring.name, self._ring.slots, self.drivers.camera_model, est.name, est.keyframe,
-                          fusion=self.drivers.fuse_wheel, initial_velocity=self.poses.last_velocity,
-                          wheel=e.wheel, online_scale=est.online_scale, fusion_params=est.fusion)  # fmt: skip
+        e, est, d = self.cfg.encoder, self.cfg.estimator, self.drivers
+        rotation = None if d.imu is None or d.imu_info is None else tuple(d.imu_info.rotation().ravel().tolist())
+        return WorkerSpec(self._ring.name, self._ring.slots, d.camera_model, est.name, est.keyframe,
+                          fusion=d.fuse_wheel, initial_velocity=self.poses.last_velocity, wheel=e.wheel,
+                          online_scale=est.online_scale, fusion_params=est.fusion,
+                          imu_rotation=rotation)  # fmt: skip
 
     def _maybe_finish(self) -> None:
         # A replay ends when every frame sent to the worker has come back (processed or dropped).
@@ -192,6 +202,10 @@ class Service:
                 self.camera.start(self._ring)
                 stack.callback(self.camera.close)
                 await self._start_control(stack)  # closed before the capture: a recording ends with its frames
+                if d.imu is not None:  # before the encoder: a serial encoder feeds the IMU from its first line
+                    d.imu.start(self._on_imu)
+                    stack.callback(d.imu.close)
+                    log.info("imu started (%s)", type(d.imu).__name__)
                 if d.encoder is not None:
                     d.encoder.start(self._on_encoder)
                     stack.callback(d.encoder.close)

@@ -19,6 +19,7 @@ from collections.abc import Callable, Sequence
 
 from robotd.daemon.health import Counters, Problem
 from robotd.daemon.worker import FrameDropped, PoseResult, WorkerProcess, WorkerReady, WorkerSpec
+from robotd.estimator.imu import ImuSample
 
 log = logging.getLogger(__name__)
 
@@ -69,10 +70,11 @@ class WorkerSupervisor:
         self.last_seq_done = -1
 
     # -- the capture thread's side ---------------------------------------------------------------------------
-    def send_frame(self, seq: int, wheel: Sequence[tuple[int, int]]) -> bool:
-        """Hands frame seq to the worker; False if there is none or it cannot take it (the frame is dropped)."""
+    def send_frame(self, seq: int, wheel: Sequence[tuple[int, int]], imu: Sequence[ImuSample] = ()) -> bool:
+        """Hands frame seq to the worker with the samples since the last one; False if there is none or it
+        cannot take it (the frame is dropped)."""
         with self._lock:  # with the send: a worker's exit in between must find this frame counted as in flight
-            sent = self._worker is not None and self._worker.send_frame(seq, wheel)
+            sent = self._worker is not None and self._worker.send_frame(seq, wheel, imu)
             if sent:
                 self.last_seq_sent = seq
         return sent

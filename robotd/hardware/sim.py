@@ -1,8 +1,10 @@
-"""Simulated hardware: a camera that renders the simulator's floor on the fly and the wheel encoder of the
-same drive, on the daemon's CLOCK_MONOTONIC time line. Needs the `sim` extra (scikit-image).
+"""Simulated hardware: a camera that renders the simulator's floor on the fly, and the wheel encoder and the
+IMU of the same drive, on the daemon's CLOCK_MONOTONIC time line. Needs the `sim` extra (scikit-image).
 
 Frames are rendered when due (at most `fps`); a renderer slower than that simply delivers fewer frames, each
-stamped with its true capture time, as a slow camera would.
+stamped with its true capture time, as a slow camera would. The IMU's samples are the simulator's own
+(robotd/sim/imu.py, drawn once when the rig is built, exactly as `robotd simulate --imu` writes them), each
+handed on when its time comes.
 """
 
 from __future__ import annotations
@@ -11,17 +13,28 @@ import time
 
 import numpy as np
 
+from robotd.estimator.imu import ImuSample
 from robotd.hardware.encoder import EncoderThread
-from robotd.sim.simulate import SimSpec, build, encoder_positions
+from robotd.hardware.imu_playback import ImuThread
+from robotd.sim.imu import ImuSamples, sample_imu
+from robotd.sim.simulate import SimSpec, _substream, build, encoder_positions
+from robotd.sim.trajectory import make_drive
 
 
 class SimRig:
-    """One simulated drive shared by the camera and the encoder; the drive starts when the camera opens."""
+    """One simulated drive shared by the camera, the encoder and (with spec.imu) the IMU; the drive starts when
+    the camera opens."""
 
     def __init__(self, spec: SimSpec) -> None:
         self.spec = spec
-        self.drive, self.renderer = build(spec)
+        motion = spec.chassis_motion(make_drive(spec.scenario, speed_scale=spec.speed_scale))
+        self.drive, self.renderer = build(spec, motion)
         self.camera_model = spec.camera_model()
+        # The simulator's IMU from its own seeded stream, as simulate() draws it: a live run and a recording of
+        # the same spec hold the same readings.
+        self.imu_samples: ImuSamples | None = None
+        if spec.imu is not None:
+            self.imu_samples = sample_imu(self.drive, spec.imu, motion, seed=_substream(spec.seed, 2))
         self.mono_t0_ns = 0
 
     def camera(self) -> SimCamera:
@@ -29,6 +42,11 @@ class SimRig:
 
     def encoder(self, rate_hz: float = 500.0) -> SimEncoder:
         return SimEncoder(self, rate_hz)
+
+    def imu(self) -> SimImu:
+        if self.imu_samples is None:
+            raise ValueError("this simulated drive has no IMU (SimSpec.imu is None)")
+        return SimImu(self)
 
 
 class SimCamera:
@@ -83,3 +101,41 @@ class SimEncoder(EncoderThread):
             if t > rig.drive.duration_s:
                 return
             self._emit(now, int(encoder_positions(rig.drive, np.array([t]), rig.spec)[0]))
+
+
+class SimImu(ImuThread):
+    """The simulated drive's IMU: each of its samples handed on when due, stamped on CLOCK_MONOTONIC from the
+    camera's start (a late thread hands the overdue ones on at once, as a chip's FIFO would). A camera that
+    reopens restarts the drive, and the IMU follows it from the sample due then."""
+
+    name = "imu-sim"
+
+    def __init__(self, rig: SimRig) -> None:
+        super().__init__()
+        assert rig.imu_samples is not None
+        self.rig = rig
+        s = rig.imu_samples
+        offset_ns = np.round(s.stamp_s * 1e9).astype(np.int64)
+        k = np.arange(len(offset_ns))
+        self._offset_ns = (np.maximum.accumulate(offset_ns - k) + k).tolist()  # strictly increasing, as simulate()'s
+        self._gyro = [tuple(g) for g in s.gyro.tolist()]
+        self._accel = [tuple(a) for a in s.accel.tolist()]
+
+    def _run(self) -> None:
+        rig, offsets = self.rig, self._offset_ns
+        while rig.mono_t0_ns == 0:  # the drive has not started: the camera has not opened yet
+            if self._stop.wait(0.01):
+                return
+        t0 = rig.mono_t0_ns
+        i = 0
+        while i < len(offsets):
+            if rig.mono_t0_ns != t0:  # the camera reopened: the drive starts again from now
+                t0 = rig.mono_t0_ns
+                i = int(np.searchsorted(offsets, time.monotonic_ns() - t0))
+                continue
+            if not self._wait_until(t0 + offsets[i]):
+                return
+            if rig.mono_t0_ns != t0:
+                continue
+            self._emit(ImuSample(t0 + offsets[i], self._gyro[i], self._accel[i]))
+            i += 1
