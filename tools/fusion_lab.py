@@ -51,11 +51,10 @@ sys.path.insert(0, str(ROOT))
 
 from robotd import recording  # noqa: E402
 from robotd.bench.drives import DEFAULT_ROOT, SETS, catalogue, resolve  # noqa: E402
-from robotd.bench.fusion import NEES_BAND, pose_nees  # noqa: E402
+from robotd.bench.fusion import NEES_BAND, errors_along, pose_nees  # noqa: E402
 from robotd.estimator.flow import KeyframeParams  # noqa: E402
 from robotd.estimator.odometry import Odometry  # noqa: E402
 from robotd.estimator.params import FusionParams  # noqa: E402
-from robotd.estimator.se2 import wrap_angle  # noqa: E402
 from robotd.offline.evaluate import relative_to_start, truth_at  # noqa: E402
 
 CACHE = "flowsteps"  # REC/flowsteps-<key>.pkl
@@ -161,19 +160,6 @@ class CachedFlow:
         setattr(self._real, name, value)
 
 
-def _errors(xy: np.ndarray, yaw: np.ndarray, ref) -> dict:
-    path = ref.path_length()
-    err = np.linalg.norm(xy - ref.xy, axis=1)
-    yaw_err = np.degrees(np.abs([wrap_angle(a - b) for a, b in zip(yaw, ref.yaw, strict=True)]))
-    return {
-        "path_m": round(path, 4),
-        "end_pct": round(100 * float(err[-1]) / path, 4),
-        "worst_pct": round(100 * float(err.max()) / path, 4),
-        "yaw_end_deg": round(float(yaw_err[-1]), 3),
-        "yaw_worst_deg": round(float(yaw_err.max()), 3),
-    }
-
-
 def run_filter(rec: recording.Recording, steps: list, overrides: dict, use_imu: bool, fusion: bool = True,
                cached: bool = True) -> tuple[dict, np.ndarray]:  # fmt: skip
     """The Odometry over the recording with the cached flow (or, cached=False, the real one)."""
@@ -207,7 +193,7 @@ def run_filter(rec: recording.Recording, steps: list, overrides: dict, use_imu: 
             if nees is not None:
                 counted += 1
                 inside += NEES_BAND[0] <= nees <= NEES_BAND[1]
-    res = _errors(xy, yaw, ref)
+    res = errors_along(xy, yaw, ref)
     filter_s = spent - (stand_in.spent if stand_in is not None else 0.0)
     res.update(
         {

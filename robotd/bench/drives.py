@@ -47,6 +47,7 @@ import os
 import shutil
 import sys
 import time
+from collections.abc import Iterator
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -245,11 +246,6 @@ def render_one(drive: CatalogueDrive, root: Path) -> dict:
     return info
 
 
-def _render_job(args: tuple[str, str, str]) -> dict:
-    set_name, name, root = args
-    return render_one(by_name(set_name, name), Path(root))
-
-
 def _ready_line(root: Path, info: dict) -> str:
     return (
         f"{root / info['name']}  kind={info['kind']} fps={info['fps']} frames={info['frames']} "
@@ -257,25 +253,34 @@ def _ready_line(root: Path, info: dict) -> str:
     )
 
 
-def render(set_name: str, root: Path | None = None, jobs: int = 2, ready: bool = True) -> list[dict]:
-    """Renders a set into root/<set> (DEFAULT_ROOT by default), at most `jobs` (≤ 2) drives at once, the main
-    drives first; writes root/READY_<SET> once they are all there and appends the Monte-Carlo ones after."""
+def render_into(drives: list[CatalogueDrive], where: Path, jobs: int = 2) -> Iterator[dict]:
+    """Renders drives into where/<name>, at most `jobs` (≤ 2) at once, skipping those already there; yields each
+    drive's catalogue.json content, in order, as it is done."""
+    where.mkdir(parents=True, exist_ok=True)
+    todo = [d for d in drives if not rendered(d, where)]
+    with ProcessPoolExecutor(max(1, min(2, jobs, len(todo) or 1))) as pool:
+        futures = {d.name: pool.submit(render_one, d, where) for d in todo}
+        for d in drives:
+            info = futures[d.name].result() if d.name in futures else render_one(d, where)
+            what = "kept" if info.get("skipped") else f"rendered in {info['render_s']} s"
+            print(f"{where.name}/{info['name']}: {info['frames']} frames, {what}", file=sys.stderr, flush=True)
+            yield info
+
+
+def render(set_name: str, root: Path | None = None, jobs: int = 2) -> list[dict]:
+    """Renders a set into root/<set> (DEFAULT_ROOT by default), the main drives first; writes root/READY_<SET>,
+    a line per drive, once they are all there, and appends the Monte-Carlo ones after them."""
     root = DEFAULT_ROOT if root is None else root
     where = root / set_name
-    where.mkdir(parents=True, exist_ok=True)
     drives = catalogue(set_name)
     ready_file = root / f"READY_{set_name.upper()}"
     results = []
-    with ProcessPoolExecutor(max(1, min(2, jobs))) as pool:
-        for group in ([d for d in drives if not d.mc], [d for d in drives if d.mc]):
-            for info in pool.map(_render_job, [(set_name, d.name, str(where)) for d in group]):
-                results.append(info)
-                what = "kept" if info.get("skipped") else f"rendered in {info['render_s']} s"
-                print(f"{set_name}/{info['name']}: {info['frames']} frames, {what}", file=sys.stderr, flush=True)
-            if ready:
-                mode = "w" if not group[0].mc else "a"
-                with open(ready_file, mode, encoding="utf-8") as f:
-                    f.writelines(_ready_line(where, r) for r in results[-len(group) :])
+    for mc in (False, True):
+        group = [d for d in drives if bool(d.mc) == mc]
+        done = list(render_into(group, where, jobs))
+        results += done
+        with open(ready_file, "a" if mc else "w", encoding="utf-8") as f:
+            f.writelines(_ready_line(where, r) for r in done)
     return results
 
 

@@ -1,21 +1,50 @@
-"""`robotd bench --fusion`: fused against flow alone on simulated drives, and the filter's consistency.
+"""`robotd bench --fusion`: issue 12's table, fused against flow alone on the catalogue's held-out drives.
 
-Hard drives have a featureless stretch of 0.6 m and a wheel slip of 12 cm; clean drives have neither. Every
-effect is on and the textures are ones the estimator was not tuned on. Consistency is the normalised
-estimation error squared (NEES) of the pose against truth, position and yaw (3 degrees of freedom), counted
-inside its two-sided 95 % band.
+The drives are robotd/bench/drives.py's HELD_OUT set (other seeds and other floors than the TUNING set the filter
+is tuned on; every effect on, the IMU, a wheel 0.1-0.2 % off), rendered into --workdir unless they are there
+already: `robotd bench --fusion --workdir /work/drives/heldout` reuses the renders of
+`python -m robotd.bench.drives render heldout`. Each drive is replayed (robotd.offline.replay.run_odometry, the
+code `robotd replay` runs) with the flow alone and fused with the wheel and the gyro; the blank-floor S-bends
+also fused without the gyro, to show what the gyro does there.
+
+Per drive: end error and worst error along the drive (the largest position error over all frames), both in % of
+the path; fused - flow alone (worst, percentage points); the fused yaw's worst error; the normalised estimation
+error squared (NEES) of the pose against truth, position and yaw (3 degrees of freedom), counted inside its
+two-sided 95 % band on the frames after the 10th; slip events; the cost per frame at 320×240 in the fused replay
+(time inside Odometry.step, one core: the flow estimator's share, the rest, which is the filter and the gyro,
+and the total); and a verdict against issue 12's targets:
+
+- fused worst ≤ 0.3 % of the path on every drive, ≤ 0.5 % on blank-sbend (with the gyro);
+- fused worst ≤ flow alone worst + 0.02 points on every drive where the flow sees the floor throughout;
+- flow alone worst ≤ 0.15 % on `fast` (1 m/s, 3 ms exposure);
+- NEES inside its band on ≥ 90 % of steps, per drive kind (pooled over its drives and Monte-Carlo repeats) and
+  over everything;
+- flow + filter + gyro ≤ 0.45 ms a frame.
+
+The worst error along the drive is judged throughout, also for the flow alone on `fast` (the issue's table gave end
+errors; worst ≥ end). Times are those of the shared machine, two replays running at once.
+
+`legacy_main` keeps the table this bench printed before issue 12 (hard and clean drives without IMU, judged at
+their end; `python -m robotd.bench.fusion --legacy --workdir DIR`). Its drives are superseded by the catalogue's
+kinds (hard: blank-slip and blank-sbend, clean: clean, miscalibrated: height3), and its floors had been looked at
+after every change of the old filter.
 """
 
 from __future__ import annotations
 
+import argparse
+import inspect
 import statistics
 import sys
+import time
 from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from robotd import recording
+from robotd.bench.drives import HELD_OUT, KINDS, CatalogueDrive, render_into
 from robotd.estimator.se2 import wrap_angle
 from robotd.offline.evaluate import compare, relative_to_start, truth_at
 from robotd.offline.replay import run_odometry
@@ -24,25 +53,20 @@ from robotd.sim.simulate import SimSpec, Slip, simulate
 from robotd.tum import Trajectory
 
 NEES_BAND = (0.216, 9.348)  # chi-square, 3 dof, 2.5 % and 97.5 %
-# The second six and four were added on 2026-12-12 (session 9), after the first ones' results had been seen and
-# before these had been run: drives of the same kinds on other held-out floors.
-HARD = [("straight-3m", "brick"), ("straight-5m", "moon"), ("s-curve", "camera"), ("there-and-back", "coffee"),
-        ("straight-3m", "astronaut"), ("s-curve", "rocket"),
-        ("straight-3m", "rocket"), ("straight-5m", "camera"), ("there-and-back", "hubble_deep_field"),
-        ("s-curve", "moon"), ("straight-5m", "coffee"), ("there-and-back", "astronaut")]  # fmt: skip
-CLEAN = [("straight-3m", "moon"), ("circle", "rocket"), ("s-curve", "brick"), ("square", "hubble_deep_field"),
-         ("there-and-back", "brick"), ("straight-5m", "astronaut"), ("circle", "coffee"), ("square", "camera")]
-# Online scale: clean drives whose recording claims 0.20 m while the camera sat higher or lower.
-MISCALIBRATED = [("straight-3m", "brick", 0.21), ("square", "moon", 0.19), ("there-and-back", "camera", 0.21)]
+NEES_SKIP = 10  # the first frames: the start is exact, its covariance singular
 
 
-def drive_spec(scenario: str, texture: str, seed: int, hard: bool) -> SimSpec:
-    """A drive of the fusion bench: hard ones have a featureless stretch at x = 1.0…1.6 m and a 12 cm slip."""
-    spec = SimSpec(scenario, textures=(texture,), seed=seed)
-    if hard:
-        spec = SimSpec(scenario, textures=(texture,), seed=seed, featureless=(Band(1.0, 1.6),),
-                       slips=(Slip(1.8, 2.2, 0.12),))  # fmt: skip
-    return spec.with_all_effects()
+@dataclass(frozen=True)
+class Targets:
+    worst_pct: float = 0.3
+    worst_pct_sbend: float = 0.5  # the blank-floor S-bend, with the gyro
+    over_flow_pp: float = 0.02  # fused worst - flow worst, where the flow sees the floor throughout
+    flow_fast_pct: float = 0.15  # flow alone on the fast drive
+    nees_in_band: float = 0.90
+    total_ms: float = 0.45
+
+
+TARGETS = Targets()
 
 
 def pose_nees(p, ref: Trajectory, i: int) -> float | None:
@@ -54,6 +78,259 @@ def pose_nees(p, ref: Trajectory, i: int) -> float | None:
         return None
 
 
+def errors_along(xy: np.ndarray, yaw: np.ndarray, ref: Trajectory) -> dict:
+    """End and worst position error along the drive in % of the path, and the yaw's at the end and at worst."""
+    path = ref.path_length()
+    err = np.linalg.norm(xy - ref.xy, axis=1)
+    yaw_err = np.degrees(np.abs(np.array([wrap_angle(float(a - b)) for a, b in zip(yaw, ref.yaw, strict=True)])))
+    return {
+        "path_m": round(path, 4),
+        "end_pct": round(100 * float(err[-1]) / path, 4),
+        "worst_pct": round(100 * float(err.max()) / path, 4),
+        "yaw_end_deg": round(float(yaw_err[-1]), 3),
+        "yaw_worst_deg": round(float(yaw_err.max()), 3),
+    }
+
+
+class _TimedFlow:
+    """The odometry's flow estimator, timed: what of Odometry.step's time is the flow's."""
+
+    def __init__(self, real) -> None:
+        self.real, self.spent = real, 0.0
+
+    def step(self, *args, **kwargs):
+        t0 = time.perf_counter()
+        try:
+            return self.real.step(*args, **kwargs)
+        finally:
+            self.spent += time.perf_counter() - t0
+
+    def __getattr__(self, name: str):
+        return getattr(self.real, name)
+
+
+def replay_drive(rec: recording.Recording, *, fusion: bool, use_imu: bool = True) -> dict:
+    """One replay of a recording as `robotd replay` runs it: errors along the drive, NEES, slips, and the time a
+    frame inside Odometry.step (`ms`), of which the flow estimator's (`flow_ms`)."""
+    kw = {"use_imu": use_imu} if "use_imu" in inspect.signature(run_odometry).parameters else {}
+    fused, odo, steps = run_odometry(rec, fusion=fusion, **kw)
+    timed = _TimedFlow(odo.estimator)
+    odo.estimator = timed
+    ref = relative_to_start(truth_at(rec.truth, rec.t_ns))
+    n = len(rec)
+    xy, yaw = np.empty((n, 2)), np.empty(n)
+    spent, counted, inside, invalid = 0.0, 0, 0, 0
+    for i, p, took in steps:
+        spent += took
+        xy[i], yaw[i] = (p.x_m, p.y_m), p.yaw_rad
+        invalid += not p.flow.valid
+        if fused and i > NEES_SKIP:
+            nees = pose_nees(p, ref, i)
+            if nees is not None:
+                counted += 1
+                inside += NEES_BAND[0] <= nees <= NEES_BAND[1]
+    res = errors_along(xy, yaw, ref)
+    res.update(
+        {
+            "fused": fused,
+            "imu": bool(kw.get("use_imu", False) and fused and rec.imu is not None),
+            "ms": 1e3 * spent / n,
+            "flow_ms": 1e3 * timed.spent / n,
+            "slip_events": odo.slip_events,
+            "frames_without_flow": invalid,
+            "nees_steps": counted,
+            "nees_inside": inside,
+        }
+    )
+    return res
+
+
+def _row(drive: CatalogueDrive, flow: dict, fused: dict, gyro: bool) -> dict:
+    return {
+        "drive": drive.name + ("" if gyro else " (no gyro)"),
+        "kind": drive.kind,
+        "mc": drive.mc,
+        "fps": drive.spec.fps,
+        "gyro": gyro,
+        "floor_seen": drive.floor_seen,
+        "path_m": flow["path_m"],
+        "flow_end_pct": flow["end_pct"],
+        "flow_worst_pct": flow["worst_pct"],
+        "fused_end_pct": fused["end_pct"],
+        "fused_worst_pct": fused["worst_pct"],
+        "over_flow_pp": round(fused["worst_pct"] - flow["worst_pct"], 4),
+        "yaw_worst_deg": fused["yaw_worst_deg"],
+        "flow_yaw_worst_deg": flow["yaw_worst_deg"],
+        "nees_steps": fused["nees_steps"],
+        "nees_inside": fused["nees_inside"],
+        "nees_in_band": round(fused["nees_inside"] / fused["nees_steps"], 4) if fused["nees_steps"] else None,
+        "slip_events": fused["slip_events"],
+        "frames_without_flow": fused["frames_without_flow"],
+        "flow_ms": round(fused["flow_ms"], 4),
+        "filter_ms": round(fused["ms"] - fused["flow_ms"], 4),
+        "total_ms": round(fused["ms"], 4),
+        "flow_alone_ms": round(flow["ms"], 4),
+        "fused": fused["fused"],
+        "imu": fused["imu"],
+    }
+
+
+def evaluate(drive: CatalogueDrive, where: Path) -> list[dict]:
+    """The rows of one rendered drive: flow alone against fused (with the gyro; the S-bend also without)."""
+    import cv2
+
+    cv2.setNumThreads(1)
+    rec = recording.load(where / drive.name)
+    flow = replay_drive(rec, fusion=False)
+    rows = [_row(drive, flow, replay_drive(rec, fusion=True, use_imu=True), True)]
+    if drive.kind == "blank-sbend":
+        rows.append(_row(drive, flow, replay_drive(rec, fusion=True, use_imu=False), False))
+    return rows
+
+
+def _evaluate_job(args: tuple[CatalogueDrive, str]) -> list[dict]:
+    return evaluate(args[0], Path(args[1]))
+
+
+def verdict(row: dict, t: Targets = TARGETS) -> list[str]:
+    """The targets a row misses (empty: it meets them all). A row without the gyro is judged on nothing: it is
+    there to show what the gyro does."""
+    if not row["gyro"]:
+        return []
+    missed = []
+    limit = t.worst_pct_sbend if row["kind"] == "blank-sbend" else t.worst_pct
+    if row["fused_worst_pct"] > limit:
+        missed.append(f"worst>{limit}")
+    if row["floor_seen"] and row["over_flow_pp"] > t.over_flow_pp:
+        missed.append("fused>flow")
+    if row["kind"] == "fast" and row["flow_worst_pct"] > t.flow_fast_pct:
+        missed.append(f"flow>{t.flow_fast_pct}")
+    if row["nees_in_band"] is not None and row["nees_in_band"] < t.nees_in_band:
+        missed.append("NEES")
+    if row["total_ms"] > t.total_ms:
+        missed.append("cost")
+    return missed
+
+
+def _pct(x: float | None) -> str:
+    return "—" if x is None else f"{100 * x:.0f} %"
+
+
+def table(rows: list[dict], t: Targets = TARGETS) -> str:
+    """The per-drive table, the per-kind consistency and the summary, as markdown."""
+    head = ("| drive | path m | flow end % | flow worst % | fused end % | fused worst % | fused − flow pp (worst) |"
+            " fused yaw worst ° | NEES in band | slips | flow ms | filter+gyro ms | total ms | verdict |")  # fmt: skip
+    lines = [head, "|" + "---|" * 14]
+    ordered = [r for r in rows if not r["mc"]] + [r for r in rows if r["mc"]]
+    for r in ordered:
+        missed = verdict(r, t)
+        v = "—" if not r["gyro"] else ("pass" if not missed else "FAIL: " + ", ".join(missed))
+        lines.append(
+            f"| {r['drive']} | {r['path_m']:.2f} | {r['flow_end_pct']:.3f} | {r['flow_worst_pct']:.3f} |"
+            f" {r['fused_end_pct']:.3f} | {r['fused_worst_pct']:.3f} | {r['over_flow_pp']:+.3f} |"
+            f" {r['yaw_worst_deg']:.2f} | {_pct(r['nees_in_band'])} | {r['slip_events']} | {r['flow_ms']:.3f} |"
+            f" {r['filter_ms']:.3f} | {r['total_ms']:.3f} | {v} |"
+        )
+    judged = [r for r in rows if r["gyro"]]
+    lines += ["", "| kind | drives | NEES in band (pooled) | fused worst % (max) | verdict |", "|---|---|---|---|---|"]
+    for kind in [k for k in KINDS if any(r["kind"] == k for r in judged)]:
+        sel = [r for r in judged if r["kind"] == kind]
+        steps = sum(r["nees_steps"] for r in sel)
+        share = sum(r["nees_inside"] for r in sel) / steps if steps else None
+        fails = sum(bool(verdict(r, t)) for r in sel)
+        ok = share is not None and share >= t.nees_in_band and not fails
+        lines.append(f"| {kind} | {len(sel)} | {_pct(share)} | {max(r['fused_worst_pct'] for r in sel):.3f} |"
+                     f" {'pass' if ok else f'FAIL ({fails} of {len(sel)} drives)'} |")  # fmt: skip
+    steps = sum(r["nees_steps"] for r in judged)
+    inside = sum(r["nees_inside"] for r in judged)
+    mc_kinds = sorted({r["kind"] for r in judged if r["mc"]})
+    mc = [r for r in judged if r["kind"] in mc_kinds]
+    mc_steps = sum(r["nees_steps"] for r in mc)
+    seen = [r for r in judged if r["floor_seen"]]
+    fails = [r for r in judged if verdict(r, t)]
+    lines.append("")
+    if judged:
+        med = statistics.median
+        text = (f"Held-out drives: {len(judged) - len(fails)} of {len(judged)} meet every target. Fused worst error:"
+                f" median {med(r['fused_worst_pct'] for r in judged):.3f} %, max"
+                f" {max(r['fused_worst_pct'] for r in judged):.3f} % (flow alone: median"
+                f" {med(r['flow_worst_pct'] for r in judged):.3f} %, max {max(r['flow_worst_pct'] for r in judged):.3f}"
+                " %).")  # fmt: skip
+        if seen:
+            text += (f" Where the floor is seen throughout, fused − flow alone (worst) is at most"
+                     f" {max(r['over_flow_pp'] for r in seen):+.3f} points"
+                     f" ({sum(r['over_flow_pp'] <= t.over_flow_pp for r in seen)} of {len(seen)} within"
+                     f" +{t.over_flow_pp}).")  # fmt: skip
+        lines.append(text)
+        lines.append(f"Cost a frame at 320×240 (median over the drives): flow {med(r['flow_ms'] for r in judged):.3f}"
+                     f" ms, filter and gyro {med(r['filter_ms'] for r in judged):.3f} ms, total"
+                     f" {med(r['total_ms'] for r in judged):.3f} ms (target ≤ {t.total_ms}).")  # fmt: skip
+    if steps:
+        text = f"NEES inside its 95 % band on {100 * inside / steps:.1f} % of all {steps} steps"
+        if mc_steps:
+            text += (f"; on {100 * sum(r['nees_inside'] for r in mc) / mc_steps:.1f} % of the {mc_steps} steps of the"
+                     f" kinds with Monte-Carlo repeats ({', '.join(mc_kinds)}: {len(mc)} runs)")  # fmt: skip
+        lines.append(text + ".")
+    nogyro = [r for r in rows if not r["gyro"]]
+    if nogyro:
+        with_gyro = {r["drive"]: r for r in judged}
+        parts = [f"{r['drive'].replace(' (no gyro)', '')} {r['fused_worst_pct']:.3f} % without the gyro, "
+                 f"{with_gyro[r['drive'].replace(' (no gyro)', '')]['fused_worst_pct']:.3f} % with it"
+                 for r in nogyro if r["drive"].replace(" (no gyro)", "") in with_gyro]  # fmt: skip
+        lines.append("Blank-floor S-bend, fused worst: " + "; ".join(parts) + ".")
+    return "\n".join(lines)
+
+
+def main(workdir: Path, drives: list[CatalogueDrive] | None = None, jobs: int = 2) -> str:
+    """Renders the held-out drives into workdir (keeping those there), replays them, returns the tables."""
+    drives = HELD_OUT if drives is None else drives
+    t0 = time.perf_counter()
+    for _ in render_into(drives, workdir, jobs):
+        pass
+    rows: list[dict] = []
+    with ProcessPoolExecutor(max(1, min(2, jobs))) as pool:
+        for done in pool.map(_evaluate_job, [(d, str(workdir)) for d in drives]):
+            rows += done
+            for r in done:
+                print(f"bench --fusion: {r['drive']}: fused worst {r['fused_worst_pct']} % (flow "
+                      f"{r['flow_worst_pct']} %)", file=sys.stderr, flush=True)  # fmt: skip
+    head = (f"Fusion on the catalogue's held-out drives ({len(drives)} drives in {workdir}), "
+            f"{time.strftime('%Y-%m-%d')}, {time.perf_counter() - t0:.0f} s:")  # fmt: skip
+    return head + "\n\n" + table(rows)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# The table before issue 12 (hard and clean drives, no IMU, judged at their end): legacy_main.
+
+# The second six and four were added on 2026-12-12 (session 9), after the first ones' results had been seen and
+# before these had been run: drives of the same kinds on other held-out floors.
+HARD = [("straight-3m", "brick"), ("straight-5m", "moon"), ("s-curve", "camera"), ("there-and-back", "coffee"),
+        ("straight-3m", "astronaut"), ("s-curve", "rocket"),
+        ("straight-3m", "rocket"), ("straight-5m", "camera"), ("there-and-back", "hubble_deep_field"),
+        ("s-curve", "moon"), ("straight-5m", "coffee"), ("there-and-back", "astronaut")]  # fmt: skip
+CLEAN = [
+    ("straight-3m", "moon"),
+    ("circle", "rocket"),
+    ("s-curve", "brick"),
+    ("square", "hubble_deep_field"),
+    ("there-and-back", "brick"),
+    ("straight-5m", "astronaut"),
+    ("circle", "coffee"),
+    ("square", "camera"),
+]
+# Online scale: clean drives whose recording claims 0.20 m while the camera sat higher or lower.
+MISCALIBRATED = [("straight-3m", "brick", 0.21), ("square", "moon", 0.19), ("there-and-back", "camera", 0.21)]
+
+
+def drive_spec(scenario: str, texture: str, seed: int, hard: bool) -> SimSpec:
+    """A drive of the old fusion bench: hard ones have a featureless stretch at x = 1.0…1.6 m and a 12 cm slip."""
+    spec = SimSpec(scenario, textures=(texture,), seed=seed)
+    if hard:
+        spec = SimSpec(scenario, textures=(texture,), seed=seed, featureless=(Band(1.0, 1.6),),
+                       slips=(Slip(1.8, 2.2, 0.12),))  # fmt: skip
+    return spec.with_all_effects()
+
+
 def _run(rec_path: Path, fusion: bool, online_scale: bool = False) -> tuple[dict, float]:
     rec = recording.load(rec_path)
     _, odo, steps = run_odometry(rec, fusion=fusion, online_scale=online_scale)
@@ -61,7 +338,7 @@ def _run(rec_path: Path, fusion: bool, online_scale: bool = False) -> tuple[dict
     xy, yaw, inside, counted, nees_sum = np.empty((len(rec), 2)), np.empty(len(rec)), 0, 0, 0.0
     for i, p, _ in steps:
         xy[i], yaw[i] = (p.x_m, p.y_m), p.yaw_rad
-        nees = pose_nees(p, ref, i) if fusion and i > 10 else None
+        nees = pose_nees(p, ref, i) if fusion and i > NEES_SKIP else None
         if nees is not None:
             counted += 1
             inside += NEES_BAND[0] <= nees <= NEES_BAND[1]
@@ -102,7 +379,8 @@ def _scale_case(args: tuple[str, str, int, float, Path]) -> dict:
             "off_pct": off["end_err_pct"], "on_pct": on["end_err_pct"]}  # fmt: skip
 
 
-def main(workdir: Path) -> str:
+def legacy_main(workdir: Path) -> str:
+    """The table before issue 12: hard and clean drives (no IMU) judged at their end, and online scale."""
     workdir.mkdir(parents=True, exist_ok=True)
     jobs = [(s, t, 300 + i, True, workdir) for i, (s, t) in enumerate(HARD)]
     jobs += [(s, t, 400 + i, False, workdir) for i, (s, t) in enumerate(CLEAN)]
@@ -140,3 +418,22 @@ def main(workdir: Path) -> str:
     for r in scale_rows:
         lines.append(f"| {r['drive']} | {r['true_scale']} | {r['estimated']} | {r['off_pct']} | {r['on_pct']} |")
     return "\n".join(lines)
+
+
+def _cli(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m robotd.bench.fusion", description=__doc__.split("\n\n")[0])
+    ap.add_argument("--workdir", type=Path, required=True, help="where the drives are (or are rendered)")
+    ap.add_argument("--legacy", action="store_true", help="the table before issue 12")
+    ap.add_argument("--kinds", help="only these kinds (comma-separated)")
+    ap.add_argument("--no-mc", action="store_true", help="leave out the Monte-Carlo repeats")
+    args = ap.parse_args(argv)
+    if args.legacy:
+        print(legacy_main(args.workdir))
+        return 0
+    kinds = set(args.kinds.split(",")) if args.kinds else set(KINDS)
+    print(main(args.workdir, [d for d in HELD_OUT if d.kind in kinds and not (args.no_mc and d.mc)]))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(_cli())

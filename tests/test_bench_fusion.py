@@ -1,0 +1,90 @@
+"""The drive catalogue (robotd/bench/drives.py) and bench --fusion's table logic, on a tiny drive."""
+
+from dataclasses import replace
+from pathlib import Path
+
+import pytest
+
+from robotd.bench import drives
+from robotd.bench.drives import FPS, HELD_OUT, KINDS, TUNING, CatalogueDrive, by_name
+from robotd.bench.fusion import TARGETS, main, table, verdict
+from robotd.sim.imu import ImuSpec
+
+
+def test_tuning_and_held_out_are_disjoint_in_seeds_and_floors():
+    tuning_floors = {t for d in TUNING for t in d.spec.textures}
+    held_floors = {t for d in HELD_OUT for t in d.spec.textures}
+    assert tuning_floors <= set(drives.TUNING_TEXTURES) and held_floors <= set(drives.HELD_OUT_TEXTURES)
+    assert not tuning_floors & held_floors
+    assert not {d.spec.seed for d in TUNING} & {d.spec.seed for d in HELD_OUT}
+    for s in (TUNING, HELD_OUT):
+        assert len({d.name for d in s}) == len(s) and len({d.spec.seed for d in s}) == len(s)
+
+
+@pytest.mark.parametrize("drive", TUNING + HELD_OUT, ids=lambda d: f"{d.set}/{d.name}")
+def test_every_drive_has_every_effect_and_the_imu(drive: CatalogueDrive):
+    s = drive.spec
+    assert s.imu is not None and s.imu == ImuSpec(mount_deg=s.imu.mount_deg)
+    assert s.drop_rate == 0.02 and s.pitch_deg == 15.0 and s.effects.noise_sigma > 0 and s.effects.readout_s > 0
+    assert 0.001 - 1e-9 <= abs(s.wheel_scale - 1.0) <= 0.002 + 1e-9
+    assert (s.chassis is not None) == (drive.kind == "bounce")
+    assert drive.floor_seen == (not drive.kind.startswith("blank"))
+    assert drive.worst_target_pct == (0.5 if drive.kind == "blank-sbend" else 0.3)
+
+
+def test_the_kinds_are_what_the_issue_asks():
+    for set_name in ("tuning", "heldout"):
+        names = {d.name for d in drives.catalogue(set_name) if not d.mc}
+        assert names == {f"{k}_{f}" for k in KINDS for f in FPS}
+        fast = by_name(set_name, "fast_120").spec
+        assert fast.speed_scale == 4.0 and fast.effects.exposure_s == 0.003
+        h3 = by_name(set_name, "height3_59").spec
+        assert abs(h3.recorded_camera_height_m / h3.camera_height_m - 1.0) == pytest.approx(0.03)
+        assert by_name(set_name, "long_59").spec.scenario == "patrol-17m"
+        assert by_name(set_name, "blank-slip_120").spec.slips and by_name(set_name, "blank-sbend_59").spec.featureless
+
+
+def _row(**kw) -> dict:
+    row = {"drive": "x", "kind": "clean", "mc": 0, "fps": 58.9, "gyro": True, "floor_seen": True, "path_m": 3.0,
+           "flow_end_pct": 0.1, "flow_worst_pct": 0.12, "fused_end_pct": 0.1, "fused_worst_pct": 0.13,
+           "over_flow_pp": 0.01, "yaw_worst_deg": 0.2, "flow_yaw_worst_deg": 0.2, "nees_steps": 100,
+           "nees_inside": 95, "nees_in_band": 0.95, "slip_events": 0, "frames_without_flow": 0, "flow_ms": 0.3,
+           "filter_ms": 0.1, "total_ms": 0.4, "fused": True, "imu": True}  # fmt: skip
+    row.update(kw)
+    return row
+
+
+def test_verdict_names_each_missed_target():
+    assert verdict(_row()) == []
+    assert verdict(_row(fused_worst_pct=0.31)) == ["worst>0.3"]
+    assert verdict(_row(kind="blank-sbend", floor_seen=False, fused_worst_pct=0.45, over_flow_pp=-5.0)) == []
+    assert verdict(_row(over_flow_pp=0.03)) == ["fused>flow"]
+    assert verdict(_row(floor_seen=False, over_flow_pp=0.03)) == []  # only where the floor is seen throughout
+    assert verdict(_row(kind="fast", flow_worst_pct=0.16, fused_worst_pct=0.16, over_flow_pp=0.0)) == ["flow>0.15"]
+    assert verdict(_row(nees_in_band=0.89)) == ["NEES"]
+    assert verdict(_row(total_ms=TARGETS.total_ms + 0.01)) == ["cost"]
+    assert verdict(_row(gyro=False, fused_worst_pct=9.0)) == []  # without the gyro: shown, not judged
+
+
+def test_table_pools_nees_per_kind_and_over_monte_carlo_runs():
+    rows = [_row(drive="fast_59", kind="fast", nees_inside=80, nees_in_band=0.8),
+            _row(drive="fast_59_mc1", kind="fast", mc=1),
+            _row(drive="clean_59"), _row(drive="blank-sbend_59", kind="blank-sbend", floor_seen=False),
+            _row(drive="blank-sbend_59 (no gyro)", kind="blank-sbend", floor_seen=False, gyro=False,
+                 fused_worst_pct=5.0)]  # fmt: skip
+    text = table(rows)
+    assert "| fast | 2 | 88 % |" in text  # (80 + 95) / 200
+    assert "FAIL: NEES" in text and "| blank-sbend_59 (no gyro) |" in text
+    assert "of the 200 steps of the kinds with Monte-Carlo repeats (fast: 2 runs)" in text
+    assert "blank-sbend_59 5.000 % without the gyro, 0.130 % with it" in text
+    assert "3 of 4 meet every target" in text
+
+
+def test_bench_renders_a_tiny_drive_once_and_tables_it(tmp_path: Path):
+    spec = replace(by_name("tuning", "clean_59").spec, scenario="straight-1m", width=160, height=120, fps=30.0)
+    tiny = CatalogueDrive("tiny_30", "clean", "test", spec)
+    text = main(tmp_path, [tiny], jobs=1)
+    assert "| tiny_30 | 1.00 |" in text and "Held-out drives:" in text
+    stamp = (tmp_path / "tiny_30" / "frames.npy").stat().st_mtime_ns
+    assert "| tiny_30 | 1.00 |" in main(tmp_path, [tiny], jobs=1)
+    assert (tmp_path / "tiny_30" / "frames.npy").stat().st_mtime_ns == stamp  # reused, not rendered again
