@@ -207,8 +207,9 @@ def _hex(a: int) -> str:
 
 def _identify(bus, address: int) -> tuple[_Family, str] | tuple[None, str] | None:
     """The supported chip at address: (family, name); (None, what it answered) for another device; None if
-    nothing answers. The MPU's WHO_AM_I (0x75) is asked first: an ST chip's register 0x75 is a user offset (0 at
-    reset), while an MPU's register 0x0F holds a factory self-test trim that could look like an ST WHO_AM_I."""
+    nothing answers. The MPU's WHO_AM_I (0x75) is asked first: an MPU's register 0x0F holds a factory self-test
+    trim that could look like an ST WHO_AM_I, while an ST chip's 0x75 is no identity (a user offset, 0 at reset,
+    on the newer ones)."""
     answers = []
     for family in FAMILIES:
         try:
