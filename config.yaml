@@ -68,15 +68,17 @@ estimator:
     max_keyframe_yaw_rad: 0.15  # ...or this much rotation
     footprint_ratio: 1.3      # detect where a pixel's floor footprint is at most this x the finest
     flat_field: true          # divide out the LED hot spot and vignetting
-  fusion:                     # the wheel fusion's noise model; every key optional, defaults as benchmarked on
-                              # simulated drives whose wheel rolls true except where it slips: measure your robot's
-    wheel_sigma: 0.001        # m/√s the wheel's distance may creep from the floor's (tyres, small slips, scale)
-    dropout_curvature_sigma: 0.005  # 1/m per √m a held steering may wander through a dropout (more if it was changing)
-    min_flow_quality: 0.3     # a flow fit below this is a dropout
+  fusion:                     # the fusion's noise model (docs/estimator.md); every key optional, defaults shown
+    return_quality: 0.6       # after a dropout the floor's fits are chained again after this quality...
+    return_frames: 3          # ...this many times in a row
+    wheel_scale_sigma: 0.005  # the wheel's circumference known to this share (dead reckoning)
+    dropout_curvature_sigma: 0.005  # 1/m per √m a held steering may wander through a dropout without a gyro
+    gyro_noise_rps_rthz: 1.5e-4     # the gyro's rate noise density (data sheet), with margin
+    gyro_bias_sigma_rps: 0.01       # its bias before it is learnt (0.57 °/s)
     slip_window_s: 0.15       # wheel and floor distances compared over this window...
     slip_tol_m: 0.004         # ...may differ by this...
     slip_tol_frac: 0.1        # ...plus this share of the distance before it is a slip
-  online_scale: false         # correct the flow's scale by the wheel on straight stretches (health: flow_scale)
+  online_scale: true          # correct the flow's scale by the wheel once it is off by > 1 % (health: flow_scale)
 
 control:
   # Local Unix socket for `robotd record` (never the network); made by systemd's RuntimeDirectory=robotd.

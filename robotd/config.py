@@ -24,9 +24,9 @@ class EstimatorSection(_Strict):
     name: EstimatorName = "keyframe"
     keyframe: KeyframeParams = KeyframeParams()
     fusion: FusionParams = FusionParams()
-    # Multiply the flow's distances by the wheel's view of their scale (robotd/scale.py). Off until shown to
-    # help: it is always estimated and reported in health as flow_scale.
-    online_scale: bool = False
+    # Multiply the flow's distances by the wheel's view of their scale (robotd/estimator/scale.py) once it
+    # differs from one by more than its dead band; always estimated and reported in health as flow_scale.
+    online_scale: bool = True
 
 
 class Intrinsics(_Strict):

@@ -132,10 +132,10 @@ def test_interruptions_keep_their_stretch_out_of_the_ratio():
     # The same data without the interruptions: the slips get in, which is what interrupt() is there to prevent.
     unguarded = ScaleEstimator()
     feed(unguarded, lambda t: v * t + extra(t), lambda t: v * t / true_scale, duration_s=4.5)
-    assert abs(unguarded.scale - true_scale) > 0.01
+    assert abs(unguarded.scale - true_scale) > 0.002
 
 
-def test_a_changed_scale_is_followed_smoothly():
+def test_a_changed_scale_is_followed_and_applied_once_significant():
     # Scale 1.0 for 3 s, then the flow starts reading 1.1 short (a heavier load lowered the camera).
     def floor(t):
         return 0.3 * t if t < 3.0 else 0.9 + 0.3 * (t - 3.0) / 1.1
@@ -143,11 +143,24 @@ def test_a_changed_scale_is_followed_smoothly():
     est = ScaleEstimator()
     feed(est, lambda t: 0.3 * t, floor, duration_s=3.0)
     assert est.scale == pytest.approx(1.0, abs=1e-9)
+    assert est.applied == 1.0
     seen = []
-    feed(est, lambda t: 0.3 * t, floor, duration_s=8.0, start_s=3.0, on_frame=lambda e: seen.append(e.scale))
-    updates = [b for a, b in itertools.pairwise(seen) if b != a]
+    feed(est, lambda t: 0.3 * t, floor, duration_s=8.0, start_s=3.0,
+         on_frame=lambda e: seen.append((e.scale, e.applied)))  # fmt: skip
+    estimates = [a for a, _ in seen]
+    updates = [b for a, b in itertools.pairwise(estimates) if b != a]
     assert len(updates) >= 8
-    assert 1.0 < updates[0] <= 1.0 + scale.GAIN * 0.1 + 1e-9  # one window moves it by GAIN of the way, no more
     assert all(b > a for a, b in itertools.pairwise(updates))  # straight towards the new ratio
-    assert updates[-1] == pytest.approx(1.1, abs=0.01)
-    assert updates[-1] <= 1.1 + 1e-9
+    assert 1.05 < updates[-1] <= 1.1 + 1e-9  # the old stretch still weighs, fading over scale.MEMORY_M
+    applied = [b for _, b in seen]
+    first = next(i for i, b in enumerate(applied) if b != 1.0)
+    assert estimates[first] - 1.0 > scale.DEADBAND  # applied only once beyond the dead band
+    assert applied[-1] == estimates[-1]  # and then it follows the estimate
+
+
+def test_a_wheel_within_the_dead_band_is_measured_but_not_applied():
+    est = ScaleEstimator()
+    feed(est, lambda t: 1.006 * 0.3 * t, lambda t: 0.3 * t, duration_s=20.0)  # a tyre 0.6 % larger than nominal
+    assert est.scale == pytest.approx(1.006, abs=1e-4)
+    assert est.sigma < 0.002
+    assert est.applied == 1.0

@@ -1,36 +1,30 @@
-"""EKF fusion of the floor flow and the wheel encoder on SE(2), for an automobile-type chassis.
+"""Fusion of the floor flow, the wheel encoder and the gyro on SE(2): the flow's keyframe chain as the backbone.
 
-State: pose (x, y, yaw) of the rear-axle centre, forward speed v, path curvature κ, the distance s the wheel
-should have rolled, and a clone of the pose at the flow's current keyframe (stochastic cloning). The chassis
-model predicts: the rear-axle centre moves along its heading and turns at v·κ — an automobile-type chassis
-cannot turn on the spot, so a robot standing still keeps its heading even with no flow at all, and the
-steering (κ) is what persists through a dropout, not the yaw rate. κ changes as a random walk per metre
-driven.
+Why this shape (docs/estimator.md, "Fusion"): the flow's keyframe fit measures heading and sideways motion far
+better than any chassis model predicts them, and the wheel measures distance, not heading. An EKF that predicts
+with a chassis model and *updates* with the fit can only add the model's errors to the flow's — it did, ten times
+over on bouncing and fast drives, through gated weak fits, dropped renewal frames and a dropout logic that fired
+on every weak frame. Here the fit is the *input* that carries the pose, as the IMU is in an inertial navigator:
 
-- Flow: each frame's motion since its keyframe is a measurement of between(clone, pose), with the
-  estimator's covariance plus what a fit cannot see (a small share of the keyframe's travel). Because it is
-  measured against the clone, the keyframe-anchored flow keeps its property that error grows per keyframe,
-  not per frame; a new keyframe re-clones the pose. While the floor is seen the chassis model is kept loose,
-  so the flow, not the model, says where the robot is.
-- Encoder: the odometer distance at the latest sample time t_e, carried forward to now at the wheel's own
-  speed, is a measurement of s, with the quantisation of the ACE-128 (1.42 mm a count: σ = 1.42/√12 mm) and
-  the uncertainty of that extrapolation. (Measuring s - v·(t - t_e) instead lets the filter explain a wheel
-  that rolled further by a robot that went *slower*, whenever v is less certain than s — which it is when the
-  flow is briefly gated; on a slip that drove v to -0.2 m/s at 0.3 m/s.) It only uses samples at least LAG_S
-  old, so the daemon, whose samples arrive a little after their time, and `robotd replay`, which has them
-  all, use the same ones and publish the same trajectory.
-- Slip and skid: an encoder innovation outside the chi-square gate means the wheel claims more (or less) than
-  the floor moved. The sample is rejected, the pose is flagged `slip`, and s is re-anchored to the wheel, so
-  the slip does not pull the estimate; the flag holds while the wheel keeps disagreeing.
-- Flow dropout (featureless floor, quality under a threshold): no flow update; the encoder's distance and the
-  held steering carry the pose on with growing covariance. The steering held is the line through heading
-  against distance over the last stretch of strong fits (SteeringMemory), unless the filter's own κ shows it
-  has just changed; it may wander a little, or as fast as it was changing. When the flow returns it starts
-  a new keyframe, cloned from the fused pose, and κ starts afresh: no jump, and the heading carried through
-  keeps its (larger) variance rather than being rewritten from the first fits. A dropout that left the
-  heading less sure than a couple of degrees re-anchors: that uncertainty is set aside (relative
-  measurements cannot reduce it, though an EKF linearised about so loose a heading believes they can) and
-  the published covariance composes it with the filter's.
+- **Floor seen** (any valid keyframe fit, whatever its quality: the flow alone chains them all): the pose is the
+  keyframe's pose ⊕ the fit, its translation multiplied by the flow's scale λ (robotd/estimator/scale.py); at a
+  keyframe renewal the keyframe moves to that pose. With λ = 1 (a calibrated camera) the fused pose *is* the
+  flow's pose, bit for bit: fused cannot lose to the flow where the flow sees the floor, by construction. The
+  covariance is the fit's plus what a fit cannot see (a share of each keyframe's travel), composed along the
+  chain.
+- **Wheel**: measures λ (robotd/estimator/scale.py) and is checked against the floor for slip (Slip): over a short
+  window the two distances must agree, or the pose is flagged `slip` and the stretch is kept out of λ. Through a
+  dropout it carries the distance.
+- **Gyro**: while the floor is seen, the flow's heading calibrates it: over each `gyro_segment_s` the integrated
+  yaw rate against the chain's change of heading measures the bias and the scale error (GyroCalibration; at a
+  standstill that is the bias alone). Through a dropout the calibrated gyro carries the heading. An
+  automobile-type chassis cannot turn on the spot: a wheel standing still holds the heading (and teaches the gyro
+  its bias) whatever the gyro says.
+- **Floor lost** (no fit): dead reckoning from the last pose — the wheel's distance along a heading from the gyro,
+  or without one, the steering held (SteeringMemory: the line through heading against distance over the last
+  stretch of strong fits). The flow's new keyframe, taken on the unseen floor, starts from that bridged pose.
+  After a dropout longer than a few frames the returning floor's first fits are its weakest (the features crowd
+  into the textured edge), so they are chained only after `return_frames` strong ones in a row.
 """
 
 from __future__ import annotations
@@ -41,23 +35,20 @@ from collections import deque
 import numpy as np
 
 from robotd.estimator.params import FusionParams
-from robotd.estimator.se2 import between, wrap_angle
+from robotd.estimator.se2 import compose, compose_jacobians, wrap_angle
 from robotd.estimator.wheel import ROBOT_WHEEL
 
-X, Y, TH, V, K, S, XK, YK, THK = range(9)
-N = 9
-LAG_S = 0.02  # encoder samples are used once they are this old (see the module docstring)
+LAG_S = 0.02  # encoder samples are used once they are this old, so that daemon and replay use the same ones
+SHORT_DROPOUT_FRAMES = 3  # a dropout no longer than this returns at once: its fits are not an edge's
 
 
 class SteeringMemory:
-    """The path's curvature over the last stretch of well-seen floor: what a flow dropout should hold.
+    """The path's curvature over the last stretch of well-seen floor: what a dropout without a gyro holds.
 
-    The filter's κ follows every fit, and the fits just before a featureless stretch are the weakest (the
-    features crowd into the part of the image that still sees texture): on a straight its κ was 0.017 m⁻¹
-    at the moment the floor went blank, which a 0.5 m dropout turned into 0.5° of heading. A line through
-    heading against distance over the last `window_m` of strong fits is much steadier. How fast the
-    steering was changing (a parabola over twice that) says how far a held κ may wander: hardly at all on a
-    straight or an arc, a lot on an S-bend.
+    The fits just before a featureless stretch are the weakest (the features crowd into the part of the image
+    that still sees texture). A line through heading against distance over the last `window_m` of strong fits is
+    much steadier. How fast the steering was changing (a parabola over twice that) says how far a held κ may
+    wander: hardly at all on a straight or an arc, a lot on an S-bend.
     """
 
     def __init__(self, window_m: float = 0.25, min_quality: float = 0.6, min_var: float = 0.002**2) -> None:
@@ -110,236 +101,246 @@ def _line(s: np.ndarray, th: np.ndarray) -> tuple[float, float] | None:
     return k, float(resid @ resid) / (len(s) - 2) / sxx
 
 
-class Ekf:
-    def __init__(self, params: FusionParams | None = None, count_m: float = ROBOT_WHEEL.metres_per_count) -> None:
-        self.p = params or FusionParams()
-        self.count_m = count_m  # one encoder count
-        self.x = np.zeros(N)
-        self.P = np.zeros((N, N))
-        self.P[V, V] = 0.01
-        self.P[K, K] = 1.0  # (1/m)²: up to a 1 m turning radius at one sigma
-        self._s_anchored = False
-        self._flow_rejected = 0
-        self._window: deque[tuple[float, float, float]] = deque()
-        self.slip = False
-        self.slip_events = 0
-        self._last_slip_t = -1e18
-        self.in_dropout = False
-        self._dropout_sigma = self.p.dropout_curvature_sigma
-        self.anchor: tuple[float, float, float] = (0.0, 0.0, 0.0)
-        self.anchor_cov: np.ndarray | None = None
+class GyroCalibration:
+    """The gyro's yaw-rate bias b (rad/s) and scale error g: measured ω = (1 + g)·ω_true + b + noise.
 
-    # -- model ----------------------------------------------------------------------------------------------
-    def predict(self, dt: float) -> None:
-        if dt <= 0:
-            return
-        x, p = self.x, self.p
-        th, v, k = x[TH], x[V], x[K]
-        c, s = math.cos(th), math.sin(th)
-        x[X] += v * c * dt
-        x[Y] += v * s * dt
-        x[TH] = wrap_angle(th + v * k * dt)
-        x[S] += v * dt
-        f = np.eye(N)
-        f[X, TH], f[X, V] = -v * s * dt, c * dt
-        f[Y, TH], f[Y, V] = v * c * dt, s * dt
-        f[TH, V], f[TH, K] = k * dt, v * dt
-        f[S, V] = dt
-        q = np.zeros(N)
-        q[V] = p.accel_sigma**2 * dt
-        sigma_k = self._dropout_sigma if self.in_dropout else p.curvature_sigma
-        q[K] = sigma_k**2 * abs(v) * dt
-        yaw_sigma, lateral_sigma = (p.dropout_yaw_sigma, p.dropout_lateral_sigma) if self.in_dropout else (
-            p.yaw_sigma, p.lateral_sigma)  # fmt: skip
-        q[TH] = yaw_sigma**2 * dt
-        q[S] = p.wheel_sigma**2 * dt
-        # Sideways model error: across the heading only.
-        lat = lateral_sigma**2 * dt
-        qm = np.diag(q)
-        qm[X, X] += lat * s * s
-        qm[Y, Y] += lat * c * c
-        qm[X, Y] = qm[Y, X] = -lat * s * c
-        self.P = f @ self.P @ f.T + qm
+    A Kalman filter on (b, g). Each measurement is a segment of time T over which the true change of heading Δθ
+    is known from elsewhere (the flow's chain, or zero for a wheel standing still): ∫ω − Δθ = b·T + g·Δθ.
+    The bias walks slowly (temperature), the scale error hardly at all.
+    """
 
-    def _update(self, innov: np.ndarray, h: np.ndarray, r: np.ndarray) -> float:
-        """Kalman update; returns the innovation's NIS."""
-        pht = self.P @ h.T
-        s = h @ pht + r
-        si = np.linalg.inv(s)
-        k = pht @ si
-        self.x += k @ innov
-        self.x[TH] = wrap_angle(self.x[TH])
-        self.x[THK] = wrap_angle(self.x[THK])
-        ikh = np.eye(N) - k @ h
-        self.P = ikh @ self.P @ ikh.T + k @ r @ k.T  # Joseph form: stays symmetric positive definite
-        return float(innov @ si @ innov)
+    def __init__(self, p: FusionParams) -> None:
+        self.p = p
+        self.x = np.zeros(2)
+        self.P = np.diag([p.gyro_bias_sigma_rps**2, p.gyro_scale_sigma**2])
+        self.segments = 0
 
-    # -- flow -----------------------------------------------------------------------------------------------
-    def clone(self) -> None:
-        """The current pose becomes the keyframe pose the next flow measurements refer to."""
-        self.x[XK:THK + 1] = self.x[X:TH + 1]
-        P = self.P
-        P[XK:THK + 1, :] = P[X:TH + 1, :]
-        P[:, XK:THK + 1] = P[:, X:TH + 1]
-        P[XK:THK + 1, XK:THK + 1] = P[X:TH + 1, X:TH + 1]
+    @property
+    def bias(self) -> float:
+        return float(self.x[0])
 
-    def update_flow(self, rel: tuple[float, float, float], cov: np.ndarray, quality: float = 1.0) -> float:
-        x = self.x
-        kf = (x[XK], x[YK], x[THK])
-        pred = between(kf, (x[X], x[Y], x[TH]))
-        dx, dy = x[X] - x[XK], x[Y] - x[YK]
-        c, s = math.cos(x[THK]), math.sin(x[THK])
-        h = np.zeros((3, N))
-        h[0, X], h[0, Y], h[0, XK], h[0, YK], h[0, THK] = c, s, -c, -s, -s * dx + c * dy
-        h[1, X], h[1, Y], h[1, XK], h[1, YK], h[1, THK] = -s, c, s, -c, -c * dx - s * dy
-        h[2, TH], h[2, THK] = 1.0, -1.0
-        innov = np.array([rel[0] - pred[0], rel[1] - pred[1], wrap_angle(rel[2] - pred[2])])
-        floor = self.p.flow_cov_floor_m**2
-        # The fit's covariance counts its random error only; what it cannot see (a template warped by perspective,
-        # the flat field's remainder, rolling shutter) grows with the keyframe's travel.
-        travel2 = rel[0] ** 2 + rel[1] ** 2
-        xy = floor + self.p.flow_scale_sigma**2 * travel2
-        yaw = floor / 0.05**2 + self.p.flow_yaw_sigma_per_m**2 * travel2
-        r = np.array(cov, dtype=np.float64) + np.diag([xy, xy, yaw])
-        nis = float(innov @ np.linalg.solve(h @ self.P @ h.T + r, innov))
-        weak = quality < self.p.flow_gate_below_quality
-        if weak and nis > self.p.flow_gate and self._flow_rejected < self.p.flow_gate_patience:
-            # A motion the chassis cannot make (sideways, say) from a weak fit: one bad frame, not the truth.
-            self._flow_rejected += 1
-            return nis
-        self._flow_rejected = 0
-        return self._update(innov, h, r)
+    @property
+    def scale(self) -> float:
+        return 1.0 + float(self.x[1])
 
-    def flow_lost(self, held: tuple[float, float, float] | None = None) -> None:
-        """No flow this frame: the steering is held, and may wander only as a held steering wheel does.
+    def true_turn(self, gyro_turn: float, dt: float) -> float:
+        """The change of heading that a measured gyro turn over dt means."""
+        return (gyro_turn - self.x[0] * dt) / (1.0 + self.x[1])
 
-        held (κ, its variance, how fast it was changing), from a SteeringMemory, replaces the filter's own κ
-        as the dropout begins (that one follows every fit, the weakest last ones included) and sets how
-        far the held steering may wander.
-        """
-        if not self.in_dropout:
-            self._dropout_sigma = self.p.dropout_curvature_sigma
-            if held is not None:
-                k, var, rate = held
-                # When the two disagree beyond their uncertainty the steering has just changed (a turn begins)
-                # and the line over the window lags it: the filter's own κ is the better guess then.
-                if (k - self.x[K]) ** 2 <= 9.0 * (self.P[K, K] + var):
-                    self.x[K] = k
-                    self.P[K, :] = 0.0
-                    self.P[:, K] = 0.0
-                    self.P[K, K] = var
-                # A κ changing at rate κ' drifts κ'·L over L metres: as a random walk, σ = κ'·√L (L ≈ 0.5 m).
-                self._dropout_sigma = max(self._dropout_sigma, 0.7 * rate)
-        self.in_dropout = True
-
-    def flow_seen(self) -> None:
-        """The floor is seen again. What the steering was through the dropout is not known, and the first
-        fits of a returning floor are its weakest; left correlated, their κ would rewrite the heading carried
-        through the dropout (a random-walk κ "corrects" by half the change of κ times the length, which was
-        20° too much on an S-bend and 0.2° of noise on a straight). So κ starts afresh from the flow, and
-        the heading keeps its honest, larger variance."""
-        if self.in_dropout:
-            kk = self.P[K, K]
-            self.P[K, :] = 0.0
-            self.P[:, K] = 0.0
-            self.P[K, K] = kk
-            if self.P[TH, TH] > self.p.reanchor_yaw_sigma**2:
-                self._reanchor()
-        self.in_dropout = False
-
-    def _reanchor(self) -> None:
-        """Moves the pose's uncertainty into the anchor: the filter goes on from here as if this pose were
-        exact, and the published covariance composes the anchor's with the filter's.
-
-        Nothing the robot measures from now on (flow against its own keyframes, the wheel's distance) can tell
-        where the dropout really left it; but an EKF linearised about a heading known to ±40° believes it can —
-        on S-bends the first fits after the floor came back swung the heading by 12° and cut its σ from 44° to
-        9°. With the uncertainty set aside the filter stays linear, and nothing is forgotten: it is published.
-        """
-        self.anchor_cov = self.pose_cov
-        self.anchor = self.pose
-        rest = np.ix_([V, K, S], [V, K, S])  # all but the pose and its clone
-        kept = self.P[rest].copy()
-        self.P[:] = 0.0
-        self.P[rest] = kept
-
-    # -- encoder --------------------------------------------------------------------------------------------
-    def update_encoder(self, distance_m: float, age_s: float, t_s: float, floor_path_m: float | None = None,
-                       wheel_speed: float = 0.0, speed_sigma: float = 0.0) -> bool:  # fmt: skip
-        """The wheel's odometer distance, measured age_s before now; False when it is not believed (slip).
-
-        wheel_speed (± speed_sigma) is the wheel's own recent speed, which carries the reading forward to now.
-        floor_path_m is the distance the flow alone says the robot has covered (None without flow): over a
-        short window the two must agree, or the wheel is slipping or skidding.
-        """
+    def turn_variance(self, dt: float, turn: float) -> float:
+        """Variance of true_turn over one frame: white noise, and what b and g are not sure of."""
         p = self.p
-        r = np.array([[self.count_m**2 / 12.0 + (speed_sigma * age_s) ** 2]])
-        distance_m = distance_m + wheel_speed * age_s  # where the wheel is now
-        if not self._s_anchored:
-            self._anchor(distance_m, r)
+        return p.gyro_noise_rps_rthz**2 * dt + self.P[0, 0] * dt * dt + self.P[1, 1] * turn * turn
+
+    def update(self, gyro_turn: float, true_turn: float, duration_s: float, true_turn_var: float) -> None:
+        p = self.p
+        self.P[0, 0] += p.gyro_bias_walk_rps_rts**2 * duration_s
+        h = np.array([duration_s, true_turn])
+        innov = gyro_turn - true_turn - float(h @ self.x)
+        r = p.gyro_noise_rps_rthz**2 * duration_s + true_turn_var
+        ph = self.P @ h
+        s = float(h @ ph) + r
+        if innov * innov > 25.0 * s:  # 5σ: a knock, a wheel that slid sideways: not the gyro's error
+            return
+        k = ph / s
+        self.x += k * innov
+        self.P -= np.outer(k, ph)
+        self.segments += 1
+
+
+class Slip:
+    """The wheel against the floor over `slip_window_s`: a disagreement beyond tolerance is a slip or a skid.
+
+    The flag holds while the wheel keeps disagreeing and `slip_hold_s` after."""
+
+    def __init__(self, p: FusionParams) -> None:
+        self.p = p
+        self.slipping = False
+        self.events = 0
+        self._window: deque[tuple[float, float, float]] = deque()
+        self._last_t = -1e18
+
+    def check(self, t_s: float, wheel_m: float, floor_m: float | None) -> bool:
+        """Compares the wheel's distance now with the floor's (None: no floor to compare: cleared); True if slipping."""
+        p = self.p
+        if floor_m is None:
+            self._window.clear()
+            return self.slipping
+        w = self._window
+        w.append((t_s, wheel_m, floor_m))
+        while w[0][0] < t_s - p.slip_window_s:
+            w.popleft()
+        t0, w0, f0 = w[0]
+        if t_s - t0 >= 0.5 * p.slip_window_s:
+            dw, df = wheel_m - w0, floor_m - f0
+            if abs(dw - df) > p.slip_tol_m + p.slip_tol_frac * abs(df):
+                if not self.slipping:
+                    self.events += 1
+                self.slipping = True
+                self._last_t = t_s
+                return True
+        if self.slipping and t_s - self._last_t > p.slip_hold_s:
+            self.slipping = False
+        return self.slipping
+
+
+class Fusion:
+    """The fused pose, one frame at a time: see the module docstring. Pure; Odometry drives it."""
+
+    def __init__(self, params: FusionParams | None = None, count_m: float = ROBOT_WHEEL.metres_per_count, *,
+                 gyro: bool = False) -> None:  # fmt: skip
+        self.p = params or FusionParams()
+        self.count_m = count_m
+        self.gyro = GyroCalibration(self.p) if gyro else None
+        self.slip = Slip(self.p)
+        self.kf = (0.0, 0.0, 0.0)  # the pose of the flow's current keyframe
+        self.kf_cov = np.zeros((3, 3))
+        self.pose = (0.0, 0.0, 0.0)
+        self.pose_cov = np.zeros((3, 3))  # the chain's (or the dead reckoning's)
+        self.view_cov = np.diag([self.p.view_sigma_m**2, self.p.view_sigma_m**2, self.p.view_sigma_rad**2])
+        self.yaw_rate = 0.0
+        self.in_dropout = False
+        self.memory = SteeringMemory()
+        self._started = False
+        self._dropout_frames = 0
+        self._strong = 0
+        self._bridge = np.zeros(4)  # x, y, yaw, κ (the held steering, without a gyro)
+        self._bridge_cov = np.zeros((4, 4))
+        self._kappa_sigma = self.p.dropout_curvature_sigma
+        self._seg = [0.0, 0.0, 0.0, 0.0]  # gyro turn, chain turn, seconds, chain-turn variance of a calibration segment
+        self._still = [0.0, 0.0]  # gyro turn, seconds of a standstill segment
+
+    # -- the floor seen: the chain -----------------------------------------------------------------------------
+    def floor_seen(self, rel: tuple[float, float, float], rel_cov: np.ndarray, keyframe: bool,
+                   lam: float) -> tuple[float, float]:  # fmt: skip
+        """Chains a fit; returns the chain's change of heading since the last frame and the fit's yaw variance."""
+        p = self.p
+        travel = math.hypot(rel[0], rel[1])
+        xy = p.flow_cov_floor_m**2 + p.flow_walk_m**2 * travel
+        yaw = (p.flow_cov_floor_m / 0.05) ** 2 + p.flow_yaw_walk_rad**2 * travel
+        scaled = (lam * rel[0], lam * rel[1], rel[2])
+        ja, jb = compose_jacobians(self.kf, scaled)
+        jb = jb * np.array([lam, lam, 1.0])
+        r = rel_cov + np.diag([xy, xy, yaw])
+        before = self.pose[2]
+        self.pose = compose(self.kf, scaled)
+        self.pose_cov = ja @ self.kf_cov @ ja.T + jb @ r @ jb.T
+        if keyframe:
+            self.kf, self.kf_cov = self.pose, self.pose_cov
+        self._started = True
+        self.in_dropout = False
+        self._dropout_frames = 0
+        return wrap_angle(self.pose[2] - before), float(r[2, 2])
+
+    def trusts(self, valid: bool, quality: float) -> bool:
+        """Whether this frame's fit is chained: always, except just after a real dropout, until the floor has
+        given `return_frames` strong fits in a row."""
+        if not valid:
+            return False
+        if not self.in_dropout or self._dropout_frames <= SHORT_DROPOUT_FRAMES:
             return True
-        if floor_path_m is None:
-            self._window.clear()  # no floor to compare with: believe the wheel
+        self._strong = self._strong + 1 if quality >= self.p.return_quality else 0
+        return self._strong >= self.p.return_frames
+
+    # -- the floor lost: dead reckoning ------------------------------------------------------------------------
+    def floor_lost(self, ds: float, dt: float, gyro_turn: float | None, still: bool, keyframe: bool) -> None:
+        """ds: the wheel's distance since the last frame; gyro_turn: the gyro's integrated yaw rate over dt (None
+        without a gyro); still: the wheel has not turned lately."""
+        p = self.p
+        if not self.in_dropout:
+            self._begin_dropout()
+        self._dropout_frames += 1
+        x, P = self._bridge, self._bridge_cov
+        f = np.eye(4)
+        q = np.zeros((4, 4))
+        if still:
+            turn = 0.0  # an automobile-type chassis cannot turn on the spot
+        elif gyro_turn is not None and self.gyro is not None:
+            turn = self.gyro.true_turn(gyro_turn, dt)
+            # The calibration's own uncertainty is taken as white here: a dropout is short against the time
+            # the bias takes to wander.
+            q[2, 2] = self.gyro.turn_variance(dt, turn)
         else:
-            self._window.append((t_s, distance_m, floor_path_m))
-            while self._window[0][0] < t_s - p.slip_window_s:
-                self._window.popleft()
-            t0, w0, f0 = self._window[0]
-            if t_s - t0 >= 0.5 * p.slip_window_s:
-                dw, df = distance_m - w0, floor_path_m - f0
-                if abs(dw - df) > p.slip_tol_m + p.slip_tol_frac * abs(df):
-                    return self._slipping(distance_m, t_s, r)
-        h = np.zeros((1, N))
-        h[0, S] = 1.0
-        innov = np.array([distance_m - self.x[S]])
-        nis = float(innov @ np.linalg.inv(h @ self.P @ h.T + r) @ innov)
-        if nis > p.slip_gate:
-            return self._slipping(distance_m, t_s, r)
-        if self.slip:
-            if t_s - self._last_slip_t <= p.slip_hold_s:
-                self._anchor(distance_m, r)  # still distrusted: follow the wheel's zero, not its word
-                return False
-            self.slip = False
-            self._anchor(distance_m, r)  # agreed long enough: start afresh from the wheel
-            return True
-        self._update(innov, h, r)
-        return True
+            turn = x[3] * ds
+            f[2, 3] = ds
+            q[2, 2] = p.dropout_yaw_sigma**2 * abs(ds)
+            q[3, 3] = self._kappa_sigma**2 * abs(ds)
+        th = x[2] + 0.5 * turn
+        c, s = math.cos(th), math.sin(th)
+        x[0] += c * ds
+        x[1] += s * ds
+        x[2] = wrap_angle(x[2] + turn)
+        f[0, 2], f[1, 2] = -s * ds, c * ds
+        lateral = p.dropout_lateral_sigma**2 * abs(ds)
+        along = (p.wheel_scale_sigma * ds) ** 2
+        q[0, 0] += along * c * c + lateral * s * s
+        q[1, 1] += along * s * s + lateral * c * c
+        q[0, 1] = q[1, 0] = (along - lateral) * s * c
+        self._bridge_cov = f @ P @ f.T + q
+        self.pose = (float(x[0]), float(x[1]), float(x[2]))
+        self.pose_cov = self._bridge_cov[:3, :3].copy()
+        self.yaw_rate = turn / dt if dt > 0 else 0.0
+        if keyframe:  # the flow's new keyframe is this (bridged) frame
+            self.kf, self.kf_cov = self.pose, self.pose_cov.copy()
 
-    def _slipping(self, distance_m: float, t_s: float, r: np.ndarray) -> bool:
-        # The wheel and the floor disagree: trust the floor, and take the wheel's new reading as its zero.
-        if not self.slip:
-            self.slip_events += 1
-        self._last_slip_t = t_s
-        self.slip = True
-        self._anchor(distance_m, r)
-        return False
+    def _begin_dropout(self) -> None:
+        p = self.p
+        self.in_dropout = True
+        self._strong = 0
+        self._dropout_frames = 0
+        self._bridge = np.array([*self.pose, 0.0])
+        self._bridge_cov = np.zeros((4, 4))
+        self._bridge_cov[:3, :3] = self.pose_cov
+        self._bridge_cov[:2, :2] += np.eye(2) * self.count_m**2 / 6.0  # the wheel's quantisation at both ends
+        self._kappa_sigma = p.dropout_curvature_sigma
+        held = self.memory.held() if self._started else None
+        if held is None:
+            self._bridge_cov[3, 3] = 0.0 if not self._started else 1.0
+        else:
+            k, var, rate = held
+            self._bridge[3] = k
+            self._bridge_cov[3, 3] = var
+            # A κ changing at rate κ' drifts κ'·L over L metres: as a random walk, σ = κ'·√L (L ≈ 0.5 m).
+            self._kappa_sigma = max(self._kappa_sigma, 0.7 * rate)
+        self.memory.clear()
 
-    def _anchor(self, distance_m: float, r: np.ndarray) -> None:
-        self.x[S] = distance_m
-        self.P[S, :] = 0.0
-        self.P[:, S] = 0.0
-        self.P[S, S] = float(r[0, 0])
-        self._s_anchored = True
+    # -- the gyro's calibration --------------------------------------------------------------------------------
+    def calibrate_gyro(self, gyro_turn: float, dt: float, chain_turn: float | None, chain_var: float,
+                       still: bool) -> None:  # fmt: skip
+        """One frame's gyro turn against the chain's (None: the floor was not seen) or a wheel standing still."""
+        g, p = self.gyro, self.p
+        if g is None:
+            return
+        if chain_turn is not None:
+            seg = self._seg
+            seg[0] += gyro_turn
+            seg[1] += chain_turn
+            seg[2] += dt
+            seg[3] += chain_var if seg[3] == 0.0 else 0.0  # the chain's heading error: its two ends, not each frame
+            if seg[2] >= p.gyro_segment_s:
+                g.update(seg[0], seg[1], seg[2], 2.0 * seg[3])
+                self._seg = [0.0, 0.0, 0.0, 0.0]
+        else:
+            self._seg = [0.0, 0.0, 0.0, 0.0]
+        if still and chain_turn is None:
+            st = self._still
+            st[0] += gyro_turn
+            st[1] += dt
+            if st[1] >= p.gyro_segment_s:
+                g.update(st[0], 0.0, st[1], 0.0)
+                self._still = [0.0, 0.0]
+        else:
+            self._still = [0.0, 0.0]
 
-    @property
-    def yaw_rate(self) -> float:
-        return float(self.x[V] * self.x[K])
-
-    def seed(self, v: float, yaw_rate: float) -> None:
-        """Starts from a known motion (a restarted worker continues the drive)."""
-        self.x[V] = v
-        self.x[K] = yaw_rate / v if abs(v) > 0.02 else 0.0
-
-    @property
-    def pose(self) -> tuple[float, float, float]:
-        return float(self.x[X]), float(self.x[Y]), float(self.x[TH])
-
-    @property
-    def pose_cov(self) -> np.ndarray:
-        """The pose's covariance: the filter's, and the anchor's (set aside at a re-anchor) carried to here."""
-        cov = self.P[X:TH + 1, X:TH + 1].copy()
-        if self.anchor_cov is not None:
-            ax, ay, _ = self.anchor
-            j = np.array([[1.0, 0.0, -(self.x[Y] - ay)], [0.0, 1.0, self.x[X] - ax], [0.0, 0.0, 1.0]])
-            cov += j @ self.anchor_cov @ j.T
-        return cov
+    # -- the scale changed: the path so far is rescaled about its start ------------------------------------------
+    def rescale(self, ratio: float) -> None:
+        if ratio == 1.0:
+            return
+        r = np.array([ratio, ratio, 1.0])
+        rr = np.outer(r, r)
+        self.kf = (self.kf[0] * ratio, self.kf[1] * ratio, self.kf[2])
+        self.kf_cov = self.kf_cov * rr
+        self.pose = (self.pose[0] * ratio, self.pose[1] * ratio, self.pose[2])
+        self.pose_cov = self.pose_cov * rr
+        self._bridge[:2] *= ratio
+        self._bridge_cov[:3, :3] *= rr

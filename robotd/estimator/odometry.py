@@ -1,7 +1,8 @@
 """Odometry: the one object that the daemon, `robotd replay`, the benchmarks and the tests all drive.
 
-It owns a flow estimator for one camera and, when the wheel encoder is there, the EKF that fuses the two
-(robotd/fusion.py). step(frame, t_ns, encoder_samples) → pose; nothing else goes in or out.
+It owns a flow estimator for one camera and, when the wheel encoder is there, the fusion of the flow with the wheel
+and the gyro (robotd/estimator/fusion.py). step(frame, t_ns, encoder_samples, imu_samples) → pose; nothing else goes
+in or out.
 """
 
 from __future__ import annotations
@@ -13,15 +14,15 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from robotd.estimator import scale
 from robotd.estimator.camera_model import CameraModel
 from robotd.estimator.flow import FlowEstimator, FlowStep, KeyframeParams, make_estimator
-from robotd.estimator.fusion import LAG_S, Ekf, FusionParams, K, SteeringMemory
+from robotd.estimator.fusion import LAG_S, Fusion, FusionParams
 from robotd.estimator.imu import ImuSample
 from robotd.estimator.scale import ScaleEstimator
 from robotd.estimator.wheel import ROBOT_WHEEL, WheelEncoder, WheelOdometer
 
 WHEEL_SPEED_WINDOW_S = 0.05  # the wheel's own speed, which carries its latest reading forward to the frame
+STILL_NS = 150_000_000  # no count for this long (and no speed): standing still
 
 
 @dataclass(frozen=True)
@@ -34,16 +35,18 @@ class OdometryPose:
     yaw_rate_rps: float
     cov: np.ndarray  # 3×3 (x, y, yaw)
     quality: float
-    source: str  # "flow" | "fused" | "encoder"
+    source: str  # "flow" | "fused" | "encoder" | "encoder+gyro" (the floor unseen, the gyro carrying the heading)
     flow: FlowStep
     slip: bool = False
 
 
 class Odometry:
-    """Pure: step(frame, t_ns, encoder_samples) → OdometryPose. No hardware, threads, network or clocks inside.
+    """Pure: step(frame, t_ns, encoder_samples, imu_samples) → OdometryPose. No hardware, threads, network or clocks.
 
     encoder_samples are (t_ns, absolute position) pairs as read, in time order, each given once (with the
-    frame it arrived before). With `fusion` on (there is a wheel) the EKF runs from the first frame.
+    frame it arrived before); imu_samples likewise (ImuSample, in the IMU's own axes; imu_rotation turns them into
+    the base frame). With `fusion` on (there is a wheel) the fusion runs from the first frame; the gyro joins it
+    when imu_rotation is given.
     """
 
     def __init__(
@@ -55,7 +58,7 @@ class Odometry:
         fusion: bool = True,
         wheel: WheelEncoder = ROBOT_WHEEL,
         fusion_params: FusionParams | None = None,
-        online_scale: bool = False,
+        online_scale: bool = True,
         imu_rotation: np.ndarray | None = None,
     ) -> None:
         self.camera = camera
@@ -63,34 +66,53 @@ class Odometry:
         self.estimator: FlowEstimator = make_estimator(estimator, camera, params)
         self.fusion = fusion
         self.wheel = wheel
-        self._fusion_params = fusion_params
+        self._fusion_params = fusion_params or FusionParams()
         # v_base = imu_rotation @ v_imu; None: no IMU (imu samples given to step() are then ignored).
         self.imu_rotation = None if imu_rotation is None else np.asarray(imu_rotation, dtype=np.float64)
+        self._yaw_axis = None if self.imu_rotation is None else self.imu_rotation[2].copy()  # ω_z = row 2 · ω_imu
         self.reset()
 
     def reset(self) -> None:
         self.estimator.reset()
-        self._ekf: Ekf | None = None
+        self._fusion = Fusion(self._fusion_params, self.wheel.metres_per_count, gyro=self._yaw_axis is not None)
         self._odometer = WheelOdometer(self.wheel)
         self._pending: deque[tuple[int, int]] = deque()
         self._wheel_track: deque[tuple[int, float]] = deque()  # (t_ns, distance) over WHEEL_SPEED_WINDOW_S
+        self._wheel_now: float | None = None  # the wheel's distance carried to the last frame
+        self._wheel_moved_t: int | None = None  # when the wheel's count last changed (None: not yet)
+        self._wheel_speed = 0.0
+        self._gyro_last: tuple[int, float] | None = None  # (t_ns, yaw rate) of the latest IMU sample
+        self._gyro_turn = 0.0  # integrated yaw rate since the last frame
         self._t_ns: int | None = None
         self._seed = (0.0, 0.0)
-        self._floor_path = 0.0
-        self._floor_path_scaled = 0.0
-        self._last_flow_pose: tuple[float, float, float] | None = None
-        self._scale = ScaleEstimator()
-        self._steering = SteeringMemory()
-        self._travel = 0.0  # signed distance by the filter's speed, for the steering memory
+        self._floor_path = 0.0  # the flow's own distance along the heading, unscaled (for λ)…
+        self._floor_scaled = 0.0  # …and scaled as it was chained (for slip: a new λ must not look like one)
+        self._scale_wheel: tuple[int, float] | None = None  # the latest wheel sample used, for λ
+        self._heading = 0.0  # the chain's heading, unwrapped (for the windows' curvature)
+        self._floor_track: deque[tuple[int, float]] = deque()  # (t_ns, scaled floor path) of recent trusted frames
+        self._last_rel: tuple[float, float, float] | None = None
+        self._scale = ScaleEstimator(self.wheel.metres_per_count)
+        self._lam = 1.0
 
     @property
     def flow_scale(self) -> float:
-        """The flow's scale error as the wheel sees it (applied to the flow only with online_scale)."""
+        """The flow's scale as the wheel sees it (the λ measured; applied with online_scale once significant)."""
         return self._scale.scale
 
     @property
     def slip_events(self) -> int:
-        return self._ekf.slip_events if self._ekf is not None else 0
+        return self._fusion.slip.events
+
+    @property
+    def gyro_bias_rps(self) -> float | None:
+        """The gyro's yaw-rate bias as the filter has learnt it (None without an IMU)."""
+        g = self._fusion.gyro
+        return None if g is None else g.bias
+
+    @property
+    def gyro_scale(self) -> float | None:
+        g = self._fusion.gyro
+        return None if g is None else g.scale
 
     def seed_velocity(self, vx: float, yaw_rate: float) -> None:
         """Starts from a known motion instead of standing still: used when the daemon restarts a worker."""
@@ -98,86 +120,137 @@ class Odometry:
             self.estimator.seed_velocity(vx, 0.0, yaw_rate)
         self._seed = (vx, yaw_rate)
 
-    @property
-    def gyro_bias_rps(self) -> float | None:
-        """The gyro's yaw-rate bias as the filter has learnt it (None without an IMU)."""
-        return None
-
     def step(self, frame: np.ndarray, t_ns: int, encoder_samples: Iterable[tuple[int, int]] = (),
              imu_samples: Iterable[ImuSample] = ()) -> OdometryPose:  # fmt: skip
         f = self.estimator.step(frame, t_ns)
-        if self.fusion:
-            self._pending.extend(encoder_samples)
-        # Translation-only estimators (ksigma, baseline) have no measurement to fuse: flow alone.
+        # Translation-only estimators (ksigma, baseline) have no keyframe fit to chain: flow alone.
         if not self.fusion or (f.rel_cov is None and f.valid):
             x, y, yaw = f.pose
             return OdometryPose(t_ns, x, y, yaw, f.velocity[0], f.velocity[2], f.cov, f.quality, "flow", f)
-        if self._ekf is None:
-            self._ekf = Ekf(self._fusion_params, self._odometer.metres_per_count)
-            self._ekf.seed(*self._seed)
-        ekf = self._ekf
-        flow_ok = f.valid and f.rel_cov is not None and f.quality >= ekf.p.min_flow_quality
-        # Told before the prediction: this frame's motion is predicted with the steering held or tracked.
-        if flow_ok:
-            ekf.flow_seen()
-        else:
-            ekf.flow_lost(self._steering.held())
+        self._pending.extend(encoder_samples)
+        gyro_turn = self._integrate_gyro(imu_samples)
+        fu = self._fusion
         dt = (t_ns - self._t_ns) * 1e-9 if self._t_ns is not None else 0.0
-        ekf.predict(dt)
         self._t_ns = t_ns
-        gain = self._scale.scale if self.online_scale else 1.0
-        if flow_ok:
-            rel, rel_cov = f.rel, f.rel_cov
-            if gain != 1.0:
-                g = np.array([gain, gain, 1.0])
-                rel, rel_cov = (rel[0] * gain, rel[1] * gain, rel[2]), rel_cov * np.outer(g, g)
-            ekf.update_flow(rel, rel_cov, f.quality)
-        if flow_ok and self._last_flow_pose is not None:
-            # Distance along the heading by the flow alone: the floor's word, for the slip check and the scale.
-            (x0, y0, _), (x1, y1, th) = self._last_flow_pose, f.pose
-            step = (x1 - x0) * math.cos(th) + (y1 - y0) * math.sin(th)
+        ds = self._advance_wheel(t_ns)
+        still = self._wheel_still(t_ns)
+        trusted = f.rel_cov is not None and fu.trusts(f.valid, f.quality)
+        if trusted:
+            chain_turn, chain_var = fu.floor_seen(f.rel, f.rel_cov, f.keyframe, self._lam)
+            fu.yaw_rate = f.velocity[2]
+            vx = f.velocity[0] * self._lam
+            step = 0.0
+            if self._last_rel is not None:
+                # Distance along the heading by the flow alone: the floor's word, for slip and the scale.
+                (x0, y0, _), (x1, y1, th) = self._last_rel, f.rel
+                step = (x1 - x0) * math.cos(th) + (y1 - y0) * math.sin(th)
             self._floor_path += step
-            self._floor_path_scaled += step * gain  # increments: a new scale must not look like a slip
-        self._last_flow_pose = f.pose if flow_ok else None
-        self._travel += float(ekf.x[3]) * dt
-        if flow_ok:
-            # The fused heading and distance, not the flow's own: those would put a dropout's guess into the line.
-            self._steering.add(self._travel, ekf.pose[2], f.quality)
-        if flow_ok and f.quality >= scale.MIN_QUALITY and abs(ekf.x[K]) < scale.MAX_CURVATURE and not ekf.slip:
-            self._scale.floor_seen(t_ns, self._floor_path)
+            self._floor_scaled += step * self._lam
+            self._last_rel = (0.0, 0.0, 0.0) if f.keyframe else f.rel
+            fu.memory.add(self._floor_path, fu.pose[2], f.quality)
+            self._heading += chain_turn
         else:
-            self._scale.interrupt()
-        wheel_ok = self._use_encoder(ekf, t_ns, self._floor_path_scaled if flow_ok else None)
-        if f.keyframe:
-            ekf.clone()
-        source = "fused" if flow_ok and wheel_ok else ("flow" if flow_ok else "encoder")
-        x, y, yaw = ekf.pose
-        quality = f.quality if flow_ok else 0.0
-        return OdometryPose(t_ns, x, y, yaw, float(ekf.x[3]), ekf.yaw_rate, ekf.pose_cov, quality, source, f,
-                            ekf.slip)  # fmt: skip
+            chain_turn, chain_var = None, 0.0
+            fu.floor_lost(ds, dt, gyro_turn if self._yaw_axis is not None else None, still, f.keyframe)
+            vx = self._wheel_speed
+            self._last_rel = (0.0, 0.0, 0.0) if f.keyframe else None
+        if self._yaw_axis is not None:
+            fu.calibrate_gyro(gyro_turn, dt, chain_turn, chain_var, still)
+        wheel_ok = self._wheel_now is not None
+        slipping = self._check_slip(t_ns, trusted)
+        self._learn_scale(t_ns, trusted and not slipping)
+        if trusted:
+            source = "fused" if wheel_ok and not slipping else "flow"
+        else:
+            source = "encoder+gyro" if self._yaw_axis is not None else "encoder"
+        x, y, yaw = fu.pose
+        return OdometryPose(t_ns, x, y, yaw, vx, fu.yaw_rate, fu.pose_cov + fu.view_cov, f.quality if trusted else 0.0,
+                            source, f,
+                            slipping)  # fmt: skip
 
-    def _use_encoder(self, ekf: Ekf, t_ns: int, floor_path_m: float | None) -> bool:
-        """Feeds the samples old enough to be certain to have arrived; True if the wheel was believed."""
+    # -- inputs ----------------------------------------------------------------------------------------------------
+    def _integrate_gyro(self, samples: Iterable[ImuSample]) -> float:
+        """The base frame's yaw rate integrated over the samples given (trapezoids between sample times)."""
+        if self._yaw_axis is None:
+            return 0.0
+        a = self._yaw_axis
+        turn = 0.0
+        last = self._gyro_last
+        for smp in samples:
+            g = smp.gyro
+            wz = a[0] * g[0] + a[1] * g[1] + a[2] * g[2]
+            if last is not None and smp.t_ns > last[0]:
+                turn += 0.5 * (wz + last[1]) * (smp.t_ns - last[0]) * 1e-9
+            last = (smp.t_ns, wz)
+        self._gyro_last = last
+        return turn
+
+    def _advance_wheel(self, t_ns: int) -> float:
+        """Feeds the samples old enough to be certain to have arrived; the wheel's distance since the last frame."""
         horizon = t_ns - int(LAG_S * 1e9)
         last_t = None
         track = self._wheel_track
         while self._pending and self._pending[0][0] <= horizon:
             t, pos = self._pending.popleft()
+            before = self._odometer.distance_m
             self._odometer.update(pos)
+            if self._odometer.distance_m != before:
+                self._wheel_moved_t = t
             last_t = t
             track.append((t, self._odometer.distance_m))
-        if last_t is None:
+        if not track:
+            return 0.0
+        if last_t is not None:
+            while track[0][0] < last_t - int(WHEEL_SPEED_WINDOW_S * 1e9):
+                track.popleft()
+            span_s = (last_t - track[0][0]) * 1e-9
+            self._wheel_speed = (track[-1][1] - track[0][1]) / span_s if span_s >= 0.5 * WHEEL_SPEED_WINDOW_S else 0.0
+            self._scale_wheel = (last_t, self._odometer.distance_m)
+        else:
+            self._scale_wheel = None
+        # Carried forward to the frame at the wheel's own recent speed.
+        now = track[-1][1] + self._wheel_speed * (t_ns - track[-1][0]) * 1e-9
+        ds = 0.0 if self._wheel_now is None else now - self._wheel_now
+        self._wheel_now = now
+        return ds
+
+    def _check_slip(self, t_ns: int, trusted: bool) -> bool:
+        """The wheel's latest sample against the floor's distance at the sample's own time (the samples are LAG_S
+        old or more: compared with the frame's, an acceleration would look like a slip)."""
+        hist = self._floor_track
+        if not trusted:
+            hist.clear()
+        else:
+            hist.append((t_ns, self._floor_scaled))
+            while len(hist) > 64:
+                hist.popleft()
+        slip = self._fusion.slip
+        if self._scale_wheel is None:
+            return slip.slipping
+        t, wheel = self._scale_wheel
+        floor = None
+        if len(hist) >= 2 and hist[0][0] <= t <= hist[-1][0]:
+            i = next(k for k in range(1, len(hist)) if hist[k][0] >= t)
+            (t0, f0), (t1, f1) = hist[i - 1], hist[i]
+            floor = f0 + (f1 - f0) * (t - t0) / (t1 - t0)
+        return slip.check(t * 1e-9, wheel, floor)
+
+    def _wheel_still(self, t_ns: int) -> bool:
+        """No count for a while: the robot stands (an automobile-type chassis then cannot turn)."""
+        if not self._wheel_track:
+            return self._wheel_now is None  # before the wheel's first reading: the start, at rest
+        if self._wheel_speed != 0.0:
             return False
-        while track[0][0] < last_t - int(WHEEL_SPEED_WINDOW_S * 1e9):
-            track.popleft()
-        distance = self._odometer.distance_m
-        span_s = (last_t - track[0][0]) * 1e-9
-        if span_s >= 0.5 * WHEEL_SPEED_WINDOW_S:
-            speed = (distance - track[0][1]) / span_s
-            # A count's quantisation at each end of the window (σ of the difference: a count / √6), and what
-            # the speed may have changed since the window's middle.
-            speed_sigma = self._odometer.metres_per_count / (span_s * math.sqrt(6)) + ekf.p.accel_sigma * span_s / 4
-        else:  # too few samples yet (or a gap): the filter's own speed, loosely
-            speed, speed_sigma = float(ekf.x[3]), 0.5
-        self._scale.wheel_seen(last_t, distance)
-        return ekf.update_encoder(distance, (t_ns - last_t) * 1e-9, t_ns * 1e-9, floor_path_m, speed, speed_sigma)
+        return self._wheel_moved_t is None or t_ns - self._wheel_moved_t > STILL_NS
+
+    def _learn_scale(self, t_ns: int, good: bool) -> None:
+        sc = self._scale
+        if good:
+            sc.floor_seen(t_ns, self._floor_path, self._heading)
+        else:
+            sc.interrupt()
+        if self._wheel_now is not None and self._scale_wheel is not None and sc.wheel_seen(*self._scale_wheel):
+            lam = sc.applied if self.online_scale else 1.0
+            if lam != self._lam:
+                self._fusion.rescale(lam / self._lam)
+                self._lam = lam

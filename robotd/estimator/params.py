@@ -6,7 +6,6 @@ attribute access on the hot path. No OpenCV here: `robotd check-config` loads th
 
 from __future__ import annotations
 
-import math
 from typing import Literal, get_args
 
 from pydantic import BaseModel, ConfigDict, Field
@@ -48,38 +47,39 @@ class KeyframeParams(_Params):
 
 
 class FusionParams(_Params):
-    """The wheel fusion's noise model (robotd/estimator/fusion.py). Measure your own robot's."""
+    """The fusion's noise model (robotd/estimator/fusion.py). Measure your own robot's."""
 
-    accel_sigma: float = Field(1.0, gt=0, description="m/s², forward acceleration as process noise")
-    # 1/m per √m driven: how fast the steering may change while the flow sees it…
-    curvature_sigma: float = Field(2.0, gt=0)
-    # …and while it does not: the steering is held. At least this loosely; more when it was changing.
-    dropout_curvature_sigma: float = Field(0.005, gt=0)
-    # The chassis model's errors (tyre scrub sideways, heading). While the floor is seen they are set well above
-    # the flow's per-frame errors: every frame's fit is against the same keyframe, so its errors are nearly the
-    # same from frame to frame, and a tight model would average them as if they were independent. Through a
-    # dropout the model is all there is, and a held steering wheel on a floor without slip is good to these.
-    lateral_sigma: float = Field(0.005, gt=0, description="m/√s")
-    yaw_sigma: float = Field(0.005, gt=0, description="rad/√s")
-    dropout_lateral_sigma: float = Field(0.0005, gt=0)
-    dropout_yaw_sigma: float = Field(0.0005, gt=0)
-    # m/√s: how far the wheel's distance may creep from the floor's (tyres, small slip).
-    wheel_sigma: float = Field(0.001, gt=0)
-    # chi-square, one degree of freedom: 5σ (a backstop; the window below comes first).
-    slip_gate: float = Field(25.0, gt=0)
-    slip_window_s: float = Field(0.15, gt=0, description="wheel and floor distances are compared over this long…")
-    slip_tol_m: float = Field(0.004, ge=0, description="…and may differ by this (two counts and a half)…")
-    slip_tol_frac: float = Field(0.1, ge=0, description="…plus this share of the distance, before it is a slip")
-    slip_hold_s: float = Field(0.25, ge=0, description="the wheel stays distrusted this long after a disagreement")
-    min_flow_quality: float = Field(0.3, ge=0, le=1, description="below this a flow step is a dropout")
-    # chi-square, three degrees of freedom: 99.9 %; applied to weak fits only.
-    flow_gate: float = Field(16.3, gt=0)
-    # A strong fit is the floor's word; the wheel is what gets gated.
-    flow_gate_below_quality: float = Field(0.6, ge=0, le=1)
-    flow_gate_patience: int = Field(5, ge=0, description="after this many rejections in a row the flow is believed")
-    # A dropout that leaves the heading less sure than this re-anchors.
-    reanchor_yaw_sigma: float = Field(math.radians(2.0), gt=0)
+    # The flow's unmodelled error, on top of each fit's own covariance: what accumulates along the chain (each
+    # keyframe's template warped by perspective, the flat field's remainder, the fit's bias), as a random walk per
+    # √m of travel, and what does not (the chassis' pitch and bounce shift the floor seen by millimetres and give
+    # it back), published but never chained.
     flow_cov_floor_m: float = Field(2e-6, gt=0, description="the smallest per-axis flow standard deviation believed")
-    # The flow's unmodelled error: this share of each keyframe's travel, and this many radians per metre of it.
-    flow_scale_sigma: float = Field(0.001, ge=0)
-    flow_yaw_sigma_per_m: float = Field(0.005, ge=0)
+    flow_walk_m: float = Field(0.0007, ge=0, description="m per √m of travel")
+    flow_yaw_walk_rad: float = Field(0.003, ge=0, description="rad per √m of travel")
+    view_sigma_m: float = Field(0.0007, ge=0, description="m: the view's offset by the chassis' pitch and bounce")
+    view_sigma_rad: float = Field(0.001, ge=0, description="rad: the same for the heading")
+    # After a dropout longer than a few frames the floor's fits are chained again only after this many in a row
+    # of at least this quality: the first fits of a returning floor crowd into its textured edge.
+    return_quality: float = Field(0.6, ge=0, le=1)
+    return_frames: int = Field(3, ge=0, le=100)
+    # Dead reckoning through a dropout: the wheel's distance…
+    wheel_scale_sigma: float = Field(0.005, ge=0, description="the wheel's circumference known to this share")
+    accel_sigma: float = Field(1.0, gt=0, description="m/s²: how far the wheel's speed may change between samples")
+    dropout_lateral_sigma: float = Field(0.001, gt=0, description="m/√m sideways (tyre scrub) while dead reckoning")
+    # …and, without a gyro, the steering held: its heading error and how far a held steering may wander (1/m per
+    # √m; more if it was changing).
+    dropout_yaw_sigma: float = Field(0.001, gt=0, description="rad/√m")
+    dropout_curvature_sigma: float = Field(0.005, gt=0)
+    # The gyro (yaw rate): white noise (the data sheets' rate noise density: MPU-6050 0.005 °/s/√Hz, LSM6DS3
+    # 0.007, with margin), what the bias may be before it is learnt and how fast it wanders, and the scale error.
+    gyro_noise_rps_rthz: float = Field(1.5e-4, gt=0, description="rad/s/√Hz")
+    gyro_bias_sigma_rps: float = Field(0.01, gt=0, description="rad/s (0.57 °/s) before any calibration")
+    gyro_bias_walk_rps_rts: float = Field(5e-5, ge=0, description="rad/s per √s")
+    gyro_scale_sigma: float = Field(0.01, ge=0)
+    gyro_segment_s: float = Field(0.25, gt=0, description="the flow's heading calibrates the gyro over this long")
+    # Slip: wheel and floor distances are compared over slip_window_s and may differ by slip_tol_m plus
+    # slip_tol_frac of the distance; the wheel stays distrusted slip_hold_s after a disagreement.
+    slip_window_s: float = Field(0.15, gt=0)
+    slip_tol_m: float = Field(0.004, ge=0, description="two counts and a half")
+    slip_tol_frac: float = Field(0.1, ge=0)
+    slip_hold_s: float = Field(0.25, ge=0)

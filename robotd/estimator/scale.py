@@ -1,33 +1,82 @@
-"""Online scale: how far the wheel says the robot went against how far the floor's flow says, on straight,
-well-seen, slip-free stretches. Their ratio is the flow's scale error — the camera height the flow's metres
-rest on changes with load and tyres, while the wheel's circumference does not — so it is what the flow's
-distances are multiplied by when online scale is on (estimator.online_scale; off by default).
+"""The flow's scale λ, learnt from the wheel: how far the wheel rolled against how far the floor's flow says, on
+straight, well-seen, slip-free stretches.
 
-The ratio is taken over whole windows of floor travelled, with the flow's distance read at the wheel sample's
-own time (the samples arrive some milliseconds late), smoothed, and bounded.
+The flow's metres rest on the camera's height, which changes with load, tyres and a calibration a few per cent
+off; the wheel's circumference does not. So the wheel's distance over each window of well-seen floor is a
+measurement of λ times the flow's: Δwheel = λ·Δflow·(1 − y·κ), where κ is the window's curvature (the chain's
+turn per metre) and y how far the encoder's wheel sits left of the centre line (a wheel off the centre rolls a
+shorter arc in a left turn and a longer one in a right turn; y is learnt with λ, from a prior of zero ± WHEEL_Y_M,
+so turns of both signs teach it and a drive of straights needs none). Least squares over every window, a sum:
+over one unbroken stretch the encoder's 1.42 mm quantisation enters only at its two ends, so λ sharpens as
+1/distance (a count over 0.3 m is 0.5 %, over 3 m 0.05 %). Old windows fade over `MEMORY_M` of floor, so a load
+that changes on a long patrol is followed.
+
+λ is *applied* (Odometry multiplies the flow's translation by it) only once the wheel disagrees with the camera
+by more than `DEADBAND` and by more than `SIGMAS` standard errors: a calibrated camera keeps λ = 1 exactly, so the
+fused estimate *is* the flow where the floor is seen and no wheel with its own small diameter error (tyre
+pressure, wear: a fraction of a per cent) can pull a good flow away from the truth. A camera height a few per
+cent off is caught within the first decimetres; the path driven so far is then rescaled with it (Odometry).
 """
 
 from __future__ import annotations
 
 import bisect
+import math
 from collections import deque
 
-WINDOW_M = 0.25  # of floor per ratio: 0.7 mm of quantisation is then 0.3 %
-MAX_CURVATURE = 0.3  # 1/m: straight enough that the wheel's arc and the centre's are the same length
-MIN_QUALITY = 0.3  # of the flow's fit: any fit the filter uses
-GAIN = 0.25  # of each new ratio in the estimate
+WINDOW_M = 0.05  # of floor per ratio term; contiguous windows telescope, so their length is not the noise
+MAX_CURVATURE = 2.5  # 1/m: tighter turns (scrub, the arc's chord) are left out
+WHEEL_Y_M = 0.1  # prior σ of the encoder wheel's offset from the centre line
+MIN_QUALITY = 0.0  # every fit the chain uses
 BOUNDS = (0.85, 1.18)  # ±15 % or so of camera height: beyond that, recalibrate (robotd calibrate)
+DEADBAND = 0.01  # a λ within 1 % of one is not applied (a camera calibrated that well beats the wheel)
+SIGMAS = 4.0  # …nor one within this many standard errors of one
+MEMORY_M = 20.0  # old stretches fade over this much floor
+# The flow's distance over one window against the wheel's, beyond the encoder's quantisation: 1 % (the chassis'
+# bounce moves the camera's height, and so the flow's scale, by ±1 %; the fit's own noise).
+WINDOW_NOISE = 0.01
+MIN_FLOOR_M = 0.15  # of good windows before λ may be applied
+# At each end of an unbroken stretch: the encoder's quantisation (a count/√12) and the camera's pitch, which moves
+# the view by height × Δpitch (1.5 mm for 0.4° at 0.2 m) and comes back when the pitch does.
+END_NOISE_M = 0.0015
 
 
 class ScaleEstimator:
-    def __init__(self) -> None:
-        self.scale = 1.0
+    def __init__(self, count_m: float = 0.00142) -> None:
+        self.count_m = count_m
         self.windows = 0
-        self._floor: deque[tuple[int, float]] = deque()  # (t_ns, flow distance) of recent frames
-        self._start: tuple[float, float] | None = None  # (wheel, floor) distances where the window began
+        self.applied = 1.0  # what the flow's translation is multiplied by
+        # Normal equations of Δw = a·Δf + b·(κΔf), a = λ, b = −λ·y: Σ of the regressors' products and with Δw.
+        self._ff = self._fk = self._kk = self._wf = self._wk = 0.0
+        self._floor_sum = 0.0
+        self._var_sum = 0.0  # of the wheel sum: each unbroken stretch's two ends
+        self._floor: deque[tuple[int, float, float]] = deque()  # (t_ns, flow distance, heading) of recent frames
+        self._start: tuple[float, float, float] | None = None  # (wheel, floor, heading) where the window began
+        self._fit = (1.0, 0.0)
+        self._fit_var = math.inf
+        self._fresh_stretch = True
 
-    def floor_seen(self, t_ns: int, floor_path_m: float) -> None:
-        self._floor.append((t_ns, floor_path_m))
+    @property
+    def scale(self) -> float:
+        """λ: the wheel's distance per metre of flow, as measured (1.0 before any window)."""
+        return self._fit[0]
+
+    @property
+    def wheel_offset_m(self) -> float:
+        """y: how far left of the centre line the encoder's wheel rolls, as learnt (0.0 before any turn)."""
+        return -self._fit[1] / self._fit[0]
+
+    @property
+    def sigma(self) -> float:
+        """Standard error of `scale` (inf before any window): the windows' noise through the fit, and the
+        quantisation at each unbroken stretch's two ends."""
+        if self._floor_sum <= 0:
+            return math.inf
+        return math.sqrt(self._fit_var + self._var_sum / self._floor_sum**2)
+
+    def floor_seen(self, t_ns: int, floor_path_m: float, heading: float = 0.0) -> None:
+        """The flow's distance along the path and its heading (unwrapped) at a frame."""
+        self._floor.append((t_ns, floor_path_m, heading))
         while len(self._floor) > 64:
             self._floor.popleft()
 
@@ -35,33 +84,71 @@ class ScaleEstimator:
         """A turn, a slip, a dropout: the window starts again once the stretch is good."""
         self._start = None
         self._floor.clear()
+        self._fresh_stretch = True
 
-    def wheel_seen(self, t_ns: int, wheel_m: float) -> None:
-        floor = self._floor_at(t_ns)
-        if floor is None:
-            return
+    def wheel_seen(self, t_ns: int, wheel_m: float) -> bool:
+        """The wheel's reading at its own time; True when it closed a window (and may have changed `applied`)."""
+        at = self._floor_at(t_ns)
+        if at is None:
+            return False
+        floor, heading = at
         if self._start is None:
-            self._start = (wheel_m, floor)
-            return
+            self._start = (wheel_m, floor, heading)
+            return False
         dw, df = wheel_m - self._start[0], floor - self._start[1]
         if abs(df) < WINDOW_M:
-            return
-        self._start = (wheel_m, floor)
-        if dw * df <= 0:
-            return
-        ratio = dw / df
-        if not BOUNDS[0] <= ratio <= BOUNDS[1]:
-            return  # not a scale error: a slip the detector missed, or a stretch gone wrong
-        self.scale += GAIN * (ratio - self.scale) if self.windows else ratio - self.scale
-        self.scale = min(BOUNDS[1], max(BOUNDS[0], self.scale))
+            return False
+        kappa = (heading - self._start[2]) / df
+        self._start = (wheel_m, floor, heading)
+        if dw * df <= 0 or not BOUNDS[0] <= dw / df <= BOUNDS[1] or abs(kappa) > MAX_CURVATURE:
+            self._fresh_stretch = True  # not a scale error: a slip the detector missed, or a stretch gone wrong
+            return False
+        if self._fresh_stretch:  # a new stretch brings its own end's quantisation
+            self._var_sum += 2.0 * (self.count_m**2 / 12.0 + END_NOISE_M**2)
+            self._fresh_stretch = False
+        fade = math.exp(-abs(df) / MEMORY_M)
+        f, k = abs(df), abs(df) * kappa * (1.0 if df > 0 else -1.0)
+        w = abs(dw)
+        weight = 1.0 / (WINDOW_NOISE * f) ** 2
+        self._ff = self._ff * fade + weight * f * f
+        self._fk = self._fk * fade + weight * f * k
+        self._kk = self._kk * fade + weight * k * k
+        self._wf = self._wf * fade + weight * w * f
+        self._wk = self._wk * fade + weight * w * k
+        self._floor_sum = self._floor_sum * fade + f
+        self._var_sum *= fade * fade
+        self._solve()
         self.windows += 1
+        self._decide()
+        return True
 
-    def _floor_at(self, t_ns: int) -> float | None:
+    def _solve(self) -> None:
+        # Weighted least squares, with the prior on b (zero, σ = WHEEL_Y_M) as a pseudo-observation.
+        kk = self._kk + 1.0 / WHEEL_Y_M**2
+        det = self._ff * kk - self._fk * self._fk
+        if det <= 0:
+            return
+        a = (self._wf * kk - self._wk * self._fk) / det
+        b = (self._ff * self._wk - self._fk * self._wf) / det
+        self._fit = (a, b)
+        self._fit_var = kk / det
+
+    def _decide(self) -> None:
+        lam, off = self.scale, abs(self.scale - 1.0)
+        if self.applied != 1.0:
+            # Once applied, λ follows the estimate; it falls back to one only well inside the dead band.
+            self.applied = 1.0 if off < 0.5 * DEADBAND else lam
+        elif off > max(DEADBAND, SIGMAS * self.sigma) and self._floor_sum >= MIN_FLOOR_M:
+            self.applied = lam
+        self.applied = min(BOUNDS[1], max(BOUNDS[0], self.applied))
+
+    def _floor_at(self, t_ns: int) -> tuple[float, float] | None:
         f = self._floor
         if len(f) < 2 or not f[0][0] <= t_ns <= f[-1][0]:
             return None
-        i = bisect.bisect_left([t for t, _ in f], t_ns)
+        i = bisect.bisect_left([e[0] for e in f], t_ns)
         if f[i][0] == t_ns or i == 0:
-            return f[i][1]
-        (t0, d0), (t1, d1) = f[i - 1], f[i]
-        return d0 + (d1 - d0) * (t_ns - t0) / (t1 - t0)
+            return f[i][1], f[i][2]
+        (t0, d0, h0), (t1, d1, h1) = f[i - 1], f[i]
+        u = (t_ns - t0) / (t1 - t0)
+        return d0 + (d1 - d0) * u, h0 + (h1 - h0) * u

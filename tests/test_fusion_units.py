@@ -1,0 +1,194 @@
+"""The fusion (robotd/estimator/fusion.py) through Odometry on scripted flow, wheel and gyro: fast and exact.
+
+A scripted flow estimator stands in for KeyframeFlow: it chains keyframe-relative fits of a known drive exactly as
+the real one does (pose = keyframe ⊕ rel, a new keyframe every few centimetres), with whatever quality and
+dropouts a test asks for. The wheel is an ACE-128 on the 58 mm wheel; the gyro a 200 Hz one with a bias.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from robotd.estimator.camera_model import CameraModel, Intrinsics, Mount
+from robotd.estimator.flow import FlowStep
+from robotd.estimator.imu import ImuSample
+from robotd.estimator.odometry import Odometry
+from robotd.estimator.se2 import between, compose
+from robotd.estimator.wheel import ROBOT_WHEEL
+
+FPS = 120.0
+DT_NS = round(1e9 / FPS)
+Z3 = np.zeros((3, 3))
+
+
+class ScriptedFlow:
+    """Keyframe-relative fits of a scripted drive: truth(t) → pose; fit(i) → (valid, quality)."""
+
+    name = "keyframe"
+
+    def __init__(self, truth, fit=lambda i: (True, 0.9), renew_m=0.02, noise=0.0, seed=0):
+        self.truth, self.fit, self.renew_m, self.noise = truth, fit, renew_m, noise
+        self.reset()
+        self._rng = np.random.default_rng(seed)
+
+    def reset(self):
+        self.i = 0
+        self.kf_true = self.kf_est = None
+        self.pose = (0.0, 0.0, 0.0)
+
+    def step(self, frame, t_ns):
+        i, self.i = self.i, self.i + 1
+        true = self.truth(i / FPS)
+        if self.kf_true is None:
+            self.kf_true, self.kf_est = true, self.pose
+            return FlowStep(t_ns, self.pose, Z3, (0, 0, 0), Z3, (0, 0, 0), 0.0, False, keyframe=True)
+        valid, quality = self.fit(i)
+        if not valid:  # the real estimator renews its keyframe on a frame without a fit
+            self.kf_true, self.kf_est = true, self.pose
+            return FlowStep(t_ns, self.pose, Z3, (0, 0, 0), Z3, (0, 0, 0), 0.0, False, keyframe=True)
+        rel = between(self.kf_true, true)
+        rel = (rel[0] + self._rng.normal(0, self.noise), rel[1] + self._rng.normal(0, self.noise), rel[2])
+        self.pose = compose(self.kf_est, rel)
+        renew = math.hypot(rel[0], rel[1]) > self.renew_m
+        if renew:
+            self.kf_true, self.kf_est = true, self.pose
+        cov = np.diag([1e-8, 1e-8, 1e-6])
+        return FlowStep(t_ns, self.pose, cov, (0, 0, 0), cov, (0.3, 0.0, 0.0), quality, True, keyframe=renew,
+                        rel=rel, rel_cov=cov)  # fmt: skip
+
+
+def camera():
+    return CameraModel(320, 240, Intrinsics(317.4, 317.4, 159.5, 119.5), Mount(0.12, 0.0, 0.2, 0.0, 0.0))
+
+
+def arc(v=0.3, kappa=0.0, start_s=0.2):
+    """Rear-axle pose at t for a drive at speed v on curvature kappa(s), starting at start_s (a numeric path)."""
+    n = 20000
+    ts = np.linspace(0, 60, n)
+    s = np.maximum(ts - start_s, 0.0) * v
+    k = np.array([kappa(x) if callable(kappa) else kappa for x in s])
+    ds = np.diff(s, prepend=0.0)
+    th = np.cumsum(k * ds)
+    x = np.cumsum(np.cos(th) * ds)
+    y = np.cumsum(np.sin(th) * ds)
+
+    def truth(t):
+        return (float(np.interp(t, ts, x)), float(np.interp(t, ts, y)), float(np.interp(t, ts, th)))
+
+    def distance(t):
+        return float(np.interp(t, ts, s))
+
+    def yaw_rate(t):
+        return float(np.interp(t, ts, np.gradient(th, ts)))
+
+    return truth, distance, yaw_rate
+
+
+def drive(flow, distance, seconds, *, yaw_rate=None, bias=0.0, gyro_scale=1.0, wheel_scale=1.0, imu=True, **kw):
+    """Runs an Odometry over the script; returns (odometry, poses). Encoder at 500 Hz, gyro at 200 Hz."""
+    odo = Odometry(camera(), imu_rotation=np.eye(3) if imu else None, **kw)
+    odo.estimator = flow
+    poses = []
+    te = te_next = 0.0
+    tg = 0.0
+    for i in range(round(seconds * FPS)):
+        t = i / FPS
+        enc, gyro = [], []
+        while te_next <= t:
+            pos = round(distance(te_next) * wheel_scale / ROBOT_WHEEL.metres_per_count) % 128
+            enc.append((round(te_next * 1e9), pos))
+            te_next += 1 / 500
+        while tg <= t:
+            wz = gyro_scale * (yaw_rate(tg) if yaw_rate else 0.0) + bias
+            gyro.append(ImuSample(round(tg * 1e9), (0.0, 0.0, wz), (0.0, 0.0, 9.81)))
+            tg += 1 / 200
+        poses.append(odo.step(None, i * DT_NS, enc, gyro if imu else ()))
+    del te
+    return odo, poses
+
+
+def test_where_the_floor_is_seen_the_fused_pose_is_the_flow_bit_for_bit():
+    # Every fit weak (0.2–0.5: a bouncing, blurred 1 m/s drive scores so), some keyframes renewed on the weakest:
+    # the old filter threw such fits away and ended 5–10× worse than the flow. Now each one is chained.
+    truth, distance, _ = arc(kappa=lambda s: 1.5 * math.sin(2 * s))
+    rng = np.random.default_rng(1)
+    qualities = rng.uniform(0.2, 0.5, 2000)
+    flow = ScriptedFlow(truth, fit=lambda i: (True, float(qualities[i])), noise=2e-4)
+    _, poses = drive(flow, distance, 10.0)
+    assert all((p.x_m, p.y_m, p.yaw_rad) == p.flow.pose for p in poses)
+    assert {p.source for p in poses[30:]} == {"fused"}
+
+
+def test_the_gyro_bias_is_learnt_at_a_standstill():
+    truth, distance, _ = arc(v=0.0)
+    bias = math.radians(0.3)
+    odo, poses = drive(ScriptedFlow(truth), distance, 5.0, bias=bias)
+    assert odo.gyro_bias_rps == pytest.approx(bias, abs=math.radians(0.01))
+    assert all(p.yaw_rad == 0.0 for p in poses)  # the flow says still; the gyro's bias moves nothing
+
+
+def test_the_gyro_bias_is_learnt_standing_on_a_blank_floor_and_the_heading_held():
+    truth, distance, _ = arc(v=0.0)
+    bias = math.radians(-0.4)
+    odo, poses = drive(ScriptedFlow(truth, fit=lambda i: (False, 0.0)), distance, 5.0, bias=bias)
+    assert odo.gyro_bias_rps == pytest.approx(bias, abs=math.radians(0.01))
+    assert max(abs(p.yaw_rad) for p in poses) == 0.0  # a car standing still cannot turn, whatever the gyro says
+    assert {p.source for p in poses[5:]} == {"encoder+gyro"}
+
+
+def test_a_blank_floor_in_a_turn_is_carried_by_the_gyro_and_not_by_the_held_steering():
+    # 1 m of arc at κ = 1 seen, then the steering reverses to κ = −1 on 0.6 m of blank floor.
+    def kappa(s):
+        return 1.0 if s < 1.0 else -1.0
+
+    truth, distance, yaw_rate = arc(kappa=kappa)
+    blank = (round((0.2 + 1.0 / 0.3) * FPS), round((0.2 + 1.6 / 0.3) * FPS))
+
+    def fit(i):
+        return (not blank[0] <= i < blank[1], 0.9)
+
+    bias = math.radians(0.3)
+    end = blank[1] - 1
+    errors = {}
+    for imu in (True, False):
+        _, poses = drive(ScriptedFlow(truth, fit=fit), distance, (end + 1) / FPS, yaw_rate=yaw_rate, bias=bias,
+                         gyro_scale=1.005, imu=imu)  # fmt: skip
+        p, t = poses[end], truth(end / FPS)
+        errors[imu] = (math.hypot(p.x_m - t[0], p.y_m - t[1]), abs(p.yaw_rad - t[2]))
+        assert {q.source for q in poses[blank[0] + 1 : end]} == {"encoder+gyro" if imu else "encoder"}
+    assert errors[True][0] < 0.005 and errors[True][1] < math.radians(0.5)  # 1.6 m driven
+    assert errors[False][1] > math.radians(10)  # the held steering cannot know it reversed
+
+
+def test_a_wheel_that_spins_is_a_slip_and_moves_nothing():
+    truth, distance, _ = arc()
+
+    def spinning(t):  # 5 cm of extra wheel between 1 and 1.5 s
+        return distance(t) + 0.05 * min(max((t - 1.0) / 0.5, 0.0), 1.0)
+
+    odo, poses = drive(ScriptedFlow(truth), spinning, 3.0)
+    assert odo.slip_events == 1
+    assert any(p.slip for p in poses) and not poses[-1].slip
+    assert all((p.x_m, p.y_m, p.yaw_rad) == p.flow.pose for p in poses)
+    assert odo._lam == 1.0
+
+
+def test_a_camera_height_three_per_cent_off_is_learnt_and_the_path_rescaled():
+    # The flow reads 3 % short (the camera sits 3 % higher than calibrated); a 0.3 % wheel error is not a reason
+    # to touch a calibrated camera, a 3 % disagreement is.
+    truth, distance, _ = arc(kappa=lambda s: 0.8 * math.sin(1.5 * s))
+
+    def short(t):
+        x, y, th = truth(t)
+        return (x / 1.03, y / 1.03, th)
+
+    odo, poses = drive(ScriptedFlow(short), distance, 10.0)
+    assert odo.flow_scale == pytest.approx(1.03, abs=0.003)
+    end, t = poses[-1], truth(10.0 - 1 / FPS)
+    assert math.hypot(end.x_m - t[0], end.y_m - t[1]) < 0.002 * distance(10.0)
+    odo, poses = drive(ScriptedFlow(truth), distance, 10.0, wheel_scale=1.003)
+    assert odo.flow_scale == pytest.approx(1.003, abs=0.002)
+    assert all((p.x_m, p.y_m, p.yaw_rad) == p.flow.pose for p in poses)  # within the dead band: not applied
