@@ -70,11 +70,11 @@ def cmd_replay(args: argparse.Namespace) -> int:
         params = cfg.estimator.keyframe
         fusion_params = cfg.estimator.fusion
         estimator = estimator or cfg.estimator.name
-        online_scale = online_scale or cfg.estimator.online_scale
+        online_scale = cfg.estimator.online_scale if online_scale is None else online_scale
     out = _output(args.out)
     summary = replay(Path(args.recording), out, estimator=estimator or "keyframe", params=params,
-                     fusion=not args.no_fusion, online_scale=online_scale, fusion_params=fusion_params,
-                     progress=_progress("frame"))  # fmt: skip
+                     fusion=not args.no_fusion, online_scale=online_scale is not False, fusion_params=fusion_params,
+                     use_imu=not args.no_imu, progress=_progress("frame"))  # fmt: skip
     print(json.dumps(summary))
     return EXIT_OK
 
@@ -267,8 +267,10 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--out", required=True, metavar="EST.tum", help="where to write the estimated trajectory")
     r.add_argument("--config", metavar="CFG", help="config.yaml whose estimator section to use")
     r.add_argument("--no-fusion", action="store_true", help="flow alone, without the wheel encoder")
-    r.add_argument("--online-scale", action="store_true", help="correct the flow's scale by the wheel (as "
-                   "estimator.online_scale)")  # fmt: skip
+    r.add_argument("--no-imu", action="store_true", help="without the recording's IMU (imu.csv), as before it had one")
+    r.add_argument("--online-scale", action=argparse.BooleanOptionalAction, default=None,
+                   help="correct the flow's scale by the wheel once significant (default: the config's "
+                   "estimator.online_scale, true)")  # fmt: skip
     r.add_argument("--estimator", choices=ESTIMATORS, default=None,
                    help="keyframe (default), ksigma (the ARES paper's method) or baseline (plain OpenCV)")  # fmt: skip
     r.set_defaults(func=cmd_replay)

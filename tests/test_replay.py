@@ -1,10 +1,13 @@
 """simulate → replay end to end, through the real command line, and the accuracy it must reach."""
 
 import json
+import shutil
 import subprocess
 import sys
 
+import numpy as np
 import pytest
+import yaml
 
 from robotd import recording
 from robotd.offline.replay import replay
@@ -73,3 +76,63 @@ def test_replay_is_deterministic(short_drive, tmp_path):
 def test_comparison_estimators_run(short_drive, tmp_path, estimator):
     s = replay(short_drive, tmp_path / "e.tum", estimator=estimator)
     assert s["estimator"] == estimator and s["frames"] > 100 and s["end_err_pct"] < 50
+
+
+@pytest.fixture(scope="session")
+def imu_drive(tmp_path_factory):
+    from tests.e2e.imu_drive import imu_drive_path
+
+    return imu_drive_path(tmp_path_factory)
+
+
+def test_run_odometry_feeds_the_recordings_imu_by_frame_with_its_mount(imu_drive, monkeypatch):
+    from robotd.estimator.odometry import Odometry
+    from robotd.offline import replay as replay_module
+    from robotd.offline.replay import run_odometry
+
+    made: list = []
+
+    class Spy(Odometry):
+        def __init__(self, *a, **k) -> None:
+            super().__init__(*a, **k)
+            self.imu_given: list = []
+            made.append(self)
+
+        def step(self, frame, t_ns, encoder_samples=(), imu_samples=()):
+            self.imu_given.append(list(imu_samples))
+            return super().step(frame, t_ns, encoder_samples, imu_samples)
+
+    monkeypatch.setattr(replay_module, "Odometry", Spy)
+    rec = recording.load(imu_drive)
+    n = 20
+    for use_imu in (True, False):
+        _, odo, steps = run_odometry(rec, use_imu=use_imu)
+        for _ in zip(range(n), steps, strict=False):
+            pass
+        if use_imu:
+            assert np.array_equal(odo.imu_rotation, rec.imu.info.rotation())
+            assert odo.imu_given == list(rec.imu_by_frame())[:n] and sum(map(len, odo.imu_given)) > n
+        else:
+            assert odo.imu_rotation is None and odo.imu_given == [[]] * n
+    assert len(made) == 2
+
+
+def test_replay_says_whether_it_used_the_imu_and_no_imu_keeps_the_old_behaviour(imu_drive, short_drive, tmp_path):
+    with_imu = run_cli("replay", str(imu_drive), "--out", str(tmp_path / "a.tum"))
+    without = run_cli("replay", str(imu_drive), "--out", str(tmp_path / "b.tum"), "--no-imu")
+    assert with_imu.returncode == 0 and without.returncode == 0, with_imu.stderr + without.stderr
+    a, b = json.loads(with_imu.stdout), json.loads(without.stdout)
+    assert a["imu"] is True and b["imu"] is False and b["gyro_bias_rps"] is None
+    assert a["gyro_bias_rps"] is None or isinstance(a["gyro_bias_rps"], float)  # null until the filter learns one
+    assert a["frames"] == b["frames"] == len(recording.load(imu_drive))
+    # --no-imu is the replay of the same recording without its imu.csv.
+    plain = tmp_path / "plain"
+    shutil.copytree(imu_drive, plain)
+    (plain / "imu.csv").unlink()
+    meta = yaml.safe_load((plain / "recording.yaml").read_text())
+    del meta["imu"]
+    (plain / "recording.yaml").write_text(yaml.safe_dump(meta))
+    c = replay(plain, tmp_path / "c.tum")
+    assert c["imu"] is False
+    assert (tmp_path / "c.tum").read_text() == (tmp_path / "b.tum").read_text()
+    assert replay(short_drive, tmp_path / "d.tum")["imu"] is False
