@@ -3,16 +3,22 @@
 Topics (Foxglove's own schemas, protobuf-encoded, through foxglove-sdk):
   /camera/image        foxglove.RawImage (mono8), every frame
   /camera/calibration  foxglove.CameraCalibration (plumb_bob), once a second
-  /tf                  foxglove.FrameTransform: odom → base_link every pose, base_link → camera (the mount)
+  /tf                  foxglove.FrameTransform: odom → base_link every pose, base_link → camera (the mount),
+                       base_link → imu (the IMU's mount, when the recording has one)
   /odometry/pose       foxglove.PoseInFrame in "odom": the estimate
   /truth/pose          foxglove.PoseInFrame in "odom": truth.tum, when the recording has one
 and, in JSON with the JSON schema of robotd's shared message models (robotd.messages):
   /robotd/pose         robotd Pose (quality, source, slip, covariance), every frame
   /robotd/health       robotd Health, once a second
   /encoder             the wheel: t_ns, position, distance_m
+  /imu                 the IMU (when the recording has imu.csv), every sample: timestamp, frame_id "imu",
+                       angular_velocity {x, y, z} in rad/s and linear_acceleration {x, y, z} (specific force) in
+                       m/s², in the IMU's own axes as recorded (the /tf base_link → imu turns them into the base's)
 
 With --est the poses are that file's; without it the estimator runs here over the recording (fused when it
-has an encoder), which also yields /robotd/pose and /robotd/health — health as this replay measured it.
+has an encoder, with its gyro when it has an IMU), which also yields /robotd/pose and /robotd/health — health
+as this replay measured it. Wheel and IMU samples are exported up to the last frame's time, as the odometry
+gets them.
 Times are the recording's own clock (CLOCK_MONOTONIC on the robot), the same as in its TUM files.
 """
 
@@ -32,7 +38,23 @@ from robotd.messages import Health, Pose
 from robotd.offline.evaluate import relative_to_start, truth_at
 from robotd.tum import read_tum
 
-ODOM, BASE, CAMERA = "odom", "base_link", "camera"
+ODOM, BASE, CAMERA, IMU = "odom", "base_link", "camera", "imu"
+
+_VECTOR3 = {"type": "object", "properties": {a: {"type": "number"} for a in "xyz"}, "required": ["x", "y", "z"]}
+IMU_SCHEMA = {
+    "type": "object",
+    "title": "robotd.Imu",
+    "description": "one IMU sample in the IMU's own axes (frame_id imu)",
+    "properties": {
+        "timestamp": {"type": "object", "properties": {"sec": {"type": "integer"}, "nsec": {"type": "integer"}},
+                      "required": ["sec", "nsec"]},
+        "frame_id": {"type": "string"},
+        "t_ns": {"type": "integer", "description": "the recording's clock (CLOCK_MONOTONIC on the robot)"},
+        "angular_velocity": {**_VECTOR3, "description": "rad/s"},
+        "linear_acceleration": {**_VECTOR3, "description": "specific force, m/s²"},
+    },
+    "required": ["timestamp", "frame_id", "angular_velocity", "linear_acceleration"],
+}  # fmt: skip
 
 
 def _quaternion(r: np.ndarray) -> tuple[float, float, float, float]:
@@ -52,7 +74,7 @@ def _quaternion(r: np.ndarray) -> tuple[float, float, float, float]:
 
 
 class _Channels:
-    def __init__(self, ctx, has_truth: bool, has_encoder: bool, has_robotd: bool) -> None:
+    def __init__(self, ctx, has_truth: bool, has_encoder: bool, has_robotd: bool, has_imu: bool = False) -> None:
         import foxglove
         from foxglove import channels as ch
 
@@ -67,6 +89,7 @@ class _Channels:
                       "properties": {"t_ns": {"type": "integer"}, "position": {"type": "integer"},
                                      "distance_m": {"type": "number"}}}  # fmt: skip
             self.encoder = foxglove.Channel("/encoder", schema=schema, context=ctx)
+        self.imu = foxglove.Channel("/imu", schema=IMU_SCHEMA, context=ctx) if has_imu else None
         self.robotd_pose = self.robotd_health = None
         if has_robotd:
             self.robotd_pose = foxglove.Channel("/robotd/pose", schema=_titled(Pose), context=ctx)
@@ -77,6 +100,14 @@ def _titled(model) -> dict:
     schema = model.model_json_schema()
     schema["title"] = f"robotd.{model.__name__}"
     return schema
+
+
+def _imu_message(sample) -> dict:
+    g, a = sample.gyro, sample.accel
+    return {"timestamp": {"sec": sample.t_ns // 1_000_000_000, "nsec": sample.t_ns % 1_000_000_000},
+            "frame_id": IMU, "t_ns": sample.t_ns,
+            "angular_velocity": {"x": g[0], "y": g[1], "z": g[2]},
+            "linear_acceleration": {"x": a[0], "y": a[1], "z": a[2]}}  # fmt: skip
 
 
 def _stamp(t_ns: int):
@@ -142,15 +173,17 @@ def export(rec_path: Path, out: Path, est_path: Path | None = None, *, fusion: b
         writer = foxglove.open_mcap(out, allow_overwrite=True, context=ctx)
     except Exception as e:
         raise OutputError(f"cannot write {out}: {e}") from None
-    c = _Channels(ctx, truth is not None, rec.encoder is not None, est is None)
+    c = _Channels(ctx, truth is not None, rec.encoder is not None, est is None, rec.imu is not None)
     cam = rec.camera
     m = cam.mount
     mount_q = _quaternion(mount_rotation(m))
+    imu_q = _quaternion(rec.imu.info.rotation()) if rec.imu is not None else None
+    imu = rec.imu_by_frame()  # likewise for the IMU
     stamps = rec.t_ns.tolist()
     wheel = rec.wheel_by_frame()  # the samples up to each frame's time, as the odometry gets them
     enc_dist = rec.encoder.distance_m().tolist() if rec.encoder is not None else []
     j = 0  # encoder samples logged so far
-    counts = {"frames": 0, "poses": 0, "health": 0, "encoder": 0}
+    counts = {"frames": 0, "poses": 0, "health": 0, "encoder": 0, "imu": 0}
     second: list[tuple[float, float, str]] = []  # (step ms, quality, source) in the current second
     second_start = next_calibration = stamps[0]
     try:
@@ -159,6 +192,9 @@ def export(rec_path: Path, out: Path, est_path: Path | None = None, *, fusion: b
             for t_enc, position in next(wheel):
                 c.encoder.log({"t_ns": t_enc, "position": position, "distance_m": enc_dist[j]}, log_time=t_enc)
                 j += 1
+            for sample in next(imu):
+                c.imu.log(_imu_message(sample), log_time=sample.t_ns)
+                counts["imu"] += 1
             frame = np.ascontiguousarray(rec.frames[i])
             c.image.log(RawImage(timestamp=_stamp(t), frame_id=CAMERA, width=cam.width, height=cam.height,
                                  encoding="mono8", step=cam.width, data=frame.tobytes()), log_time=t)  # fmt: skip
@@ -167,6 +203,8 @@ def export(rec_path: Path, out: Path, est_path: Path | None = None, *, fusion: b
                 next_calibration = t + 1_000_000_000
                 c.calibration.log(_calibration(t, cam), log_time=t)
                 c.tf.log(_transform(t, BASE, CAMERA, (m.x_m, m.y_m, m.height_m), mount_q), log_time=t)
+                if imu_q is not None:  # the format gives the IMU's axes, not its place: at base_link's origin
+                    c.tf.log(_transform(t, BASE, IMU, (0.0, 0.0, 0.0), imu_q), log_time=t)
             pose_xyyaw = None
             if steps is not None:
                 _, p, took = next(steps)
@@ -177,7 +215,8 @@ def export(rec_path: Path, out: Path, est_path: Path | None = None, *, fusion: b
                                        slip=p.slip).model_dump(mode="json"), log_time=t)  # fmt: skip
                 second.append((1e3 * took, p.quality, p.source))
                 if t - second_start >= 1_000_000_000 or i == n - 1:
-                    _log_health(c, t, second, (t - stamps[0]) / 1e9, i + 1, j, odo.slip_events)
+                    _log_health(c, t, second, (t - stamps[0]) / 1e9, i + 1, j, odo.slip_events, counts["imu"],
+                                odo.gyro_bias_rps)  # fmt: skip
                     counts["health"] += 1
                     second, second_start = [], t
             elif t in est_at:
@@ -200,11 +239,13 @@ def export(rec_path: Path, out: Path, est_path: Path | None = None, *, fusion: b
             **counts, "truth": truth is not None}  # fmt: skip
 
 
-def _log_health(c: _Channels, t: int, second: list, uptime_s: float, frames: int, enc: int, slips: int) -> None:
+def _log_health(c: _Channels, t: int, second: list, uptime_s: float, frames: int, enc: int, slips: int,
+                imu: int = 0, gyro_bias_rps: float | None = None) -> None:  # fmt: skip
     ms = np.array([s[0] for s in second]) if second else np.zeros(1)
     h = Health(state="ok", t_ns=t, fps=float(len(second)), frames_dropped=0, worker_restarts=0,
                latency_ms_p50=round(float(np.percentile(ms, 50)), 3),
                latency_ms_p99=round(float(np.percentile(ms, 99)), 3), led_duty=0.0, encoder_invalid=0,
                uptime_s=round(uptime_s, 3), frames=frames, encoder_samples=enc, slip_events=slips,
+               imu_samples=imu, gyro_bias_rps=gyro_bias_rps,
                reason="replayed by robotd export-mcap")  # fmt: skip
     c.robotd_health.log(h.model_dump(mode="json"), log_time=t)
