@@ -330,7 +330,7 @@ def build_parser() -> argparse.ArgumentParser:
     k.add_argument("--write", metavar="CONFIG", help="write height and mount yaw into this config, keeping comments")
     k.set_defaults(func=cmd_calibrate)
 
-    rc = sub.add_parser("record", help="on the robot: have the running daemon record camera and encoder into OUT")
+    rc = sub.add_parser("record", help="on the robot: have the running daemon record camera, encoder and IMU into OUT")
     rc.add_argument("out", metavar="OUT", help="a new directory (robotd-recording/1) the daemon may write")
     rc.add_argument("--duration", type=float, metavar="S", help="seconds of frames; default: until Ctrl-C")
     rc.add_argument("--socket", metavar="PATH", help="the daemon's control socket (default: from --config, "
