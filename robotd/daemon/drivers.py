@@ -202,8 +202,8 @@ def build_drivers(cfg: Config, *, replay: Path | Recording | None = None, pin_fa
 
                 from robotd.sim.imu import ImuSpec
 
-                m = cfg.imu.mount
-                mount_deg = (math.degrees(m.roll_rad), math.degrees(m.pitch_rad), math.degrees(m.yaw_rad))
+                im = cfg.imu.mount
+                mount_deg = (math.degrees(im.roll_rad), math.degrees(im.pitch_rad), math.degrees(im.yaw_rad))
                 spec = replace(spec, imu=ImuSpec(rate_hz=cfg.imu.rate_hz, mount_deg=mount_deg))
             rig = SimRig(spec.with_all_effects() if s.all_effects else spec)
             camera_model = rig.camera_model  # the simulator's exact calibration
