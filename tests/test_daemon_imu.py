@@ -569,3 +569,15 @@ def test_the_sim_drivers_with_an_imu_drive_the_daemon_and_the_filter_gets_the_gy
     assert svc._worker_spec().imu_rotation == tuple(np.eye(3).ravel().tolist())
     x, y, _ = svc.poses.last_pose
     assert abs(x - 1.0) < 0.05 and abs(y) < 0.05
+
+
+def test_the_real_serial_imu_is_attached_to_the_real_serial_encoder(short_drive):
+    from robotd.hardware.encoder import SerialAce128
+    from robotd.hardware.imu import SerialImu
+
+    cfg = parse({"camera": {"driver": "replay", "recording": str(short_drive)}, "illuminator": {"mock": True},
+                 "encoder": {"driver": "serial", "port": "loop://"}, "imu": {"driver": "serial"}})  # fmt: skip
+    with build_drivers(cfg) as d:
+        assert isinstance(d.encoder, SerialAce128) and isinstance(d.imu, SerialImu)
+        assert d.encoder.imu is d.imu
+        assert d.imu.problem is not None  # the port is not open yet: no readings, said so
