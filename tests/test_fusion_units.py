@@ -87,6 +87,14 @@ def arc(v=0.3, kappa=0.0, start_s=0.2):
     return truth, distance, yaw_rate
 
 
+def assert_is_the_flow(poses, distance_m):
+    """The fused pose is the flow's: the heading bit for bit, the position within what an applied λ may move it
+    (the λ measured against a calibrated camera is applied only as far as the camera may be off: 0.05 % here)."""
+    assert all(p.yaw_rad == p.flow.pose[2] for p in poses)
+    gap = max(math.hypot(p.x_m - p.flow.pose[0], p.y_m - p.flow.pose[1]) for p in poses)
+    assert gap <= 0.0005 * distance_m
+
+
 def drive(flow, distance, seconds, *, yaw_rate=None, bias=0.0, gyro_scale=1.0, wheel_scale=1.0, imu=True, **kw):
     """Runs an Odometry over the script; returns (odometry, poses). Encoder at 500 Hz, gyro at 200 Hz."""
     odo = Odometry(camera(), imu_rotation=np.eye(3) if imu else None, **kw)
@@ -118,7 +126,7 @@ def test_where_the_floor_is_seen_the_fused_pose_is_the_flow_bit_for_bit():
     qualities = rng.uniform(0.2, 0.5, 2000)
     flow = ScriptedFlow(truth, fit=lambda i: (True, float(qualities[i])), noise=2e-4)
     _, poses = drive(flow, distance, 10.0)
-    assert all((p.x_m, p.y_m, p.yaw_rad) == p.flow.pose for p in poses)
+    assert_is_the_flow(poses, distance(10.0))
     assert {p.source for p in poses[30:]} == {"fused"}
 
 
@@ -172,8 +180,7 @@ def test_a_wheel_that_spins_is_a_slip_and_moves_nothing():
     odo, poses = drive(ScriptedFlow(truth), spinning, 3.0)
     assert odo.slip_events == 1
     assert any(p.slip for p in poses) and not poses[-1].slip
-    assert all((p.x_m, p.y_m, p.yaw_rad) == p.flow.pose for p in poses)
-    assert odo._lam == 1.0
+    assert_is_the_flow(poses, distance(3.0))  # the slip is kept out of the scale too
 
 
 def test_a_camera_height_three_per_cent_off_is_learnt_and_the_path_rescaled():
@@ -191,4 +198,4 @@ def test_a_camera_height_three_per_cent_off_is_learnt_and_the_path_rescaled():
     assert math.hypot(end.x_m - t[0], end.y_m - t[1]) < 0.002 * distance(10.0)
     odo, poses = drive(ScriptedFlow(truth), distance, 10.0, wheel_scale=1.003)
     assert odo.flow_scale == pytest.approx(1.003, abs=0.002)
-    assert all((p.x_m, p.y_m, p.yaw_rad) == p.flow.pose for p in poses)  # within the dead band: not applied
+    assert_is_the_flow(poses, distance(10.0))  # a wheel within its tolerance does not move a calibrated camera

@@ -148,19 +148,23 @@ def test_a_changed_scale_is_followed_and_applied_once_significant():
     feed(est, lambda t: 0.3 * t, floor, duration_s=8.0, start_s=3.0,
          on_frame=lambda e: seen.append((e.scale, e.applied)))  # fmt: skip
     estimates = [a for a, _ in seen]
-    updates = [b for a, b in itertools.pairwise(estimates) if b != a]
+    updates = [b for a, b in itertools.pairwise(estimates) if abs(b - a) > 1e-9]
     assert len(updates) >= 8
     assert all(b > a for a, b in itertools.pairwise(updates))  # straight towards the new ratio
     assert 1.05 < updates[-1] <= 1.1 + 1e-9  # the old stretch still weighs, fading over scale.MEMORY_M
-    applied = [b for _, b in seen]
-    first = next(i for i, b in enumerate(applied) if b != 1.0)
-    assert estimates[first] - 1.0 > scale.DEADBAND  # applied only once beyond the dead band
-    assert applied[-1] == estimates[-1]  # and then it follows the estimate
+    assert all(min(1.0, a) - 1e-12 <= b <= max(1.0, a) + 1e-12 for a, b in seen)  # between one and the measured λ…
+    assert seen[-1][1] == pytest.approx(seen[-1][0], abs=0.002)  # …and once sure, the measured one
+    assert est.miscalibrated > 0.99
 
 
-def test_a_wheel_within_the_dead_band_is_measured_but_not_applied():
+def test_a_wheel_within_its_tolerance_is_measured_but_hardly_applied():
+    # A tyre 0.4 % larger than nominal against a calibrated camera: the camera is believed.
     est = ScaleEstimator()
-    feed(est, lambda t: 1.006 * 0.3 * t, lambda t: 0.3 * t, duration_s=20.0)  # a tyre 0.6 % larger than nominal
-    assert est.scale == pytest.approx(1.006, abs=1e-4)
+    feed(est, lambda t: 1.004 * 0.3 * t, lambda t: 0.3 * t, duration_s=20.0)
+    assert est.scale == pytest.approx(1.004, abs=1e-4)
     assert est.sigma < 0.002
-    assert est.applied == 1.0
+    assert abs(est.applied - 1.0) < 0.0004
+    # A camera 3 % off is not a tyre: applied within the first 0.6 m.
+    off = ScaleEstimator()
+    feed(off, lambda t: 1.03 * 0.3 * t, lambda t: 0.3 * t, duration_s=2.0)
+    assert off.applied == pytest.approx(1.03, abs=0.003)

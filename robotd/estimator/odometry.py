@@ -158,15 +158,19 @@ class Odometry:
             fu.calibrate_gyro(gyro_turn, dt, chain_turn, chain_var, still)
         wheel_ok = self._wheel_now is not None
         slipping = self._check_slip(t_ns, trusted)
-        self._learn_scale(t_ns, trusted and not slipping)
+        self._learn_scale(t_ns, trusted, slipping)
         if trusted:
             source = "fused" if wheel_ok and not slipping else "flow"
         else:
             source = "encoder+gyro" if self._yaw_axis is not None else "encoder"
         x, y, yaw = fu.pose
-        return OdometryPose(t_ns, x, y, yaw, vx, fu.yaw_rate, fu.pose_cov + fu.view_cov, f.quality if trusted else 0.0,
-                            source, f,
-                            slipping)  # fmt: skip
+        # Published: the chain's covariance, the view's offset, and the scale's: λ's uncertainty stretches the
+        # path about its start.
+        cov = fu.pose_cov + fu.view_cov
+        if self.online_scale:
+            cov[:2, :2] += self._scale.applied_var * np.outer((x, y), (x, y))
+        quality = f.quality if trusted else 0.0
+        return OdometryPose(t_ns, x, y, yaw, vx, fu.yaw_rate, cov, quality, source, f, slipping)
 
     # -- inputs ----------------------------------------------------------------------------------------------------
     def _integrate_gyro(self, samples: Iterable[ImuSample]) -> float:
@@ -243,9 +247,11 @@ class Odometry:
             return False
         return self._wheel_moved_t is None or t_ns - self._wheel_moved_t > STILL_NS
 
-    def _learn_scale(self, t_ns: int, good: bool) -> None:
+    def _learn_scale(self, t_ns: int, trusted: bool, slipping: bool) -> None:
         sc = self._scale
-        if good:
+        if slipping:
+            sc.distrust()
+        elif trusted:
             sc.floor_seen(t_ns, self._floor_path, self._heading)
         else:
             sc.interrupt()

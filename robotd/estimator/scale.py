@@ -11,11 +11,13 @@ over one unbroken stretch the encoder's 1.42 mm quantisation enters only at its 
 1/distance (a count over 0.3 m is 0.5 %, over 3 m 0.05 %). Old windows fade over `MEMORY_M` of floor, so a load
 that changes on a long patrol is followed.
 
-λ is *applied* (Odometry multiplies the flow's translation by it) only once the wheel disagrees with the camera
-by more than `DEADBAND` and by more than `SIGMAS` standard errors: a calibrated camera keeps λ = 1 exactly, so the
-fused estimate *is* the flow where the floor is seen and no wheel with its own small diameter error (tyre
-pressure, wear: a fraction of a per cent) can pull a good flow away from the truth. A camera height a few per
-cent off is caught within the first decimetres; the path driven so far is then rescaled with it (Odometry).
+λ is *applied* (Odometry multiplies the flow's translation by it) as the mean of two hypotheses weighed by how
+well each explains the measured λ: the camera is calibrated (λ = 1 exactly: what disagreement there is comes from
+the measurement and from the wheel's own diameter, a fraction of a per cent off with tyre pressure and wear,
+`WHEEL_SIGMA`), or it is not (λ anywhere within ±`MISCALIBRATED_SIGMA`, a priori `MISCALIBRATED_PRIOR` likely).
+A calibrated camera and a wheel within its tolerance keep the applied λ within a few hundredths of a per cent of
+one, so the fused estimate stays the flow's where the floor is seen; a camera height a few per cent off is caught
+within the first decimetres, and the path driven so far is rescaled with it (Odometry).
 """
 
 from __future__ import annotations
@@ -24,18 +26,19 @@ import bisect
 import math
 from collections import deque
 
+COMMIT_DELAY_NS = 200_000_000  # longer than the slip window (robotd/estimator/params.py) and then some
 WINDOW_M = 0.05  # of floor per ratio term; contiguous windows telescope, so their length is not the noise
 MAX_CURVATURE = 2.5  # 1/m: tighter turns (scrub, the arc's chord) are left out
 WHEEL_Y_M = 0.1  # prior σ of the encoder wheel's offset from the centre line
 MIN_QUALITY = 0.0  # every fit the chain uses
 BOUNDS = (0.85, 1.18)  # ±15 % or so of camera height: beyond that, recalibrate (robotd calibrate)
-DEADBAND = 0.01  # a λ within 1 % of one is not applied (a camera calibrated that well beats the wheel)
-SIGMAS = 4.0  # …nor one within this many standard errors of one
+WHEEL_SIGMA = 0.005  # the wheel's diameter against the nominal (tyres): what a calibrated camera may disagree by
+MISCALIBRATED_SIGMA = 0.05  # how far off a miscalibrated camera's scale may be…
+MISCALIBRATED_PRIOR = 0.2  # …and how likely it is that it is, before the wheel has said anything
 MEMORY_M = 20.0  # old stretches fade over this much floor
 # The flow's distance over one window against the wheel's, beyond the encoder's quantisation: 1 % (the chassis'
 # bounce moves the camera's height, and so the flow's scale, by ±1 %; the fit's own noise).
 WINDOW_NOISE = 0.01
-MIN_FLOOR_M = 0.15  # of good windows before λ may be applied
 # At each end of an unbroken stretch: the encoder's quantisation (a count/√12) and the camera's pitch, which moves
 # the view by height × Δpitch (1.5 mm for 0.4° at 0.2 m) and comes back when the pitch does.
 END_NOISE_M = 0.0015
@@ -46,6 +49,8 @@ class ScaleEstimator:
         self.count_m = count_m
         self.windows = 0
         self.applied = 1.0  # what the flow's translation is multiplied by
+        self.miscalibrated = MISCALIBRATED_PRIOR  # the probability that the camera's scale is off
+        self.applied_var = MISCALIBRATED_PRIOR * MISCALIBRATED_SIGMA**2  # of the true λ about `applied`
         # Normal equations of Δw = a·Δf + b·(κΔf), a = λ, b = −λ·y: Σ of the regressors' products and with Δw.
         self._ff = self._fk = self._kk = self._wf = self._wk = 0.0
         self._floor_sum = 0.0
@@ -53,6 +58,9 @@ class ScaleEstimator:
         self._floor: deque[tuple[int, float, float]] = deque()  # (t_ns, flow distance, heading) of recent frames
         self._start: tuple[float, float, float] | None = None  # (wheel, floor, heading) where the window began
         self._fit = (1.0, 0.0)
+        # Windows wait this long before they count: a slip is detected within the slip window, perhaps after a
+        # window that holds its start was closed.
+        self._pending: deque[tuple[int, float, float, float, bool]] = deque()
         self._fit_var = math.inf
         self._fresh_stretch = True
 
@@ -81,10 +89,15 @@ class ScaleEstimator:
             self._floor.popleft()
 
     def interrupt(self) -> None:
-        """A turn, a slip, a dropout: the window starts again once the stretch is good."""
+        """A dropout, a stretch not to use: the window starts again once the stretch is good."""
         self._start = None
         self._floor.clear()
         self._fresh_stretch = True
+
+    def distrust(self) -> None:
+        """A slip: the windows not yet committed may hold its start, before it was detected; they are dropped."""
+        self._pending.clear()
+        self.interrupt()
 
     def wheel_seen(self, t_ns: int, wheel_m: float) -> bool:
         """The wheel's reading at its own time; True when it closed a window (and may have changed `applied`)."""
@@ -103,12 +116,19 @@ class ScaleEstimator:
         if dw * df <= 0 or not BOUNDS[0] <= dw / df <= BOUNDS[1] or abs(kappa) > MAX_CURVATURE:
             self._fresh_stretch = True  # not a scale error: a slip the detector missed, or a stretch gone wrong
             return False
-        if self._fresh_stretch:  # a new stretch brings its own end's quantisation
+        self._pending.append((t_ns, abs(dw), abs(df), kappa * (1.0 if df > 0 else -1.0), self._fresh_stretch))
+        self._fresh_stretch = False
+        changed = False
+        while self._pending and self._pending[0][0] <= t_ns - COMMIT_DELAY_NS:
+            self._commit(*self._pending.popleft()[1:])
+            changed = True
+        return changed
+
+    def _commit(self, w: float, f: float, kappa: float, fresh: bool) -> None:
+        if fresh:  # a new stretch brings its own end's quantisation
             self._var_sum += 2.0 * (self.count_m**2 / 12.0 + END_NOISE_M**2)
-            self._fresh_stretch = False
-        fade = math.exp(-abs(df) / MEMORY_M)
-        f, k = abs(df), abs(df) * kappa * (1.0 if df > 0 else -1.0)
-        w = abs(dw)
+        fade = math.exp(-f / MEMORY_M)
+        k = f * kappa
         weight = 1.0 / (WINDOW_NOISE * f) ** 2
         self._ff = self._ff * fade + weight * f * f
         self._fk = self._fk * fade + weight * f * k
@@ -120,7 +140,6 @@ class ScaleEstimator:
         self._solve()
         self.windows += 1
         self._decide()
-        return True
 
     def _solve(self) -> None:
         # Weighted least squares, with the prior on b (zero, σ = WHEEL_Y_M) as a pseudo-observation.
@@ -134,13 +153,22 @@ class ScaleEstimator:
         self._fit_var = kk / det
 
     def _decide(self) -> None:
-        lam, off = self.scale, abs(self.scale - 1.0)
-        if self.applied != 1.0:
-            # Once applied, λ follows the estimate; it falls back to one only well inside the dead band.
-            self.applied = 1.0 if off < 0.5 * DEADBAND else lam
-        elif off > max(DEADBAND, SIGMAS * self.sigma) and self._floor_sum >= MIN_FLOOR_M:
-            self.applied = lam
-        self.applied = min(BOUNDS[1], max(BOUNDS[0], self.applied))
+        off = self.scale - 1.0
+        near = self.sigma**2 + WHEEL_SIGMA**2  # the disagreement's variance if the camera is calibrated…
+        far = near + MISCALIBRATED_SIGMA**2  # …and if it is not
+        # Likelihood ratio of the two, times the prior odds; exp() kept in range.
+        log_odds = 0.5 * (math.log(near / far) + off * off * (1.0 / near - 1.0 / far))
+        odds = MISCALIBRATED_PRIOR / (1.0 - MISCALIBRATED_PRIOR) * math.exp(min(log_odds, 50.0))
+        self.miscalibrated = odds / (1.0 + odds)
+        gain = MISCALIBRATED_SIGMA**2 / far  # the posterior mean of λ if miscalibrated
+        step = self.miscalibrated * gain * off
+        # Below 0.01 % a scale is not worth applying: the fused pose then stays the flow's bit for bit.
+        self.applied = 1.0 if abs(step) < 1e-4 else min(BOUNDS[1], max(BOUNDS[0], 1.0 + step))
+        # The mixture's variance about what is applied: the calibrated camera's λ is one, the other's is the
+        # measured λ pulled towards one by its prior.
+        m1 = 1.0 + gain * off
+        p1 = self.miscalibrated
+        self.applied_var = p1 * (gain * near + (m1 - self.applied) ** 2) + (1.0 - p1) * (1.0 - self.applied) ** 2
 
     def _floor_at(self, t_ns: int) -> tuple[float, float] | None:
         f = self._floor
