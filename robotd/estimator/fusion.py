@@ -35,7 +35,7 @@ from collections import deque
 import numpy as np
 
 from robotd.estimator.params import FusionParams
-from robotd.estimator.se2 import compose, compose_jacobians, wrap_angle
+from robotd.estimator.se2 import compose, wrap_angle
 from robotd.estimator.wheel import ROBOT_WHEEL
 
 LAG_S = 0.02  # encoder samples are used once they are this old, so that daemon and replay use the same ones
@@ -184,6 +184,32 @@ class Slip:
         return self.slipping
 
 
+def _chain_cov(kf, kf_cov, rel, rel_cov, lam, xy, yaw) -> np.ndarray:
+    """Covariance of kf ⊕ rel: J_kf·P_kf·J_kfᵀ + J_rel·(λ²·rel_cov + the unmodelled xy, yaw)·J_relᵀ, written out
+    (3×3 numpy products cost more in call overhead than in arithmetic: this runs every frame)."""
+    c, s = math.cos(kf[2]), math.sin(kf[2])
+    a = -s * rel[0] - c * rel[1]  # ∂x/∂θ_kf
+    b = c * rel[0] - s * rel[1]  # ∂y/∂θ_kf
+    (p00, p01, p02), (_, p11, p12), (_, _, p22) = kf_cov.tolist()
+    # J_kf = [[1, 0, a], [0, 1, b], [0, 0, 1]]
+    q00 = p00 + 2 * a * p02 + a * a * p22
+    q01 = p01 + a * p12 + b * p02 + a * b * p22
+    q11 = p11 + 2 * b * p12 + b * b * p22
+    q02, q12 = p02 + a * p22, p12 + b * p22
+    (r00, r01, r02), (_, r11, r12), (_, _, r22) = rel_cov.tolist()
+    l2 = lam * lam
+    r00, r01, r11 = l2 * r00 + xy, l2 * r01, l2 * r11 + xy
+    r02, r12, r22 = lam * r02, lam * r12, r22 + yaw
+    # J_rel = the rotation by θ_kf (on x, y), 1 on yaw
+    cc, ss, cs = c * c, s * s, c * s
+    t00 = cc * r00 - 2 * cs * r01 + ss * r11
+    t11 = ss * r00 + 2 * cs * r01 + cc * r11
+    t01 = cs * (r00 - r11) + (cc - ss) * r01
+    t02, t12 = c * r02 - s * r12, s * r02 + c * r12
+    return np.array([[q00 + t00, q01 + t01, q02 + t02], [q01 + t01, q11 + t11, q12 + t12],
+                     [q02 + t02, q12 + t12, p22 + r22]])  # fmt: skip
+
+
 class Fusion:
     """The fused pose, one frame at a time: see the module docstring. Pure; Odometry drives it."""
 
@@ -219,18 +245,16 @@ class Fusion:
         xy = p.flow_cov_floor_m**2 + p.flow_walk_m**2 * travel
         yaw = (p.flow_cov_floor_m / 0.05) ** 2 + p.flow_yaw_walk_rad**2 * travel
         scaled = (lam * rel[0], lam * rel[1], rel[2])
-        ja, jb = compose_jacobians(self.kf, scaled)
-        jb = jb * np.array([lam, lam, 1.0])
-        r = rel_cov + np.diag([xy, xy, yaw])
         before = self.pose[2]
         self.pose = compose(self.kf, scaled)
-        self.pose_cov = ja @ self.kf_cov @ ja.T + jb @ r @ jb.T
+        self.pose_cov = _chain_cov(self.kf, self.kf_cov, scaled, rel_cov, lam, xy, yaw)
+        r22 = float(rel_cov[2, 2]) + yaw
         if keyframe:
             self.kf, self.kf_cov = self.pose, self.pose_cov
         self._started = True
         self.in_dropout = False
         self._dropout_frames = 0
-        return wrap_angle(self.pose[2] - before), float(r[2, 2])
+        return wrap_angle(self.pose[2] - before), r22
 
     def trusts(self, valid: bool, quality: float) -> bool:
         """Whether this frame's fit is chained: always, except just after a real dropout, until the floor has

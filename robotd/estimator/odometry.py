@@ -18,7 +18,7 @@ from robotd.estimator.camera_model import CameraModel
 from robotd.estimator.flow import FlowEstimator, FlowStep, KeyframeParams, make_estimator
 from robotd.estimator.fusion import LAG_S, Fusion, FusionParams
 from robotd.estimator.imu import ImuSample
-from robotd.estimator.scale import ScaleEstimator
+from robotd.estimator.scale import FloorTrack, ScaleEstimator
 from robotd.estimator.wheel import ROBOT_WHEEL, WheelEncoder, WheelOdometer
 
 WHEEL_SPEED_WINDOW_S = 0.05  # the wheel's own speed, which carries its latest reading forward to the frame
@@ -89,7 +89,7 @@ class Odometry:
         self._floor_scaled = 0.0  # …and scaled as it was chained (for slip: a new λ must not look like one)
         self._scale_wheel: tuple[int, float] | None = None  # the latest wheel sample used, for λ
         self._heading = 0.0  # the chain's heading, unwrapped (for the windows' curvature)
-        self._floor_track: deque[tuple[int, float]] = deque()  # (t_ns, scaled floor path) of recent trusted frames
+        self._floor_track = FloorTrack()  # the scaled floor path of recent trusted frames
         self._last_rel: tuple[float, float, float] | None = None
         self._scale = ScaleEstimator(self.wheel.metres_per_count)
         self._lam = 1.0
@@ -222,21 +222,16 @@ class Odometry:
         """The wheel's latest sample against the floor's distance at the sample's own time (the samples are LAG_S
         old or more: compared with the frame's, an acceleration would look like a slip)."""
         hist = self._floor_track
-        if not trusted:
-            hist.clear()
+        if trusted:
+            hist.add(t_ns, self._floor_scaled)
         else:
-            hist.append((t_ns, self._floor_scaled))
-            while len(hist) > 64:
-                hist.popleft()
+            hist.clear()
         slip = self._fusion.slip
         if self._scale_wheel is None:
             return slip.slipping
         t, wheel = self._scale_wheel
-        floor = None
-        if len(hist) >= 2 and hist[0][0] <= t <= hist[-1][0]:
-            i = next(k for k in range(1, len(hist)) if hist[k][0] >= t)
-            (t0, f0), (t1, f1) = hist[i - 1], hist[i]
-            floor = f0 + (f1 - f0) * (t - t0) / (t1 - t0)
+        at = hist.at(t)
+        floor = None if at is None else at[0]
         return slip.check(t * 1e-9, wheel, floor)
 
     def _wheel_still(self, t_ns: int) -> bool:

@@ -22,7 +22,6 @@ within the first decimetres, and the path driven so far is rescaled with it (Odo
 
 from __future__ import annotations
 
-import bisect
 import math
 from collections import deque
 
@@ -44,6 +43,32 @@ WINDOW_NOISE = 0.01
 END_NOISE_M = 0.0015
 
 
+class FloorTrack:
+    """The flow's distance (and heading) at recent frames, read at any time between them: the wheel's samples are
+    some milliseconds older than the frame they come with."""
+
+    def __init__(self, size: int = 64) -> None:
+        self._points: deque[tuple[int, float, float]] = deque(maxlen=size)
+
+    def add(self, t_ns: int, distance_m: float, heading: float = 0.0) -> None:
+        self._points.append((t_ns, distance_m, heading))
+
+    def clear(self) -> None:
+        self._points.clear()
+
+    def at(self, t_ns: int) -> tuple[float, float] | None:
+        """(distance, heading) at t_ns, linearly between the frames around it; None outside the track."""
+        pts = self._points
+        if len(pts) < 2 or not pts[0][0] <= t_ns <= pts[-1][0]:
+            return None
+        i = len(pts) - 1
+        while pts[i - 1][0] > t_ns:  # from the newest: the time asked for is a few frames back
+            i -= 1
+        (t0, d0, h0), (t1, d1, h1) = pts[i - 1], pts[i]
+        u = (t_ns - t0) / (t1 - t0) if t1 > t0 else 1.0
+        return d0 + (d1 - d0) * u, h0 + (h1 - h0) * u
+
+
 class ScaleEstimator:
     def __init__(self, count_m: float = 0.00142) -> None:
         self.count_m = count_m
@@ -55,7 +80,7 @@ class ScaleEstimator:
         self._ff = self._fk = self._kk = self._wf = self._wk = 0.0
         self._floor_sum = 0.0
         self._var_sum = 0.0  # of the wheel sum: each unbroken stretch's two ends
-        self._floor: deque[tuple[int, float, float]] = deque()  # (t_ns, flow distance, heading) of recent frames
+        self._floor = FloorTrack()
         self._start: tuple[float, float, float] | None = None  # (wheel, floor, heading) where the window began
         self._fit = (1.0, 0.0)
         # Windows wait this long before they count: a slip is detected within the slip window, perhaps after a
@@ -84,9 +109,7 @@ class ScaleEstimator:
 
     def floor_seen(self, t_ns: int, floor_path_m: float, heading: float = 0.0) -> None:
         """The flow's distance along the path and its heading (unwrapped) at a frame."""
-        self._floor.append((t_ns, floor_path_m, heading))
-        while len(self._floor) > 64:
-            self._floor.popleft()
+        self._floor.add(t_ns, floor_path_m, heading)
 
     def interrupt(self) -> None:
         """A dropout, a stretch not to use: the window starts again once the stretch is good."""
@@ -101,7 +124,7 @@ class ScaleEstimator:
 
     def wheel_seen(self, t_ns: int, wheel_m: float) -> bool:
         """The wheel's reading at its own time; True when it closed a window (and may have changed `applied`)."""
-        at = self._floor_at(t_ns)
+        at = self._floor.at(t_ns)
         if at is None:
             return False
         floor, heading = at
@@ -169,14 +192,3 @@ class ScaleEstimator:
         m1 = 1.0 + gain * off
         p1 = self.miscalibrated
         self.applied_var = p1 * (gain * near + (m1 - self.applied) ** 2) + (1.0 - p1) * (1.0 - self.applied) ** 2
-
-    def _floor_at(self, t_ns: int) -> tuple[float, float] | None:
-        f = self._floor
-        if len(f) < 2 or not f[0][0] <= t_ns <= f[-1][0]:
-            return None
-        i = bisect.bisect_left([e[0] for e in f], t_ns)
-        if f[i][0] == t_ns or i == 0:
-            return f[i][1], f[i][2]
-        (t0, d0, h0), (t1, d1, h1) = f[i - 1], f[i]
-        u = (t_ns - t0) / (t1 - t0)
-        return d0 + (d1 - d0) * u, h0 + (h1 - h0) * u
