@@ -34,8 +34,10 @@ two `blank-*` ones (`CatalogueDrive.floor_seen`).
 Rendering (`python -m robotd.bench.drives render tuning|heldout [--root /work/drives]`) skips drives already
 rendered with the same spec, renders into `<name>.partial` and renames, and writes `READY_<SET>` under the root,
 a line per drive, once the set's main drives are there (the Monte-Carlo ones are appended as they finish).
-Measured on the shared 2-core development machine (2026-12-17): see `catalogue.json` in each drive, which holds
-its render time. Every drive, the 120 fps 17 m patrol included, is rendered: a set takes well under an hour.
+Each drive's catalogue.json holds its spec, frame count and render time. Measured on 2026-12-16 on the shared
+2-core development machine (load 2-8 from other work), two drives at once: the TUNING set (30 drives, 39 317
+frames, 2.9 GB) in 16 min, HELD_OUT (30 drives, 39 273 frames) in 10 min; a single drive 7-320 s, the longest
+the 120 fps 17 m patrol (8 350 frames). So every kind is rendered at both rates, the long patrol included.
 """
 
 from __future__ import annotations
