@@ -80,3 +80,14 @@ def test_wheel_scale_and_recorded_height_change_only_the_encoder_and_the_calibra
     assert w.metadata["simulation"]["wheel_scale"] == 1.01 and "wheel_scale" not in a.metadata["simulation"]
     assert h.camera.mount.height_m == 0.194 and a.camera.mount.height_m == 0.20
     assert h.metadata["simulation"]["true_camera_height_m"] == 0.20
+
+
+def test_a_wheel_off_the_centre_line_rolls_less_on_the_inside_of_a_turn():
+    d = make_drive("circle")  # a full left turn, r = 0.4 m
+    t = np.array([0.0, d.duration_s])
+    centre = wheel_distance(d, t, ())[-1]
+    assert wheel_distance(d, t, (), wheel_y_m=0.07)[-1] == pytest.approx(centre - 0.07 * 2 * math.pi, abs=1e-3)
+    assert wheel_distance(d, t, (), wheel_y_m=-0.07)[-1] == pytest.approx(centre + 0.07 * 2 * math.pi, abs=1e-3)
+    back = make_drive("there-and-back")  # straight: the offset changes nothing
+    tb = np.linspace(0.0, back.duration_s, 50)
+    assert np.array_equal(wheel_distance(back, tb, (), wheel_y_m=0.07), wheel_distance(back, tb, ()))

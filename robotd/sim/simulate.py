@@ -8,8 +8,9 @@ seeded streams, so turning them on changes none of the other random draws (drops
 
 Also opt-in, and left out of `with_rough_effects()` so that `--rough` drives stay as they were: a wheel whose true
 diameter is a fraction of a per cent off the 58 mm the recording states (`wheel_scale`, as a real robot's tyre is),
-and a recording whose calibration claims a camera height other than the true one (`recorded_camera_height_m`).
-Neither draws a random number, so both change only the encoder positions or the calibration written.
+an encoder wheel off the centre line (`wheel_y_m`: a rear wheel, which rolls less on the inside of a turn), and a
+recording whose calibration claims a camera height other than the true one (`recorded_camera_height_m`). None
+draws a random number, so each changes only the encoder positions or the calibration written.
 """
 
 from __future__ import annotations
@@ -73,6 +74,9 @@ class SimSpec:
     # The true wheel's diameter over the recorded one (encoder.wheel_diameter_m, 58 mm): 1.002 rolls 0.2 % more
     # floor a turn than the recording says, so the encoder reads 0.2 % short.
     wheel_scale: float = 1.0
+    # The encoder wheel's offset from the centre line, m, left positive (a rear wheel: ± half the track, 0.07 m):
+    # on a turn it rolls (1 - κ y) times the rear-axle centre's distance. 0: on the centre line, as before.
+    wheel_y_m: float = 0.0
     # The camera height the recording's calibration claims; None: the true one, camera_height_m.
     recorded_camera_height_m: float | None = None
 
@@ -130,9 +134,12 @@ def _substream(seed: int, which: int) -> int:
     return int(np.random.SeedSequence([seed, which]).generate_state(1)[0])
 
 
-def wheel_distance(drive: Drive, t: np.ndarray, slips: tuple[Slip, ...]) -> np.ndarray:
-    """What the encoder wheel has rolled: the rear-axle distance plus any slip."""
+def wheel_distance(drive: Drive, t: np.ndarray, slips: tuple[Slip, ...], wheel_y_m: float = 0.0) -> np.ndarray:
+    """What the encoder wheel has rolled: the rear-axle distance plus any slip; a wheel `wheel_y_m` left of the
+    centre line rolls ds - y dψ (= (1 - κ y) ds) a step, forwards and backwards alike."""
     s = drive.distance(t)
+    if wheel_y_m != 0.0:
+        s = s - wheel_y_m * (np.interp(t, drive.t_s, drive.yaw) - drive.yaw[0])
     travelled = np.interp(t, drive.t_s, np.concatenate([[0.0], np.cumsum(np.abs(np.diff(drive.s)))]))
     for slip in slips:
         span = max(slip.s1_m - slip.s0_m, 1e-9)
@@ -144,7 +151,7 @@ def encoder_positions(drive: Drive, t: np.ndarray, spec: SimSpec, phase: float =
     """The absolute positions the rear-wheel encoder reads at times t (phase: its angle at the start, turns)."""
     info = SIM_ENCODER
     diameter = info.wheel_diameter_m if spec.wheel_scale == 1.0 else info.wheel_diameter_m * spec.wheel_scale
-    turns = wheel_distance(drive, t, spec.slips) / (math.pi * diameter)
+    turns = wheel_distance(drive, t, spec.slips, spec.wheel_y_m) / (math.pi * diameter)
     cpr = info.counts_per_rev
     return np.floor(turns * cpr + phase * cpr).astype(np.int64) % cpr
 
@@ -214,6 +221,8 @@ def simulate(out: Path, spec: SimSpec, progress: Callable[[int, int], None] | No
         meta["simulation"]["chassis"] = dict(vars(spec.chassis))
     if spec.wheel_scale != 1.0:
         meta["simulation"]["wheel_scale"] = spec.wheel_scale
+    if spec.wheel_y_m != 0.0:
+        meta["simulation"]["wheel_y_m"] = spec.wheel_y_m
     if spec.recorded_camera_height_m is not None:
         meta["simulation"]["true_camera_height_m"] = spec.camera_height_m
     camera = spec.camera_model()
