@@ -152,3 +152,33 @@ def test_the_blank_s_bend_is_held_with_the_gyro_and_not_without(s_bend_drive):
     assert sd_gyro[end] < math.radians(1.0)
     assert sd_none[end] > math.radians(5.0)
     assert sd_none[end:].min() >= 0.95 * sd_none[end]
+
+
+@pytest.fixture(scope="module")
+def fast_rough_drive(tmp_path_factory):
+    """The S-curve at 1 m/s, 3 ms exposure, 58.9 fps, chassis bounce and a gyro: where the old EKF lost to the
+    flow by ten times (1.94 % against 0.36 % at the end on the tuning drive fast_59)."""
+    from dataclasses import replace
+
+    out = tmp_path_factory.mktemp("fast") / "rec"
+    spec = SimSpec("s-curve", textures=("chelsea",), seed=1251, speed_scale=4, fps=58.9).with_rough_effects()
+    simulate(out, replace(spec, effects=replace(spec.effects, exposure_s=0.003)))
+    return out
+
+
+def _worst_pct(rec, fusion):
+    from robotd.offline.evaluate import relative_to_start, truth_at
+    from robotd.offline.replay import run_odometry
+
+    _, _, steps = run_odometry(rec, fusion=fusion)
+    ref = relative_to_start(truth_at(rec.truth, rec.t_ns))
+    worst = max(math.hypot(p.x_m - ref.xy[i, 0], p.y_m - ref.xy[i, 1]) for i, p, _ in steps)
+    return 100 * worst / float(np.sum(np.hypot(*np.diff(ref.xy, axis=0).T)))
+
+
+def test_fused_is_never_worse_than_the_flow_on_a_fast_bouncing_drive(fast_rough_drive):
+    from robotd import recording
+
+    rec = recording.load(fast_rough_drive)
+    fused, flow = _worst_pct(rec, True), _worst_pct(rec, False)
+    assert fused <= flow + 0.02  # issue 12: one by one, judged by the worst error along the drive
