@@ -23,7 +23,8 @@ pose difference.
 Per drive: flow alone end and worst error along the drive (% of path: the worst position error over all frames
 over the path length), fused end and worst, fused - flow (worst, percentage points), fused yaw end and worst,
 NEES inside its 95 % band (robotd.bench.fusion's pose_nees and NEES_BAND; frames after the 10th), slip events,
-frames without flow, and the filter's ms per frame (Odometry.step's time less the cached flow's). Drives run in
+frames without flow, and the filter's ms per frame (Odometry.step's CPU time, time.thread_time, less the cached
+flow's; the flow's own, measured when it was cached, beside it). Drives run in
 parallel processes, two at most. A set name (tuning, heldout) means its rendered drives under --root.
 """
 
@@ -109,9 +110,9 @@ def flow_steps(rec_path: Path, rec: recording.Recording) -> tuple[list, float, b
     frames, stamps = rec.frames, rec.t_ns.tolist()
     for i in range(len(rec)):
         frame = np.array(frames[i])
-        t0 = time.perf_counter()
+        t0 = time.thread_time()
         pose = odo.step(frame, stamps[i])
-        spent += time.perf_counter() - t0
+        spent += time.thread_time() - t0
         steps.append(pose.flow)
     flow_ms = 1e3 * spent / len(rec)
     tmp = cache.with_suffix(f".tmp{os.getpid()}")
@@ -136,14 +137,14 @@ class CachedFlow:
         object.__setattr__(self, "name", getattr(real, "name", "keyframe"))
 
     def step(self, frame, t_ns: int, *args, **kwargs):
-        t0 = time.perf_counter()
+        t0 = time.thread_time()
         if args or kwargs:
             self.feedback.add("step(extra arguments)")
         f = self._steps[self._i]
         if f.t_ns != t_ns:
             raise RuntimeError(f"cached flow is for t_ns {f.t_ns}, asked for {t_ns}: stale cache?")
         object.__setattr__(self, "_i", self._i + 1)
-        object.__setattr__(self, "spent", self.spent + time.perf_counter() - t0)
+        object.__setattr__(self, "spent", self.spent + time.thread_time() - t0)
         return f
 
     def reset(self) -> None:
@@ -182,9 +183,9 @@ def run_filter(rec: recording.Recording, steps: list, overrides: dict, use_imu: 
         enc = next(wheel)
         ims = next(imu)
         kw = {"imu_samples": ims} if feed_imu else {}
-        t0 = time.perf_counter()
+        t0 = time.thread_time()
         p = odo.step(frame, stamps[i], enc if odo.fusion else (), **kw)
-        spent += time.perf_counter() - t0
+        spent += time.thread_time() - t0
         xy[i], yaw[i] = (p.x_m, p.y_m), p.yaw_rad
         poses[i] = p.x_m, p.y_m, p.yaw_rad
         invalid += not p.flow.valid

@@ -43,6 +43,7 @@ the 120 fps 17 m patrol (8 350 frames). So every kind is rendered at both rates,
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import hashlib
 import json
 import os
@@ -131,8 +132,30 @@ class CatalogueDrive:
         return 0.5 if self.kind == "blank-sbend" else 0.3
 
     def fingerprint(self) -> str:
-        """Changes whenever the drive's spec does: a render with another fingerprint is stale."""
-        return hashlib.sha256(repr(self.spec).encode()).hexdigest()[:16]
+        """Changes whenever the drive's spec does: a render with another fingerprint is stale. Fields at their
+        default are left out, so a new simulator option that is off by default (and so renders the same frames)
+        does not make every render stale."""
+        return hashlib.sha256(repr(_canonical(self.spec)).encode()).hexdigest()[:16]
+
+
+def _canonical(value):
+    """A dataclass as a sorted tuple of its (name, value) pairs that differ from the field's default, recursively."""
+    if dataclasses.is_dataclass(value) and not isinstance(value, type):
+        out = []
+        for f in dataclasses.fields(value):
+            v = getattr(value, f.name)
+            if f.default is not dataclasses.MISSING:
+                default = f.default
+            elif f.default_factory is not dataclasses.MISSING:
+                default = f.default_factory()
+            else:
+                default = dataclasses.MISSING
+            if default is dataclasses.MISSING or v != default:
+                out.append((f.name, _canonical(v)))
+        return (type(value).__name__, tuple(out))
+    if isinstance(value, (tuple, list)):
+        return tuple(_canonical(v) for v in value)
+    return value
 
 
 def _wheel_scale(seed: int) -> float:

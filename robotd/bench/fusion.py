@@ -11,8 +11,8 @@ Per drive: end error and worst error along the drive (the largest position error
 the path; fused - flow alone (worst, percentage points); the fused yaw's worst error; the normalised estimation
 error squared (NEES) of the pose against truth, position and yaw (3 degrees of freedom), counted inside its
 two-sided 95 % band on the frames after the 10th; slip events; the cost per frame at 320×240 in the fused replay
-(time inside Odometry.step, one core: the flow estimator's share, the rest, which is the filter and the gyro,
-and the total); and a verdict against issue 12's targets:
+(CPU time inside Odometry.step, one core: the flow estimator's share, the rest, which is the filter and the
+gyro, and the total); and a verdict against issue 12's targets:
 
 - fused worst ≤ 0.3 % of the path on every drive, ≤ 0.5 % on blank-sbend (with the gyro);
 - fused worst ≤ flow alone worst + 0.02 points on every drive where the flow sees the floor throughout;
@@ -22,7 +22,11 @@ and the total); and a verdict against issue 12's targets:
 - flow + filter + gyro ≤ 0.45 ms a frame.
 
 The worst error along the drive is judged throughout, also for the flow alone on `fast` (the issue's table gave end
-errors; worst ≥ end). Times are those of the shared machine, two replays running at once.
+errors; worst ≥ end). The replays run one at a time, and are timed in CPU time (time.thread_time), not wall time
+as `robotd replay`'s ms_per_frame is: on the shared machine, under `nice` while others worked, the flow's wall
+time a frame ranged over 0.4-1.8 ms between runs of the same drives, against 0.43-0.55 ms on the quiet machine,
+where wall and CPU time agree to 3 %. CPU time is not stretched by waiting for a core, but still moves with the
+caches and the clock that others' work shares.
 
 `legacy_main` keeps the table this bench printed before issue 12 (hard and clean drives without IMU, judged at
 their end; `python -m robotd.bench.fusion --legacy --workdir DIR`). Its drives are superseded by the catalogue's
@@ -92,36 +96,45 @@ def errors_along(xy: np.ndarray, yaw: np.ndarray, ref: Trajectory) -> dict:
     }
 
 
+class _Timed:
+    """A callable timed in the calling thread's CPU time (time.thread_time): what the work costs one core, not
+    stretched by waiting for one while the shared machine runs other work."""
+
+    def __init__(self, fn) -> None:
+        self.fn, self.spent = fn, 0.0
+
+    def __call__(self, *args, **kwargs):
+        t0 = time.thread_time()
+        try:
+            return self.fn(*args, **kwargs)
+        finally:
+            self.spent += time.thread_time() - t0
+
+
 class _TimedFlow:
-    """The odometry's flow estimator, timed: what of Odometry.step's time is the flow's."""
+    """The odometry's flow estimator with its step timed: what of Odometry.step's cost is the flow's."""
 
     def __init__(self, real) -> None:
-        self.real, self.spent = real, 0.0
-
-    def step(self, *args, **kwargs):
-        t0 = time.perf_counter()
-        try:
-            return self.real.step(*args, **kwargs)
-        finally:
-            self.spent += time.perf_counter() - t0
+        self.real, self.step = real, _Timed(real.step)
 
     def __getattr__(self, name: str):
         return getattr(self.real, name)
 
 
 def replay_drive(rec: recording.Recording, *, fusion: bool, use_imu: bool = True) -> dict:
-    """One replay of a recording as `robotd replay` runs it: errors along the drive, NEES, slips, and the time a
-    frame inside Odometry.step (`ms`), of which the flow estimator's (`flow_ms`)."""
+    """One replay of a recording as `robotd replay` runs it: errors along the drive, NEES, slips, and the CPU time
+    a frame inside Odometry.step (`ms`), of which the flow estimator's (`flow_ms`)."""
     kw = {"use_imu": use_imu} if "use_imu" in inspect.signature(run_odometry).parameters else {}
     fused, odo, steps = run_odometry(rec, fusion=fusion, **kw)
-    timed = _TimedFlow(odo.estimator)
-    odo.estimator = timed
+    flow_est = _TimedFlow(odo.estimator)
+    odo.estimator = flow_est
+    odo.step = step = _Timed(odo.step)  # the replay calls odo.step: the whole step, in CPU time
     ref = relative_to_start(truth_at(rec.truth, rec.t_ns))
     n = len(rec)
     xy, yaw = np.empty((n, 2)), np.empty(n)
-    spent, counted, inside, invalid = 0.0, 0, 0, 0
+    counted, inside, invalid, wall = 0, 0, 0, 0.0
     for i, p, took in steps:
-        spent += took
+        wall += took
         xy[i], yaw[i] = (p.x_m, p.y_m), p.yaw_rad
         invalid += not p.flow.valid
         if fused and i > NEES_SKIP:
@@ -134,8 +147,9 @@ def replay_drive(rec: recording.Recording, *, fusion: bool, use_imu: bool = True
         {
             "fused": fused,
             "imu": bool(kw.get("use_imu", False) and fused and rec.imu is not None),
-            "ms": 1e3 * spent / n,
-            "flow_ms": 1e3 * timed.spent / n,
+            "ms": 1e3 * step.spent / n,
+            "flow_ms": 1e3 * flow_est.step.spent / n,
+            "wall_ms": 1e3 * wall / n,  # as robotd replay's ms_per_frame
             "slip_events": odo.slip_events,
             "frames_without_flow": invalid,
             "nees_steps": counted,
@@ -170,6 +184,7 @@ def _row(drive: CatalogueDrive, flow: dict, fused: dict, gyro: bool) -> dict:
         "filter_ms": round(fused["ms"] - fused["flow_ms"], 4),
         "total_ms": round(fused["ms"], 4),
         "flow_alone_ms": round(flow["ms"], 4),
+        "total_wall_ms": round(fused["wall_ms"], 4),
         "fused": fused["fused"],
         "imu": fused["imu"],
     }
@@ -282,13 +297,15 @@ def table(rows: list[dict], t: Targets = TARGETS) -> str:
 
 
 def main(workdir: Path, drives: list[CatalogueDrive] | None = None, jobs: int = 2) -> str:
-    """Renders the held-out drives into workdir (keeping those there), replays them, returns the tables."""
+    """Renders the held-out drives into workdir (keeping those there; `jobs` ≤ 2 at once), replays them one at a
+    time, returns the tables."""
     drives = HELD_OUT if drives is None else drives
     t0 = time.perf_counter()
     for _ in render_into(drives, workdir, jobs):
         pass
     rows: list[dict] = []
-    with ProcessPoolExecutor(max(1, min(2, jobs))) as pool:
+    # One replay at a time, in a process of its own, as `robotd replay` runs.
+    with ProcessPoolExecutor(1) as pool:
         for done in pool.map(_evaluate_job, [(d, str(workdir)) for d in drives]):
             rows += done
             for r in done:
