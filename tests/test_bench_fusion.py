@@ -88,3 +88,11 @@ def test_bench_renders_a_tiny_drive_once_and_tables_it(tmp_path: Path):
     stamp = (tmp_path / "tiny_30" / "frames.npy").stat().st_mtime_ns
     assert "| tiny_30 | 1.00 |" in main(tmp_path, [tiny], jobs=1)
     assert (tmp_path / "tiny_30" / "frames.npy").stat().st_mtime_ns == stamp  # reused, not rendered again
+
+
+def test_fingerprint_ignores_fields_at_their_default_and_sees_any_other_change():
+    d = by_name("tuning", "long_59")
+    same = replace(d, spec=replace(d.spec, wheel_y_m=0.0, recorded_camera_height_m=None))
+    assert same.fingerprint() == d.fingerprint()
+    for changed in (replace(d.spec, wheel_y_m=0.07), replace(d.spec, seed=1), replace(d.spec, imu=ImuSpec())):
+        assert replace(d, spec=changed).fingerprint() != d.fingerprint()
