@@ -77,7 +77,7 @@ def test_table_pools_nees_per_kind_and_over_monte_carlo_runs():
     assert "FAIL: NEES" in text and "| blank-sbend_59 (no gyro) |" in text
     assert "of the 200 steps of the kinds with Monte-Carlo repeats (fast: 2 runs)" in text
     assert "blank-sbend_59 5.000 % without the gyro, 0.130 % with it" in text
-    assert "3 of 4 meet every target" in text
+    assert "3 of 4 meet every target, 3 every one but the cost" in text
 
 
 def test_bench_renders_a_tiny_drive_once_and_tables_it(tmp_path: Path):

@@ -266,7 +266,9 @@ def table(rows: list[dict], t: Targets = TARGETS) -> str:
     lines.append("")
     if judged:
         med = statistics.median
-        text = (f"Held-out drives: {len(judged) - len(fails)} of {len(judged)} meet every target. Fused worst error:"
+        but_cost = [r for r in judged if set(verdict(r, t)) <= {"cost"}]
+        text = (f"Held-out drives: {len(judged) - len(fails)} of {len(judged)} meet every target, {len(but_cost)} every"
+                " one but the cost. Fused worst error:"
                 f" median {med(r['fused_worst_pct'] for r in judged):.3f} %, max"
                 f" {max(r['fused_worst_pct'] for r in judged):.3f} % (flow alone: median"
                 f" {med(r['flow_worst_pct'] for r in judged):.3f} %, max {max(r['flow_worst_pct'] for r in judged):.3f}"
