@@ -61,7 +61,8 @@ class FakeChip:
         self.extra = dict(extra or {})
         self.regs = bytearray(256)
         self.writes: list[tuple[int, int]] = []
-        self.raw = ((0, 0, 0), (0, 0, 0))
+        self.raw = ((3, -2, 1), (0, 0, 8192))  # at rest: the gyro's offsets, gravity on z
+        self.live = False  # like a measuring chip's noise: the gyro's x reading changes by one count each read
         self.power_on_reset()
 
     def power_on_reset(self) -> None:
@@ -163,6 +164,9 @@ class FakeSMBus:
             if self.world.fail_block_reads > 0:
                 self.world.fail_block_reads -= 1
                 raise OSError(errno.EIO, "Input/output error")
+            if chip.live:
+                (gx, gy, gz), accel = chip.raw
+                chip.set_raw((gx ^ 1, gy, gz), accel)
             return list(chip.regs[register : register + length])
 
     def close(self):
@@ -183,6 +187,9 @@ CHIP_IDS = [c[0] for c in CHIPS]
 def make(kind: str, who: int, at: int, **kw) -> tuple[FakeI2c, FakeChip, I2cImu]:
     chip = FakeChip(kind, who, extra={0x18: 0xE0} if kind == "st" else None)
     world = FakeI2c({at: chip})
+    # The fake's outputs stand still unless chip.live, which the scaling tests cannot have: these tests do not
+    # look for a chip whose outputs froze.
+    kw.setdefault("stuck_after_s", None)
     imu = I2cImu(bus_factory=world.factory, **kw)
     return world, chip, imu
 
@@ -360,6 +367,59 @@ def test_repeated_bus_errors_set_the_problem_and_the_bus_is_reopened_and_the_chi
     assert chip.written(0x6B).count(0x80) == resets + 1  # reset and set up again on reopening
     assert chip.regs[0x19] == 4 and chip.regs[0x1B] == 0x08 and chip.regs[0x6B] == 0x01
     assert all(b.closed for b in world.buses)  # the old bus handles were closed, the last one by close()
+
+
+def test_a_chip_reset_by_a_power_dip_without_bus_errors_is_found_and_set_up_again():
+    # A dip shorter than reopen_after_errors failed transfers: the chip answers again, but as after power-on: an
+    # MPU asleep with every output register 0 (RM-MPU-6000A: reset value 0x00 but PWR_MGMT_1 0x40), an ST chip
+    # powered down; its outputs no longer change. It must not pass for a robot standing still.
+    chip = FakeChip("mpu", 0x68)
+    world = FakeI2c({0x68: chip})
+    with world.cond:
+        chip.set_raw((10, -20, 30), (100, 200, 8192))
+        chip.live = True
+    imu = I2cImu(bus_factory=world.factory, reopen_max_s=0.2)  # the default stuck_after_s
+    samples = Samples()
+    imu.start(samples)
+    try:
+        assert samples.wait_for(lambda s: len(s) >= 3)
+        with world.cond:
+            chip.live = False
+            chip.raw = ((0, 0, 0), (0, 0, 0))
+            chip.power_on_reset()
+            resets = chip.written(0x6B).count(0x80)
+            n = len(samples.items)
+        assert world.wait_for(lambda: imu.stats.reconnects >= 1 and chip.written(0x6B).count(0x80) > resets
+                              and chip.regs[0x6B] == 0x01, timeout=10)  # fmt: skip
+        problem = imu.problem
+        assert problem is not None and "MPU-6050 at 0x68 on /dev/i2c-1" in problem and "\n" not in problem
+        assert imu.stats.invalid > 0
+        # Its reset state (every output 0) never reached the callback as a reading.
+        assert all(any(s.gyro) or any(s.accel) for s in samples.items)
+        with world.cond:  # set up again, it measures again
+            chip.set_raw((12, -20, 30), (100, 200, 8192))
+            chip.live = True
+        assert samples.wait_for(lambda s: len(s) >= n + 3 and imu.problem is None)
+    finally:
+        imu.close()
+
+
+def test_a_chip_whose_outputs_stay_frozen_keeps_the_problem_and_is_set_up_again_each_time():
+    chip = FakeChip("st", 0x6C, extra={0x18: 0xE0})
+    world = FakeI2c({0x6A: chip})
+    with world.cond:
+        chip.set_raw((40, -40, 400), (0, 0, 8000))  # and never live: the same reading every time
+    imu = I2cImu(bus_factory=world.factory, reopen_max_s=0.2, stuck_after_s=0.05)  # 20 readings at 200 Hz
+    samples = Samples()
+    imu.start(samples)
+    try:
+        # Reset (CTRL3_C SW_RESET) and set up at start, and again each time it is found stuck.
+        assert world.wait_for(lambda: imu.stats.reconnects >= 2 and chip.written(0x12).count(0x01) >= 3, timeout=10)
+        assert "the same reading" in imu.problem
+    finally:
+        imu.close()
+    assert len(samples.items) == 19  # the first 19 could be a chip standing still; none after
+    assert imu.stats.invalid >= 21
 
 
 def test_a_bus_that_cannot_be_reopened_keeps_the_problem_until_it_can():

@@ -16,6 +16,14 @@ address and the bus) and the bus is reopened and the chip found and set up again
 doubling to reopen_max_s, counted in stats.reconnects; `problem` is None again with the first good reading.
 A reading with any axis at the end of its range (raw +32767 or -32768, saturated) counts as invalid.
 
+A chip can also come back from a power dip shorter than those transfers: it answers, but as after power-on — an
+MPU asleep with every output register 0, an ST chip powered down — and its outputs no longer change. So a reading
+with all six axes 0 (the reset state: a measuring chip always sees gravity and noise) counts as invalid, and the
+same reading stuck_after_s long (at least STUCK_MIN_READS in a row; a measuring chip's noise changes some axis
+from one reading to the next, and its rate is at least the reading rate) sets `problem` and the chip is found
+and set up again as above; readings that stay the same after that are invalid, and it is set up again each
+stuck_after_s, until a reading differs.
+
 Sources of the registers and constants (each table below names its own):
   [K-INV] Linux drivers/iio/imu/inv_mpu6050/inv_mpu_iio.h and inv_mpu_core.c (raspberrypi/linux);
   [DS-MPU] InvenSense MPU-6000/MPU-6050 Product Specification PS-MPU-6000A, §6.1-6.2 (sensitivities);
@@ -199,6 +207,9 @@ SUPPORTED = ", ".join(name for f in FAMILIES for name in f.CHIPS.values())
 # ([K-INV] INV_MPU6050_GYRO_STARTUP_TIME, INV_MPU6500_GYRO_STARTUP_TIME); the same bound serves the ST chips,
 # whose turn-on time was not looked up.
 SETTLE_S = 0.1
+# A reading that stays exactly the same this long is a chip that stopped measuring (see the module's docstring).
+STUCK_AFTER_S = 1.0
+STUCK_MIN_READS = 20
 
 
 def _hex(a: int) -> str:
@@ -259,6 +270,7 @@ class I2cImu:
         bus_factory: Callable[[int], Any] | None = None,
         reopen_after_errors: int = 5,
         reopen_max_s: float = 5.0,
+        stuck_after_s: float | None = STUCK_AFTER_S,
     ) -> None:
         if gyro_range_dps not in GYRO_RANGES_DPS:
             raise ValueError(f"gyro_range_dps must be one of {GYRO_RANGES_DPS}; got {gyro_range_dps}")
@@ -275,6 +287,9 @@ class I2cImu:
         self._period = 1.0 / rate_hz
         self._reopen_after = max(1, reopen_after_errors)
         self._reopen_max_s = reopen_max_s
+        # Readings in a row that are all the same before the chip counts as stuck; None: never.
+        self._stuck_reads = (None if stuck_after_s is None
+                             else max(STUCK_MIN_READS, math.ceil(stuck_after_s * rate_hz)))  # fmt: skip
         self._problem: str | None = None
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
@@ -374,6 +389,7 @@ class I2cImu:
 
     def _run(self) -> None:
         failures = 0
+        last_raw, same = None, 0  # the last reading, and how many in a row before it were the same
         next_t = time.monotonic()
         while not self._stop.is_set():
             if self._bus is None:
@@ -396,8 +412,24 @@ class I2cImu:
             else:
                 t_ns = time.monotonic_ns()
                 failures = 0
-                if raw is None or any(v in SATURATED for v in raw):
+                if raw is not None and raw == last_raw:
+                    same += 1
+                elif raw is not None:
+                    last_raw, same = raw, 0
+                n = self._stuck_reads
+                if n is not None and same + 1 >= n:  # kept across setting up again: it must change to count
                     self.stats.invalid += 1
+                    if (same + 1) % n == 0:
+                        if self._problem is None:
+                            log.warning("imu: %s gives the same reading %d times in a row; setting it up again",
+                                        self._where(), n)  # fmt: skip
+                        self._problem = (f"{self._where()} gives the same reading over and over: it no longer "
+                                         "measures (a power dip resets it); setting it up again")  # fmt: skip
+                        self._close_bus()
+                        self.stats.reconnects += 1
+                        continue
+                elif raw is None or not any(raw) or any(v in SATURATED for v in raw):
+                    self.stats.invalid += 1  # short, the reset state (all 0), or saturated
                 else:
                     self._emit(t_ns, raw)
             next_t += self._period
