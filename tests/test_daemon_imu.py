@@ -581,3 +581,22 @@ def test_the_real_serial_imu_is_attached_to_the_real_serial_encoder(short_drive)
         assert isinstance(d.encoder, SerialAce128) and isinstance(d.imu, SerialImu)
         assert d.encoder.imu is d.imu
         assert d.imu.problem is not None  # the port is not open yet: no readings, said so
+
+
+def test_imu_samples_waiting_for_a_frame_are_bounded_while_the_camera_is_down(short_drive):
+    # A camera that stays down (unplugged ribbon: retried with back-off for as long as the daemon runs) hands no
+    # frame over, while the IMU goes on at 200 Hz: the samples waiting for the next frame must not grow for as long
+    # (about 290 bytes each, 200 MB an hour), nor that frame carry them all through the pipe.
+    from robotd.daemon.worker import MAX_PENDING
+
+    cfg = parse({**replay_cfg(short_drive), "imu": {"driver": "none"}, "control": {"socket": None}})
+    with build_drivers(cfg) as drivers:
+        svc = Service(cfg, drivers=drivers)
+        n = MAX_PENDING + 1000
+        for sample in imu_samples(n):
+            svc._on_imu(sample)
+        sent = []
+        svc.worker.send_frame = lambda seq, wheel, imu: sent.append(list(imu)) or True
+        svc._hand_over(0)
+    assert svc.counters.imu_samples == n  # every reading is counted as received
+    assert sent == [imu_samples(n)[-MAX_PENDING:]]  # the newest go with the frame, in order

@@ -31,7 +31,7 @@ from robotd.daemon.publisher import Publisher
 from robotd.daemon.recorder import Recorder
 from robotd.daemon.ring import FrameRing
 from robotd.daemon.supervisor import StartWorker, WorkerSupervisor
-from robotd.daemon.worker import NO_SAMPLES, WorkerProcess, WorkerSpec
+from robotd.daemon.worker import MAX_PENDING, NO_SAMPLES, WorkerProcess, WorkerSpec
 from robotd.estimator.imu import ImuSample
 from robotd.estimator.wheel import WheelOdometer
 from robotd.hardware.encoder import EncoderSample
@@ -58,7 +58,9 @@ class Service:
         self.counters = Counters()
         self.odometer = WheelOdometer(cfg.encoder.wheel)  # the wheel's own distance, beside the estimate
         self._wheel: deque[tuple[int, int]] = deque()  # encoder thread → capture thread
-        self._imu: deque[ImuSample] = deque()  # IMU thread → capture thread
+        # IMU thread → capture thread. Bounded: a camera that stays down hands no frame over for as long as the
+        # IMU goes on (200 a second); the newest wait, as many as the frame pipe's sender would keep (MAX_PENDING).
+        self._imu: deque[ImuSample] = deque(maxlen=MAX_PENDING)
         self._recorder: Recorder | None = None
         self._ring: FrameRing | None = None
         self._stop = asyncio.Event()
