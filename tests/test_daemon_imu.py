@@ -296,6 +296,37 @@ def test_the_replay_imu_plays_in_step_with_the_camera_loops_included():
     assert [s.t_ns for s, _ in got] == [int(v) - rec_t0 + origin for v in t]
 
 
+def test_looped_replay_samples_keep_increasing_when_the_recording_has_some_before_its_first_frame():
+    # `robotd record` writes with its first frame the samples since the frame before it, stamped before the first
+    # frame's time, and with its last frame those up to that frame's hand-over, after it: a pass that ran on to
+    # rec_t0 + one period overlapped the next pass's first samples (shifted one period on), and every loop
+    # handed the filter samples going back in time (and a recorder dropped them, or ended on the wheel's).
+    from robotd.hardware.encoder import ReplayEncoder
+
+    rec_t0, period = 5_000_000_000, 20_000_000
+    t = np.array([rec_t0 - 2_000_000, rec_t0 + 1_000_000, rec_t0 + 9_000_000, rec_t0 + 19_000_000])
+    origin = time.monotonic_ns()
+    imu = ReplayImu(t, np.zeros((4, 3)), np.zeros((4, 3)), rec_t0_ns=rec_t0, origin=lambda: origin, loops=3,
+                    period_ns=period)  # fmt: skip
+    got = [s.t_ns - rec_t0 for s, _ in collect(imu, lambda g: g[-1][0].t_ns >= rec_t0 + 2 * period + 19_000_000)]
+    # Each pass covers one period from its first sample on: the next pass's first sample takes over from there.
+    ms = 1_000_000
+    assert got == [-2 * ms, 1 * ms, 9 * ms, 18 * ms, 21 * ms, 29 * ms, 38 * ms, 41 * ms, 49 * ms, 59 * ms]
+    wheel: list = []
+    done = threading.Event()
+
+    def on_wheel(sample) -> None:
+        wheel.append(sample.t_ns - rec_t0)
+        if len(wheel) == len(got):
+            done.set()
+
+    enc = ReplayEncoder(t, [0, 1, 2, 3], rec_t0_ns=rec_t0, origin=lambda: origin, loops=3, period_ns=period)
+    enc.start(on_wheel)
+    assert done.wait(30)
+    enc.close()
+    assert wheel == got  # the wheel's passes as the IMU's
+
+
 def test_the_replay_imu_stops_at_once_when_closed():
     t = np.array([0, 60_000_000_000])  # the second sample is a minute away
     imu = ReplayImu(t, np.zeros((2, 3)), np.zeros((2, 3)), rec_t0_ns=0, origin=time.monotonic_ns)

@@ -382,11 +382,14 @@ class ReplayEncoder(EncoderThread):
 
     def _run(self) -> None:
         mono_t0 = self._origin()
+        # A pass begins at its first frame or its first sample, whichever is earlier (`robotd record` writes
+        # with the first frame the samples since the frame before it), and lasts one period.
+        start = min(self._rec_t0, self._t[0]) if self._t else self._rec_t0
         for k in range(self._loops):
             shift = k * self._period
             for t, p in zip(self._t, self._p, strict=True):
-                if k < self._loops - 1 and t - self._rec_t0 >= self._period:
-                    break  # belongs after the pass's last frame: the next pass starts there
+                if k < self._loops - 1 and t - start >= self._period:
+                    break  # the next pass's first sample is due before it: that pass starts there
                 due = mono_t0 + (t + shift - self._rec_t0)
                 delay = (due - time.monotonic_ns()) / 1e9
                 if delay > 0 and self._stop.wait(delay):

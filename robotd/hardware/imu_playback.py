@@ -70,9 +70,11 @@ class ReplayImu(ImuThread):
 
     origin() gives the CLOCK_MONOTONIC time at which the replay began (the replay camera's, read when the IMU
     starts, after the camera has opened). loops and period_ns are the replay camera's: each pass is shifted by
-    one period, and a sample that belongs after a pass's last frame is left to the next pass, as ReplayEncoder
-    does. Samples carry the recording's own times, or with monotonic=True (a replay camera whose frames are
-    stamped on CLOCK_MONOTONIC, beside a live encoder) those times moved onto CLOCK_MONOTONIC as the frames are.
+    one period, and a pass ends one period after its first frame or its first sample, whichever is earlier
+    (a recording's samples may begin before its first frame): a later sample is left to the next pass, whose
+    first samples take over there, so times keep increasing, as ReplayEncoder does. Samples carry the
+    recording's own times, or with monotonic=True (a replay camera whose frames are stamped on CLOCK_MONOTONIC,
+    beside a live encoder) those times moved onto CLOCK_MONOTONIC as the frames are.
     """
 
     name = "imu-replay"
@@ -91,11 +93,12 @@ class ReplayImu(ImuThread):
     def _run(self) -> None:
         mono_t0 = self._origin()
         to_clock = mono_t0 - self._rec_t0 if self._monotonic else 0
+        start = min(self._rec_t0, self._t[0]) if self._t else self._rec_t0  # where a pass begins
         for k in range(self._loops):
             shift = k * self._period
             for t, g, a in zip(self._t, self._gyro, self._accel, strict=True):
-                if k < self._loops - 1 and t - self._rec_t0 >= self._period:
-                    break  # belongs after the pass's last frame: the next pass starts there
+                if k < self._loops - 1 and t - start >= self._period:
+                    break  # the next pass's first sample is due before it: that pass starts there
                 if not self._wait_until(mono_t0 + (t + shift - self._rec_t0)):
                     return
                 self._emit(ImuSample(t + shift + to_clock, g, a))
