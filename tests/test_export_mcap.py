@@ -61,7 +61,7 @@ def test_imu_samples_are_exported_on_imu_with_their_schema_and_the_mount(imu_dri
     assert np.allclose([q.x, q.y, q.z, q.w], [0.0, 0.0, 0.0, 1.0])
     # Health as the replay measured it: the IMU samples it took and the bias its filter learnt.
     assert health and health[-1]["imu_samples"] == len(by_frame)
-    assert "gyro_bias_rps" in health[-1]
+    assert isinstance(health[-1]["gyro_bias_rps"], float)  # the key is always there (null without a gyro)
 
 
 def test_a_turned_imu_mount_is_the_transforms_rotation_and_no_imu_means_no_channel(tiny_recording, tmp_path):
