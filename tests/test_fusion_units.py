@@ -199,3 +199,34 @@ def test_a_camera_height_three_per_cent_off_is_learnt_and_the_path_rescaled():
     odo, poses = drive(ScriptedFlow(truth), distance, 10.0, wheel_scale=1.003)
     assert odo.flow_scale == pytest.approx(1.003, abs=0.002)
     assert_is_the_flow(poses, distance(10.0))  # a wheel within its tolerance does not move a calibrated camera
+
+
+def test_a_gyro_that_goes_quiet_is_no_gyro():
+    # The IMU is configured but its samples stop (a bus gone, a port down) as the floor turns blank: the dead
+    # reckoning must hold the steering and say so, not hold a dead gyro's zero turn.
+    def kappa(s):
+        return 1.0
+
+    truth, distance, yaw_rate = arc(kappa=kappa)
+    blank = round((0.2 + 1.0 / 0.3) * FPS)
+
+    def fit(i):
+        return (i < blank, 0.9)
+
+    odo = Odometry(camera(), imu_rotation=np.eye(3))
+    odo.estimator = ScriptedFlow(truth, fit=fit)
+    poses = []
+    te = tg = 0.0
+    for i in range(blank + 60):
+        t = i / FPS
+        enc, gyro = [], []
+        while te <= t:
+            enc.append((round(te * 1e9), round(distance(te) / ROBOT_WHEEL.metres_per_count) % 128))
+            te += 1 / 500
+        while tg <= t and i < blank - 30:  # the gyro falls silent 0.25 s before the floor goes blank
+            gyro.append(ImuSample(round(tg * 1e9), (0.0, 0.0, yaw_rate(tg)), (0.0, 0.0, 9.81)))
+            tg += 1 / 200
+        poses.append(odo.step(None, i * DT_NS, enc, gyro))
+    assert {p.source for p in poses[blank + 1 :]} == {"encoder"}
+    end, t = poses[-1], truth((blank + 59) / FPS)
+    assert abs(end.yaw_rad - t[2]) < math.radians(1.0)  # the held κ = 1 turn, not a frozen heading

@@ -356,6 +356,11 @@ class Fusion:
         else:
             self._still = [0.0, 0.0]
 
+    def gyro_interrupted(self) -> None:
+        """No gyro this frame: the calibration segments start again when it is back."""
+        self._seg = [0.0, 0.0, 0.0, 0.0]
+        self._still = [0.0, 0.0]
+
     # -- the scale changed: the path so far is rescaled about its start ------------------------------------------
     def rescale(self, ratio: float) -> None:
         if ratio == 1.0:

@@ -22,6 +22,7 @@ from robotd.estimator.scale import FloorTrack, ScaleEstimator
 from robotd.estimator.wheel import ROBOT_WHEEL, WheelEncoder, WheelOdometer
 
 WHEEL_SPEED_WINDOW_S = 0.05  # the wheel's own speed, which carries its latest reading forward to the frame
+GYRO_GAP_NS = 100_000_000  # IMU samples further apart than this are a gap, not a rate to integrate over
 STILL_NS = 150_000_000  # no count for this long (and no speed): standing still
 
 
@@ -82,7 +83,6 @@ class Odometry:
         self._wheel_moved_t: int | None = None  # when the wheel's count last changed (None: not yet)
         self._wheel_speed = 0.0
         self._gyro_last: tuple[int, float] | None = None  # (t_ns, yaw rate) of the latest IMU sample
-        self._gyro_turn = 0.0  # integrated yaw rate since the last frame
         self._t_ns: int | None = None
         self._seed = (0.0, 0.0)
         self._floor_path = 0.0  # the flow's own distance along the heading, unscaled (for λ)…
@@ -107,7 +107,7 @@ class Odometry:
     def gyro_bias_rps(self) -> float | None:
         """The gyro's yaw-rate bias as the filter has learnt it (None without an IMU)."""
         g = self._fusion.gyro
-        return None if g is None else g.bias
+        return None if g is None or not self.fusion else g.bias
 
     @property
     def gyro_scale(self) -> float | None:
@@ -128,7 +128,7 @@ class Odometry:
             x, y, yaw = f.pose
             return OdometryPose(t_ns, x, y, yaw, f.velocity[0], f.velocity[2], f.cov, f.quality, "flow", f)
         self._pending.extend(encoder_samples)
-        gyro_turn = self._integrate_gyro(imu_samples)
+        gyro_turn = self._integrate_gyro(imu_samples, t_ns)  # None: no gyro, or it has gone quiet
         fu = self._fusion
         dt = (t_ns - self._t_ns) * 1e-9 if self._t_ns is not None else 0.0
         self._t_ns = t_ns
@@ -151,18 +151,20 @@ class Odometry:
             self._heading += chain_turn
         else:
             chain_turn, chain_var = None, 0.0
-            fu.floor_lost(ds, dt, gyro_turn if self._yaw_axis is not None else None, still, f.keyframe)
+            fu.floor_lost(ds, dt, gyro_turn, still, f.keyframe)
             vx = self._wheel_speed
             self._last_rel = (0.0, 0.0, 0.0) if f.keyframe else None
-        if self._yaw_axis is not None:
+        if gyro_turn is not None:
             fu.calibrate_gyro(gyro_turn, dt, chain_turn, chain_var, still)
+        else:
+            fu.gyro_interrupted()
         wheel_ok = self._wheel_now is not None
         slipping = self._check_slip(t_ns, trusted)
         self._learn_scale(t_ns, trusted, slipping)
         if trusted:
             source = "fused" if wheel_ok and not slipping else "flow"
         else:
-            source = "encoder+gyro" if self._yaw_axis is not None else "encoder"
+            source = "encoder+gyro" if gyro_turn is not None else "encoder"
         x, y, yaw = fu.pose
         # Published: the chain's covariance, the view's offset, and the scale's: λ's uncertainty stretches the
         # path about its start.
@@ -173,20 +175,26 @@ class Odometry:
         return OdometryPose(t_ns, x, y, yaw, vx, fu.yaw_rate, cov, quality, source, f, slipping)
 
     # -- inputs ----------------------------------------------------------------------------------------------------
-    def _integrate_gyro(self, samples: Iterable[ImuSample]) -> float:
-        """The base frame's yaw rate integrated over the samples given (trapezoids between sample times)."""
+    def _integrate_gyro(self, samples: Iterable[ImuSample], t_ns: int) -> float | None:
+        """The base frame's yaw rate integrated over the samples given (trapezoids between sample times); None
+        without an IMU, or when its latest sample is older than GYRO_GAP_NS (a bus gone, a port down): the
+        dead reckoning then holds the steering instead, and the calibration waits."""
         if self._yaw_axis is None:
-            return 0.0
+            return None
         a = self._yaw_axis
         turn = 0.0
         last = self._gyro_last
         for smp in samples:
+            if last is not None and smp.t_ns <= last[0]:
+                continue  # not newer than what was integrated already
             g = smp.gyro
             wz = a[0] * g[0] + a[1] * g[1] + a[2] * g[2]
-            if last is not None and smp.t_ns > last[0]:
+            if last is not None and smp.t_ns - last[0] <= GYRO_GAP_NS:
                 turn += 0.5 * (wz + last[1]) * (smp.t_ns - last[0]) * 1e-9
             last = (smp.t_ns, wz)
         self._gyro_last = last
+        if last is None or t_ns - last[0] > GYRO_GAP_NS:
+            return None
         return turn
 
     def _advance_wheel(self, t_ns: int) -> float:

@@ -105,7 +105,7 @@ def replay(
         "slip_events": odo.slip_events,
         "flow_scale": round(odo.flow_scale, 5),
         "online_scale": online_scale,
-        "imu": use_imu and rec.imu is not None,
+        "imu": fused and use_imu and rec.imu is not None,  # the gyro joins the fusion only
         "gyro_bias_rps": None if odo.gyro_bias_rps is None else round(odo.gyro_bias_rps, 7),
     }
     if rec.truth is not None:
