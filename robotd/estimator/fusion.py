@@ -233,8 +233,10 @@ class Fusion:
         self._bridge = np.zeros(4)  # x, y, yaw, κ (the held steering, without a gyro)
         self._bridge_cov = np.zeros((4, 4))
         self._kappa_sigma = self.p.dropout_curvature_sigma
-        self._seg = [0.0, 0.0, 0.0, 0.0]  # gyro turn, chain turn, seconds, chain-turn variance of a calibration segment
+        # gyro turn, chain turn, seconds, chain-turn variance and distance of a calibration segment
+        self._seg = [0.0, 0.0, 0.0, 0.0, 0.0]
         self._still = [0.0, 0.0]  # gyro turn, seconds of a standstill segment
+        self._chain_step = 0.0
 
     # -- the floor seen: the chain -----------------------------------------------------------------------------
     def floor_seen(self, rel: tuple[float, float, float], rel_cov: np.ndarray, keyframe: bool,
@@ -245,8 +247,9 @@ class Fusion:
         xy = p.flow_cov_floor_m**2 + p.flow_walk_m**2 * travel
         yaw = (p.flow_cov_floor_m / 0.05) ** 2 + p.flow_yaw_walk_rad**2 * travel
         scaled = (lam * rel[0], lam * rel[1], rel[2])
-        before = self.pose[2]
+        before = self.pose
         self.pose = compose(self.kf, scaled)
+        self._chain_step = math.hypot(self.pose[0] - before[0], self.pose[1] - before[1])
         self.pose_cov = _chain_cov(self.kf, self.kf_cov, scaled, rel_cov, lam, xy, yaw)
         r22 = float(rel_cov[2, 2]) + yaw
         if keyframe:
@@ -254,7 +257,7 @@ class Fusion:
         self._started = True
         self.in_dropout = False
         self._dropout_frames = 0
-        return wrap_angle(self.pose[2] - before), r22
+        return wrap_angle(self.pose[2] - before[2]), r22
 
     def trusts(self, valid: bool, quality: float) -> bool:
         """Whether this frame's fit is chained: always, except just after a real dropout, until the floor has
@@ -340,12 +343,15 @@ class Fusion:
             seg[0] += gyro_turn
             seg[1] += chain_turn
             seg[2] += dt
-            seg[3] += chain_var if seg[3] == 0.0 else 0.0  # the chain's heading error: its two ends, not each frame
+            # The chain's heading error over the segment: a fit's and the view's at each end (not each frame),
+            # and its walk over the distance between.
+            seg[3] += chain_var + p.view_sigma_rad**2 if seg[3] == 0.0 else 0.0
+            seg[4] += self._chain_step
             if seg[2] >= p.gyro_segment_s:
-                g.update(seg[0], seg[1], seg[2], 2.0 * seg[3])
-                self._seg = [0.0, 0.0, 0.0, 0.0]
+                g.update(seg[0], seg[1], seg[2], 2.0 * seg[3] + p.flow_yaw_walk_rad**2 * seg[4])
+                self._seg = [0.0, 0.0, 0.0, 0.0, 0.0]
         else:
-            self._seg = [0.0, 0.0, 0.0, 0.0]
+            self._seg = [0.0, 0.0, 0.0, 0.0, 0.0]
         if still and chain_turn is None:
             st = self._still
             st[0] += gyro_turn
@@ -358,7 +364,7 @@ class Fusion:
 
     def gyro_interrupted(self) -> None:
         """No gyro this frame: the calibration segments start again when it is back."""
-        self._seg = [0.0, 0.0, 0.0, 0.0]
+        self._seg = [0.0, 0.0, 0.0, 0.0, 0.0]
         self._still = [0.0, 0.0]
 
     # -- the scale changed: the path so far is rescaled about its start ------------------------------------------

@@ -82,6 +82,8 @@ class Odometry:
         self._wheel_now: float | None = None  # the wheel's distance carried to the last frame
         self._wheel_moved_t: int | None = None  # when the wheel's count last changed (None: not yet)
         self._wheel_speed = 0.0
+        self._speed_t: int | None = None
+        self._wheel_accel = 0.0  # m/s², smoothed
         self._gyro_last: tuple[int, float] | None = None  # (t_ns, yaw rate) of the latest IMU sample
         self._t_ns: int | None = None
         self._seed = (0.0, 0.0)
@@ -216,7 +218,13 @@ class Odometry:
             while track[0][0] < last_t - int(WHEEL_SPEED_WINDOW_S * 1e9):
                 track.popleft()
             span_s = (last_t - track[0][0]) * 1e-9
-            self._wheel_speed = (track[-1][1] - track[0][1]) / span_s if span_s >= 0.5 * WHEEL_SPEED_WINDOW_S else 0.0
+            speed = (track[-1][1] - track[0][1]) / span_s if span_s >= 0.5 * WHEEL_SPEED_WINDOW_S else 0.0
+            if self._speed_t is not None and last_t > self._speed_t:
+                # Smoothed over ~0.1 s: what the chassis' pitch follows.
+                a = (speed - self._wheel_speed) / ((last_t - self._speed_t) * 1e-9)
+                u = min(1.0, (last_t - self._speed_t) * 1e-9 / 0.1)
+                self._wheel_accel += u * (a - self._wheel_accel)
+            self._wheel_speed, self._speed_t = speed, last_t
             self._scale_wheel = (last_t, self._odometer.distance_m)
         else:
             self._scale_wheel = None
@@ -258,6 +266,9 @@ class Odometry:
             sc.floor_seen(t_ns, self._floor_path, self._heading)
         else:
             sc.interrupt()
+        p = self._fusion_params
+        pitch = p.pitch_sigma_rad + p.pitch_per_accel_rad * abs(self._wheel_accel)
+        sc.view_sigma_m = self.camera.mount.height_m * pitch
         if self._wheel_now is not None and self._scale_wheel is not None and sc.wheel_seen(*self._scale_wheel):
             lam = sc.applied if self.online_scale else 1.0
             if lam != self._lam:

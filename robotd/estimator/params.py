@@ -58,6 +58,10 @@ class FusionParams(_Params):
     flow_yaw_walk_rad: float = Field(0.003, ge=0, description="rad per √m of travel")
     view_sigma_m: float = Field(0.0007, ge=0, description="m: the view's offset by the chassis' pitch and bounce")
     view_sigma_rad: float = Field(0.001, ge=0, description="rad: the same for the heading")
+    # The chassis pitches with acceleration and shifts the floor the camera sees by about its height × the pitch
+    # (1° per m/s² and a few tenths of bounce on a small robot's tyres): what the wheel's scale check allows for.
+    pitch_per_accel_rad: float = Field(0.0175, ge=0, description="rad per m/s² of forward acceleration")
+    pitch_sigma_rad: float = Field(0.005, ge=0, description="rad: bounce and an uneven floor")
     # After a dropout longer than a few frames the floor's fits are chained again only after this many in a row
     # of at least this quality: the first fits of a returning floor crowd into its textured edge.
     return_quality: float = Field(0.6, ge=0, le=1)

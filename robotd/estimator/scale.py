@@ -75,6 +75,7 @@ class ScaleEstimator:
         self.windows = 0
         self.applied = 1.0  # what the flow's translation is multiplied by
         self.miscalibrated = MISCALIBRATED_PRIOR  # the probability that the camera's scale is off
+        self.view_sigma_m = 0.0  # how far the view is shifted now by the chassis' pitch (set by Odometry)
         self.applied_var = MISCALIBRATED_PRIOR * MISCALIBRATED_SIGMA**2  # of the true λ about `applied`
         # Normal equations of Δw = a·Δf + b·(κΔf), a = λ, b = −λ·y: Σ of the regressors' products and with Δw.
         self._ff = self._fk = self._kk = self._wf = self._wk = 0.0
@@ -177,7 +178,10 @@ class ScaleEstimator:
 
     def _decide(self) -> None:
         off = self.scale - 1.0
-        near = self.sigma**2 + WHEEL_SIGMA**2  # the disagreement's variance if the camera is calibrated…
+        # The disagreement's variance if the camera is calibrated: the measurement's, the wheel's own, and the view
+        # shifted now by the chassis' pitch (it comes back when the pitch does, but until then the stretch's
+        # end is off by it)…
+        near = self.sigma**2 + WHEEL_SIGMA**2 + (self.view_sigma_m / self._floor_sum) ** 2
         far = near + MISCALIBRATED_SIGMA**2  # …and if it is not
         # Likelihood ratio of the two, times the prior odds; exp() kept in range.
         log_odds = 0.5 * (math.log(near / far) + off * off * (1.0 / near - 1.0 / far))
