@@ -59,10 +59,11 @@ health:
 estimator:
   name: keyframe              # keyframe (default) | ksigma (the ARES paper's method) | baseline (plain OpenCV)
   keyframe:                   # every key is optional; these are the defaults docs/benchmarks.md measured
-    max_features: 64          # Shi-Tomasi features per keyframe
+    max_features: 128         # Shi-Tomasi features per keyframe, all tracked on the frame that becomes the next
+    between_features: 24      # ...and the strongest this many on the frames between
     window_px: 9              # Lucas–Kanade window
     fb_threshold_px: 0.3      # forward–backward disagreement that rejects a track
-    ransac_threshold_px: 0.8
+    ransac_threshold_px: 2.5
     renew_below: 0.5          # new keyframe when fewer than this share of its features are inliers...
     max_travel_frac: 0.15     # ...or after this share of the image's short side of travel...
     max_keyframe_yaw_rad: 0.15  # ...or this much rotation

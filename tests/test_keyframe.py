@@ -17,7 +17,7 @@ import pytest
 from robotd.estimator.camera_model import CameraModel, Intrinsics, Mount
 from robotd.estimator.flow import KeyframeFlow, KeyframeParams
 from robotd.estimator.se2 import wrap_angle
-from robotd.sim.render import Lens, Placement, floor_under_pixels
+from robotd.sim.render import Lens, Placement, floor_under_pixels, illumination
 from robotd.sim.simulate import TYPICAL_DISTORTION
 
 W, H, F, HEIGHT_M = 160, 120, 150.0, 0.2
@@ -178,6 +178,57 @@ def test_keyframes_are_renewed_as_the_robot_turns(flat):
     assert steps[-1].pose[2] == pytest.approx(dyaw * (n - 1), abs=2 * YAW_TOL_RAD)
 
 
+def test_only_the_frame_that_becomes_a_keyframe_tracks_every_feature(tilted):
+    cam, scene = tilted
+    p = KeyframeParams()
+    steps = run(KeyframeFlow(cam), scene, [(0.0025 * i, 0.0, 0.002 * i) for i in range(60)])
+    renewals = [s for s in steps[1:] if s.keyframe]
+    assert len(renewals) >= 3
+    # The chain is made of the renewal frames' fits: they use every feature; the frames between use the subset.
+    assert all(s.tracked > p.between_features for s in renewals)
+    assert all(s.tracked <= p.between_features for s in steps[1:] if not s.keyframe)
+    assert all(s.valid for s in steps[1:])
+
+
+# The LED hot spot and vignetting of the simulator, fixed in the image while the floor moves under it.
+LIGHT = illumination(Lens(W, H, F, F, (W - 1) / 2, (H - 1) / 2, (0.0,) * 5), 0.5)
+
+
+def _lit(img: np.ndarray) -> np.ndarray:
+    return cv2.convertScaleAbs(img * LIGHT)
+
+
+def test_the_flat_field_changes_only_with_a_keyframe_and_learns_nothing_standing_still(flat):
+    cam, scene = flat
+    est = KeyframeFlow(cam)
+    poses = [(0.0025 * i, 0.0, 0.0) for i in range(90)] + [(0.0025 * 89, 0.0, 0.0)] * 60  # drive, then stand
+    gains, steps, travel = [], [], []
+    for i, pose in enumerate(poses):
+        steps.append(est.step(_lit(scene.view(*pose)), T0 + i * FRAME_NS))
+        gains.append(est._flat._gain.copy())
+        travel.append(est._flat._travel_px)
+    changed = [i for i in range(1, len(poses)) if not np.array_equal(gains[i], gains[i - 1])]
+    assert changed, "the light's pattern was learnt and used"
+    # A keyframe and every frame tracked against it are corrected by the same gain.
+    assert all(steps[i].keyframe for i in changed)
+    # Standing still teaches the flat field nothing (it would learn the floor under it) and changes no gain.
+    assert travel[-1] == travel[91]
+    assert not [i for i in changed if i > 91]
+    assert steps[-1].pose == pytest.approx(steps[100].pose, abs=1e-6)
+
+
+def test_the_flat_field_takes_the_light_out(flat):
+    cam, scene = flat
+    poses = [(0.0025 * i, 0.0, 0.0) for i in range(200)]  # half a metre under the LED's hot spot
+    frames = [_lit(scene.view(*pose)) for pose in poses]
+    err = {}
+    for on in (False, True):
+        est = KeyframeFlow(cam, KeyframeParams(flat_field=on))
+        steps = [est.step(f, T0 + i * FRAME_NS) for i, f in enumerate(frames)]
+        err[on] = max(math.hypot(s.pose[0] - q[0], s.pose[1] - q[1]) for s, q in zip(steps, poses, strict=True))
+    assert err[True] < 0.7 * err[False]  # measured: 1.7 mm against 3.0 mm
+
+
 NO_FLAT_FIELD = KeyframeParams(flat_field=False)
 
 
@@ -209,12 +260,6 @@ def test_a_blank_frame_gives_an_invalid_step_and_tracking_resumes(flat):
     assert steps[-1].pose[0] == pytest.approx(0.0025 * (len(steps) - 1), abs=2e-3)
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="flat field at start-up: its first gain pattern is the first frame's own (subsampled, lightly blurred) "
-    "texture, which the correction then prints onto a featureless frame; the estimator detects that fixed "
-    "pattern and reports standing still with quality 1.0 (not invalid) until the pattern averages out",
-)
 def test_a_blank_frame_soon_after_start_is_invalid_with_the_default_flat_field(flat):
     cam, scene = flat
     steps = _blank_after_texture(cam, scene, KeyframeParams(), blank=6, after=0)

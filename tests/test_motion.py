@@ -28,6 +28,42 @@ def test_rigid_ransac_recovers_motion_despite_outliers():
     assert math.sqrt(fit.cov[0, 0]) == pytest.approx(1e-5 / math.sqrt(45), rel=0.5)
 
 
+def _noisy_motion(seed: int, n: int = 60, sigma: float = 1e-5):
+    rng = np.random.default_rng(seed)
+    b = rng.uniform(-0.1, 0.1, (n, 2))
+    yaw, t = 0.05, np.array([0.02, 0.005])
+    r = np.array([[math.cos(yaw), -math.sin(yaw)], [math.sin(yaw), math.cos(yaw)]])
+    return b @ r.T + t + rng.normal(0, sigma, b.shape), b, (0.02, 0.005, 0.05)
+
+
+def test_equal_weights_give_the_unweighted_fit_and_covariance():
+    a, b, _ = _noisy_motion(3)
+    plain = RigidRansac(seed=0).fit(a, b, threshold_m=1e-4)
+    weighted = RigidRansac(seed=0).fit(a, b, threshold_m=1e-4, weights=np.full(len(a), 7.0))
+    assert weighted.motion == pytest.approx(plain.motion, abs=1e-12)
+    np.testing.assert_allclose(weighted.cov, plain.cov, rtol=1e-9)
+    assert weighted.rms_m == pytest.approx(plain.rms_m, rel=1e-9)
+
+
+def test_weights_and_the_robust_step_discount_imprecise_points():
+    a, b, truth = _noisy_motion(4)
+    a[:10] += 6e-5  # a sixth of the points off by a shared 6 sigma: inliers of the consensus, but biased
+    plain = RigidRansac(seed=0).fit(a, b, threshold_m=1e-4)
+    assert plain.inliers[:10].all()  # the consensus keeps them
+    w = np.ones(len(a))
+    w[:10] = 0.01  # their tracks were known to be poor (say, they retraced badly)
+    weighted = RigidRansac(seed=0).fit(a, b, threshold_m=1e-4, weights=w)
+    robust = RigidRansac(seed=0).fit(a, b, threshold_m=1e-4, robust_m=2e-5)
+
+    def err(fit):
+        return math.hypot(fit.motion[0] - truth[0], fit.motion[1] - truth[1])
+
+    assert err(weighted) < 0.3 * err(plain)
+    assert err(robust) < 0.7 * err(plain)
+    for fit in (weighted, robust):
+        assert np.all(np.linalg.eigvalsh(fit.cov) > 0)
+
+
 def test_rigid_ransac_gives_up_on_noise():
     rng = np.random.default_rng(2)
     assert RigidRansac().fit(rng.uniform(size=(20, 2)), rng.uniform(size=(20, 2)), threshold_m=1e-6) is None

@@ -255,7 +255,7 @@ FLAT_FIELD_STARTUP = (
 
 @pytest.mark.parametrize(
     "flat_field",
-    [False, pytest.param(True, marks=pytest.mark.xfail(strict=True, reason=FLAT_FIELD_STARTUP))],
+    [False, True],
     ids=["no-flat-field", "flat-field"],
 )
 def test_a_featureless_stretch_early_in_a_drive_is_bridged_by_the_wheel(flat_field):

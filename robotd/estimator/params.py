@@ -22,7 +22,10 @@ class _Params(BaseModel):
 class KeyframeParams(_Params):
     """The default flow estimator (robotd/estimator/flow/keyframe.py)."""
 
-    max_features: int = Field(64, ge=8, le=500)
+    # Features detected on each keyframe, and all tracked on the frame that becomes the next keyframe (the only
+    # frame whose error stays in the chain); the other frames track only the strongest between_features.
+    max_features: int = Field(128, ge=8, le=500)
+    between_features: int = Field(24, ge=3, le=500)
     min_inliers: int = Field(10, ge=3, description="a frame with fewer consistent tracks gives no measurement")
     renew_below: float = Field(0.5, gt=0, lt=1, description="new keyframe when inliers fall below this share…")
     renew_min: int = Field(16, ge=3, description="…or below this count")
@@ -34,7 +37,11 @@ class KeyframeParams(_Params):
     window_px: int = Field(9, ge=5, le=41)
     quality_level: float = Field(0.01, gt=0, lt=1)
     fb_threshold_px: float = Field(0.3, gt=0, description="forward–backward disagreement that rejects a track")
-    ransac_threshold_px: float = Field(0.8, gt=0)
+    ransac_threshold_px: float = Field(2.5, gt=0)
+    # Least squares weights each inlier by 1 / (fb² + fb_weight_px²), fb its forward–backward disagreement, and
+    # then once more by 1 / (1 + (residual / robust_px)²) (0: not).
+    fb_weight_px: float = Field(0.1, gt=0)
+    robust_px: float = Field(0.25, ge=0)
     recovery_levels: int = Field(3, ge=0, le=6, description="pyramid levels when tracking from the prediction fails")
     lk_iterations: int = Field(12, ge=1, le=100)
     lk_epsilon_px: float = Field(0.01, gt=0)

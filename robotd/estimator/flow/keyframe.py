@@ -2,10 +2,14 @@
 
 Each keyframe's Shi-Tomasi features are tracked from the keyframe image straight into every new frame (not
 frame to frame), starting from where their pixel velocity predicts them, so a frame's error does not carry
-into the next: drift grows once per keyframe. A forward–backward check drops unreliable tracks; tracked pixels become
-floor points through the full camera model, get moved to the middle-row time when the shutter rolls, and a
-RANSAC + least-squares fit gives the planar motion since the keyframe with its covariance. A new keyframe is
-taken when the overlap, the inliers or the rotation run out.
+into the next: drift grows once per keyframe, and only the fit of the frame that becomes the next keyframe stays
+in the chain. So that frame (known in advance from the predicted travel and rotation) tracks every feature of
+the keyframe (max_features), placed by the predicted motion, and weights them by how well they retrace
+(forward–backward) with one robust reweighting; the frames between track only the strongest between_features.
+A forward–backward check drops unreliable tracks; tracked pixels become floor points through the full camera
+model, get moved to the middle-row time when the shutter rolls, and a RANSAC + least-squares fit gives the
+planar motion since the keyframe with its covariance. A new keyframe is taken when the overlap, the inliers or
+the rotation run out.
 """
 
 from __future__ import annotations
@@ -26,6 +30,9 @@ ZERO3 = np.zeros((3, 3))
 GRID_OVERSAMPLE = 2  # grid cells per wanted feature: spread against strength
 UPSTREAM = 0.85  # share of the image, on the side new floor enters from, where new features are detected
 DETECT_HALF_ABOVE_PX = 400  # detect on a half-size image above this width: Shi-Tomasi costs 4× less
+FULL_AHEAD = 0.95  # a frame predicted past this share of the travel or rotation limit is tracked in full
+INDEPENDENT_TRACKS = 64  # tracks a fit's covariance counts as independent at most
+QUALITY_INLIERS = 24  # inliers for a full inlier-count share of the quality (fewer on frames tracking the subset)
 
 
 def floor_sight_mask(camera: CameraModel, scale: int, border_px: int, footprint_ratio: float) -> np.ndarray:
@@ -76,6 +83,9 @@ class KeyframeFlow:
         self._ransac = RigidRansac(seed=seed)
         self._seed = seed
         self._flat = FlatField(camera.width, camera.height) if p.flat_field else None
+        # The floor point at the image centre: how far the floor moved in the image, for the flat field.
+        centre = camera.pixel_to_floor(self._centre[None, :].astype(np.float64))[0]
+        self._centre_floor = (float(centre[0]), float(centre[1])) if np.isfinite(centre).all() else (0.0, 0.0)
         self.reset()
 
     # ---------------------------------------------------------------------------------------------------------
@@ -92,6 +102,8 @@ class KeyframeFlow:
         self._pts = np.empty((0, 2), np.float32)  # latest position of each keyframe feature
         self._pts_vel = np.empty((0, 2), np.float32)  # its pixel velocity, px/s
         self._alive = np.empty(0, bool)
+        self._sub = np.empty(0, bool)  # the features tracked between keyframes
+        self._sub_total = 0
         self._rel: Pose2 = (0.0, 0.0, 0.0)  # current pose in the keyframe
         self._rel_cov = ZERO3.copy()
         self._pose: Pose2 = (0.0, 0.0, 0.0)
@@ -145,9 +157,10 @@ class KeyframeFlow:
         return pts.astype(np.float32)
 
     def _pixel_flow_direction(self) -> np.ndarray | None:
-        if not self._alive.any():
+        live = self._alive & self._sub  # the rest have not been tracked since the keyframe
+        if not live.any():
             return None
-        v = self._pts_vel[self._alive].mean(axis=0)
+        v = self._pts_vel[live].mean(axis=0)
         n = float(np.hypot(v[0], v[1]))
         # Below ~2 px/s the direction means little (standing, or turning on the spot).
         return v / n if n > 2.0 else None
@@ -177,16 +190,26 @@ class KeyframeFlow:
         self._kf_floor = self._to_mid_row_time(pts, floor, self._vel)
         self._pts = pts.copy()
         self._alive = np.isfinite(self._kf_floor[:, 0])
-        # Each feature gets the pixel velocity the body velocity predicts (rotation and distortion included).
+        # Between keyframes only the strongest features are tracked; all of them on the frame that becomes the
+        # next keyframe, the only frame whose error stays in the chain.
+        self._sub = np.zeros(len(pts), bool)
+        self._sub[: p.between_features] = True
+        self._sub_total = int(np.count_nonzero(self._sub & self._alive))
+        # Each feature of the subset gets the pixel velocity the body velocity predicts (rotation and distortion
+        # included); the rest are placed by the motion when they are tracked.
         self._pts_vel = np.zeros_like(pts)
         vx, vy, w = self._vel
-        if len(pts) and (abs(vx) + abs(vy) + abs(w)) > 0:
+        n = min(len(pts), p.between_features)
+        if n and (abs(vx) + abs(vy) + abs(w)) > 0:
             eps = 0.01
-            moved = floor - eps * np.column_stack([vx - w * floor[:, 1], vy + w * floor[:, 0]])
-            self._pts_vel = ((self.camera.floor_to_pixel(moved) - pts) / eps).astype(np.float32)
+            f = floor[:n]
+            moved = f - eps * np.column_stack([vx - w * f[:, 1], vy + w * f[:, 0]])
+            self._pts_vel[:n] = (self.camera.floor_to_pixel(moved) - pts[:n]) / eps
         self._detect_wait = 0 if len(pts) >= p.min_inliers else p.detect_retry_frames
 
     def _track(self, frame: np.ndarray, idx: np.ndarray, guess: np.ndarray, levels: int) -> tuple[np.ndarray, ...]:
+        """LK from the keyframe into frame for features idx from their guessed positions, and back:
+        (positions, good, forward–backward disagreement)."""
         p0 = self._kf_pts[idx]
         h, w = frame.shape
         kf, cur = self._kf_img, frame
@@ -211,21 +234,24 @@ class KeyframeFlow:
             cur, kf, p1, p0.copy(), winSize=self._win, maxLevel=levels, criteria=self._crit, flags=flags
         )
         fb = np.abs(back - p0).max(axis=1)
+        good = (st1 & st2).ravel().astype(bool) & (fb < self.p.fb_threshold_px)
         if levels == 0:
             p1 += off
-        inside = np.abs(p1 - self._centre) <= self._half_inner
-        good = (st1 & st2).ravel().astype(bool) & (fb < self.p.fb_threshold_px) & inside[:, 0] & inside[:, 1]
-        return p1, good
+        return p1, good & self._inside(p1), fb
 
     # ---------------------------------------------------------------------------------------------------------
     def step(self, frame: np.ndarray, t_ns: int) -> FlowStep:
+        raw = frame
         if self._flat is not None:
-            frame = self._flat.correct(frame)  # a new array, so the keyframe may keep it without a copy
+            frame = self._flat.correct(raw)  # a new array, so the keyframe may keep it without a copy
         if self._kf_img is None or self._t_ns is None:
             self._t_ns = t_ns
             self._new_keyframe(frame)
-            return FlowStep(t_ns, self._pose, ZERO3.copy(), (0.0, 0.0, 0.0), ZERO3.copy(), self._vel, 0.0, False,
-                            keyframe=True)
+            if self._flat is not None:
+                self._flat.observe(raw, 0.0)
+            return FlowStep(
+                t_ns, self._pose, ZERO3.copy(), (0.0, 0.0, 0.0), ZERO3.copy(), self._vel, 0.0, False, keyframe=True
+            )
         dt = (t_ns - self._t_ns) * 1e-9
         self._t_ns = t_ns
         p = self.p
@@ -233,12 +259,21 @@ class KeyframeFlow:
         vx, vy, wz = self._vel
         predicted = compose(prev_rel, (vx * dt, vy * dt, wz * dt))
 
-        fit, tracked = self._measure(frame, dt, predicted)
+        # The frame that will become a keyframe is known before it is tracked (travel and rotation come from the
+        # prediction, a frame's step is a small part of the limit): it gets every feature.
+        full = (
+            max(math.hypot(predicted[0], predicted[1]) / self._max_travel_m, abs(predicted[2]) / p.max_keyframe_yaw_rad)
+            > FULL_AHEAD
+        )
+        fit, tracked, full = self._measure(frame, dt, predicted, full)
         if fit is not None:
-            self._rel, self._rel_cov = fit.motion, fit.cov
             inliers = int(np.count_nonzero(fit.inliers))
+            # Neighbouring tracks share much of their error (the same deformation, blur and light): the fit's
+            # σ²(JᵀJ)⁻¹ would shrink as 1/n for any n, so at most INDEPENDENT_TRACKS are counted as independent.
+            self._rel, self._rel_cov = fit.motion, fit.cov * max(1.0, inliers / INDEPENDENT_TRACKS)
             valid = True
-            quality = self._quality(inliers, tracked, fit.rms_m)
+            wanted = QUALITY_INLIERS if full else min(QUALITY_INLIERS, 0.75 * self._sub_total)
+            quality = self._quality(inliers, tracked, fit.rms_m, wanted)
         else:
             # No measurement: carry on at the last velocity, with growing uncertainty.
             self._rel = predicted
@@ -263,60 +298,145 @@ class KeyframeFlow:
             )
 
         measured_rel, measured_cov = self._rel, (self._rel_cov if valid else None)
+        travel = math.hypot(self._rel[0], self._rel[1])
+        over = max(travel / self._max_travel_m, abs(self._rel[2]) / p.max_keyframe_yaw_rad)
         renew = (
             not valid
-            or inliers < max(p.renew_min, p.renew_below * len(self._kf_pts))
-            or abs(self._rel[2]) > p.max_keyframe_yaw_rad
-            or math.hypot(self._rel[0], self._rel[1]) > self._max_travel_m
+            or inliers < max(p.renew_min, p.renew_below * (len(self._kf_pts) if full else self._sub_total))
+            # A frame tracked in full renews a little early rather than be tracked in full again; one that was not
+            # (the prediction fell short of the limit) waits for the next one, unless the limit is well passed.
+            or over > (FULL_AHEAD if full else 1.25)
         )
         became_keyframe = False
         if renew:
             if self._detect_wait > 0 and not valid:
                 self._detect_wait -= 1  # featureless floor: do not pay for a detection every frame
             else:
+                if self._flat is not None and self._flat.commit():
+                    # A newer illumination pattern starts with the new keyframe: the keyframe and every frame
+                    # tracked against it are corrected by the same gain.
+                    frame = self._flat.correct(raw)
                 self._new_keyframe(frame)
                 became_keyframe = True
+        if self._flat is not None:
+            cx, cy = self._centre_floor
+            # Only a measured motion counts: a predicted one may be a robot that stopped on a blank floor.
+            moved = math.hypot(delta[0] - delta[2] * cy, delta[1] + delta[2] * cx) / self._mpp if valid else 0.0
+            self._flat.observe(raw, moved)
         return FlowStep(
-            t_ns, self._pose, self._cov, delta, delta_cov, self._vel, quality, valid, tracked, inliers, became_keyframe,
-            measured_rel, measured_cov,
+            t_ns,
+            self._pose,
+            self._cov,
+            delta,
+            delta_cov,
+            self._vel,
+            quality,
+            valid,
+            tracked,
+            inliers,
+            became_keyframe,
+            measured_rel,
+            measured_cov,
         )
 
-    def _measure(self, frame: np.ndarray, dt: float, predicted: Pose2):
-        """Tracks the keyframe's live features into frame and fits the motion; (fit or None, tracked count)."""
+    def _measure(self, frame: np.ndarray, dt: float, predicted: Pose2, full: bool):
+        """Tracks the keyframe's live features into frame and fits the motion: (fit or None, tracked count, full).
+
+        Unless full, only the subset tracked between keyframes; if that fit would renew the keyframe (too few
+        inliers, or none), the rest are tracked too, since the frame is to become the keyframe. The subset's
+        tracks start where their pixel velocity predicts them, the rest (not tracked since the keyframe) where
+        the predicted or the subset's measured motion puts them."""
         p = self.p
         if not self._alive.any():
-            return None, 0
+            return None, 0, full
         guess = self._pts + self._pts_vel * dt
-        inside = np.abs(guess - self._centre) <= self._half_inner
-        idx = np.flatnonzero(self._alive & inside[:, 0] & inside[:, 1])
-        if len(idx) < p.min_inliers:
+        live = self._alive & self._sub & self._inside(guess)
+        sub_fit = None
+        if not full:
+            idx = np.flatnonzero(live)
+            sub_fit, ig, p1g, tracked = self._track_and_fit(frame, idx, guess, predicted, False)
+            if sub_fit is not None and (
+                np.count_nonzero(sub_fit.inliers) >= max(p.renew_min, p.renew_below * self._sub_total)
+                or self._sub_total == len(self._kf_pts)
+            ):
+                self._keep(sub_fit, ig, p1g, live, dt)
+                return sub_fit, tracked, False
+        rest = np.flatnonzero(self._alive & ~self._sub)
+        if len(rest):
+            guess[rest] = self._project(rest, sub_fit.motion if sub_fit is not None else predicted)
+            live |= self._alive & ~self._sub & self._inside(guess)
+        idx = np.flatnonzero(live)
+        fit, ig, p1g, tracked = self._track_and_fit(frame, idx, guess, predicted, True)
+        if fit is None:
             self._alive[:] = False
-            return None, 0
+            return None, tracked, True
+        self._keep(fit, ig, p1g, live, dt)
+        return fit, tracked, True
+
+    def _inside(self, px: np.ndarray) -> np.ndarray:
+        inside = np.abs(px - self._centre) <= self._half_inner
+        return inside[:, 0] & inside[:, 1]
+
+    def _project(self, idx: np.ndarray, motion: Pose2) -> np.ndarray:
+        """Where keyframe features idx appear in the current frame if the base moved by motion since the
+        keyframe; with a rolling shutter each row is moved on by the subset's mean pixel velocity over its
+        time offset (good to a pixel, which is all a starting point for LK needs)."""
+        tx, ty, yaw = motion
+        c, s = math.cos(yaw), math.sin(yaw)
+        d = self._kf_floor[idx] - (tx, ty)
+        px = self.camera.floor_to_pixel(np.column_stack([c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1]]))
+        if self.camera.readout_s > 0.0:
+            live = self._alive & self._sub
+            if live.any():
+                px += self.camera.row_time_offsets_s(px[:, 1])[:, None] * self._pts_vel[live].mean(axis=0)
+        return px.astype(np.float32)
+
+    def _track_and_fit(self, frame: np.ndarray, idx: np.ndarray, guess: np.ndarray, predicted: Pose2, full: bool):
+        """(fit or None, tracked feature indices, their positions, how many were tracked).
+
+        Every track is retraced backwards (LK from a featureless frame converges anywhere; back it does not). On a
+        frame that is to become a keyframe, whose error stays in the chain, the fit weights tracks by how well
+        they retrace and is made robust to the inliers well off it; between keyframes a plain fit suffices."""
+        p = self.p
+        if len(idx) < p.min_inliers:
+            return None, idx, None, 0
         g = guess[idx]
-        p1, good = self._track(frame, idx, g, 0)
+        p1, good, fb = self._track(frame, idx, g, 0)
         if np.count_nonzero(good) < p.min_inliers:
-            p1, good = self._track(frame, idx, g, p.recovery_levels)
+            p1, good, fb = self._track(frame, idx, g, p.recovery_levels)
         ig, p1g = idx[good], p1[good]
         tracked = len(ig)
-        fit = None
-        if tracked >= p.min_inliers:
-            b = self._to_mid_row_time(p1g, self.camera.pixel_to_floor(p1g), self._vel)
-            fit = self._ransac.fit(
-                self._kf_floor[ig], b, p.ransac_threshold_px * self._mpp, p.sigma_floor_px * self._mpp, guess=predicted
-            )
+        if tracked < p.min_inliers:
+            return None, ig, p1g, tracked
+        b = self._to_mid_row_time(p1g, self.camera.pixel_to_floor(p1g), self._vel)
+        weights, robust_m = None, 0.0
+        if full:
+            fb_g = fb[good].astype(np.float64)
+            weights, robust_m = 1.0 / (fb_g * fb_g + p.fb_weight_px * p.fb_weight_px), p.robust_px * self._mpp
+        fit = self._ransac.fit(
+            self._kf_floor[ig],
+            b,
+            p.ransac_threshold_px * self._mpp,
+            p.sigma_floor_px * self._mpp,
+            guess=predicted,
+            weights=weights,
+            robust_m=robust_m,
+        )
         if fit is None or np.count_nonzero(fit.inliers) < p.min_inliers:
-            self._alive[:] = False
-            return None, tracked
-        # Inlier tracks live on, with their pixel velocity for the next prediction; the rest are dropped.
+            return None, ig, p1g, tracked
+        return fit, ig, p1g, tracked
+
+    def _keep(self, fit, ig: np.ndarray, p1g: np.ndarray, tried: np.ndarray, dt: float) -> None:
+        """Inlier tracks live on with their pixel velocity for the next prediction, outliers are dropped, and
+        live features not tried this frame stay (features of the subset that left the image are dropped)."""
         keep, new_pos = ig[fit.inliers], p1g[fit.inliers]
         self._pts_vel[keep] = (new_pos - self._pts[keep]) / max(dt, 1e-6)
         self._pts[keep] = new_pos
-        self._alive[:] = False
+        self._alive &= ~(tried | self._sub)
         self._alive[keep] = True
-        return fit, tracked
 
-    def _quality(self, inliers: int, tracked: int, rms_m: float) -> float:
+    def _quality(self, inliers: int, tracked: int, rms_m: float, wanted: float = QUALITY_INLIERS) -> float:
         rms_px = rms_m / self._mpp
-        count = min(1.0, inliers / 24.0)
+        count = min(1.0, inliers / wanted)
         share = inliers / max(tracked, 1)
         return float(count * share / (1.0 + (rms_px / 0.25) ** 2))

@@ -21,7 +21,7 @@ class MotionFit:
     motion: tuple[float, float, float]  # (tx, ty, yaw)
     cov: np.ndarray  # 3×3 covariance of (tx, ty, yaw)
     inliers: np.ndarray  # boolean mask over the input points
-    rms_m: float  # residual RMS of the inliers
+    rms_m: float  # residual RMS of the inliers (weighted as the fit was, the weights' mean being 1)
 
 
 def as_complex(points: np.ndarray) -> np.ndarray:
@@ -30,11 +30,16 @@ def as_complex(points: np.ndarray) -> np.ndarray:
     return p.view(np.complex128).ravel()
 
 
-def rigid_fit(a: np.ndarray, b: np.ndarray) -> tuple[complex, complex]:
-    """Least-squares rotation r = e^{i·yaw} and translation t with a ≈ r·b + t (complex points)."""
-    n = len(a)
-    ca, cb = a.sum() / n, b.sum() / n  # ndarray.mean() costs several times more at this size
-    s = np.vdot(b - cb, a - ca)  # Σ conj(db)·da: its angle is the rotation
+def rigid_fit(a: np.ndarray, b: np.ndarray, w: np.ndarray | None = None) -> tuple[complex, complex]:
+    """Least-squares rotation r = e^{i·yaw} and translation t with a ≈ r·b + t (complex points), weighted by w
+    (summing to 1) when given."""
+    if w is None:
+        n = len(a)
+        ca, cb = a.sum() / n, b.sum() / n  # ndarray.mean() costs several times more at this size
+        s = np.vdot(b - cb, a - ca)  # Σ conj(db)·da: its angle is the rotation
+    else:
+        ca, cb = np.dot(w, a), np.dot(w, b)
+        s = np.vdot(b - cb, w * (a - ca))
     r = s / abs(s) if s != 0 else 1.0 + 0.0j
     return r, ca - r * cb
 
@@ -50,14 +55,21 @@ def _inverse3(m: np.ndarray) -> np.ndarray:
     return np.array([[c00, c01, c02], [c01, c11, c12], [c02, c12, c22]]) / det
 
 
-def rigid_covariance(rb: np.ndarray, ssr: float, k: int, sigma_floor_m: float) -> np.ndarray:
-    """σ²·(JᵀJ)⁻¹ of the least-squares motion; rb are the rotated current points r·b (complex).
+def rigid_covariance(
+    rb: np.ndarray, ssr: float, k: int, sigma_floor_m: float, w: np.ndarray | None = None
+) -> np.ndarray:
+    """σ²·(JᵀWJ)⁻¹ of the (weighted) least-squares motion; rb are the rotated current points r·b (complex), w the
+    weights scaled to a mean of 1 (None: all 1), ssr the weighted sum of squared residuals.
 
     σ² comes from the residuals, never below sigma_floor_m², so a lucky frame does not claim certainty.
     """
-    sx, sy = float(rb.real.sum()), float(rb.imag.sum())
-    s2 = float(np.vdot(rb, rb).real)
-    jtj = np.array([[k, 0.0, -sy], [0.0, k, sx], [-sy, sx, s2]])
+    if w is None:
+        sw, sx, sy = float(k), float(rb.real.sum()), float(rb.imag.sum())
+        s2 = float(np.vdot(rb, rb).real)
+    else:
+        sw, sx, sy = float(w.sum()), float(np.dot(w, rb.real)), float(np.dot(w, rb.imag))
+        s2 = float(np.dot(w, rb.real * rb.real + rb.imag * rb.imag))
+    jtj = np.array([[sw, 0.0, -sy], [0.0, sw, sx], [-sy, sx, s2]])
     sigma2 = max(ssr / max(2 * k - 3, 1), sigma_floor_m * sigma_floor_m)
     try:
         return sigma2 * _inverse3(jtj)
@@ -80,8 +92,14 @@ class RigidRansac:
         sigma_floor_m: float = 0.0,
         guess: tuple[float, float, float] | None = None,
         accept_share: float = 0.8,
+        weights: np.ndarray | None = None,
+        robust_m: float = 0.0,
     ) -> MotionFit | None:
         """Motion with a ≈ R b + t for (N, 2) points, or None when fewer than 3 agree.
+
+        weights (N, optional): each point's relative precision (inverse variance); the consensus is found
+        unweighted, the final least squares on it is weighted. With robust_m > 0 the final fit is reweighted once
+        by the Cauchy weight 1 / (1 + (residual / robust_m)²).
 
         With a guess (the predicted motion) that at least accept_share of the points agree with, the random
         search is skipped: at frame rate the prediction is almost always right, and this is the common case.
@@ -110,11 +128,23 @@ class RigidRansac:
         if k < 3:
             return None
         zi, ai = zb[inliers], za[inliers]
-        r, t = rigid_fit(ai, zi)
+        wi = None
+        if weights is not None:
+            wi = np.asarray(weights, dtype=np.float64)[inliers]
+            wi = wi * (k / wi.sum())  # mean 1: the unweighted fit is the case of equal weights
+        r, t = rigid_fit(ai, zi, None if wi is None else wi / k)
+        if robust_m > 0.0:
+            # One reweighting step (Cauchy): inliers well off the fit count less than the consensus.
+            e = ai - (r * zi + t)
+            wr = 1.0 / (1.0 + (e.real * e.real + e.imag * e.imag) / (robust_m * robust_m))
+            wi = wr if wi is None else wi * wr
+            wi = wi * (k / wi.sum())
+            r, t = rigid_fit(ai, zi, wi / k)
         rb = r * zi
         e = ai - (rb + t)
-        ssr = float(np.vdot(e, e).real)
-        cov = rigid_covariance(rb, ssr, k, sigma_floor_m)
+        e2 = e.real * e.real + e.imag * e.imag
+        ssr = float(e2.sum()) if wi is None else float(np.dot(wi, e2))
+        cov = rigid_covariance(rb, ssr, k, sigma_floor_m, wi)
         return MotionFit((t.real, t.imag, math.atan2(r.imag, r.real)), cov, inliers, math.sqrt(ssr / k))
 
     def _search(self, za: np.ndarray, zb: np.ndarray, t2: float) -> np.ndarray | None:
