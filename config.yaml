@@ -63,7 +63,7 @@ estimator:
     between_features: 24      # ...and the strongest this many on the frames between
     window_px: 9              # Lucas–Kanade window
     fb_threshold_px: 0.3      # forward–backward disagreement that rejects a track
-    ransac_threshold_px: 2.5
+    ransac_threshold_px: 0.8
     renew_below: 0.5          # new keyframe when fewer than this share of its features are inliers...
     max_travel_frac: 0.15     # ...or after this share of the image's short side of travel...
     max_keyframe_yaw_rad: 0.15  # ...or this much rotation

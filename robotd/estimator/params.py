@@ -37,7 +37,7 @@ class KeyframeParams(_Params):
     window_px: int = Field(9, ge=5, le=41)
     quality_level: float = Field(0.01, gt=0, lt=1)
     fb_threshold_px: float = Field(0.3, gt=0, description="forward–backward disagreement that rejects a track")
-    ransac_threshold_px: float = Field(2.5, gt=0)
+    ransac_threshold_px: float = Field(0.8, gt=0)
     # Least squares weights each inlier by 1 / (fb² + fb_weight_px²), fb its forward–backward disagreement, and
     # then once more by 1 / (1 + (residual / robust_px)²) (0: not).
     fb_weight_px: float = Field(0.1, gt=0)
@@ -62,7 +62,7 @@ class FusionParams(_Params):
     # it back), published but never chained.
     flow_cov_floor_m: float = Field(2e-6, gt=0, description="the smallest per-axis flow standard deviation believed")
     flow_walk_m: float = Field(0.0007, ge=0, description="m per √m of travel")
-    flow_yaw_walk_rad: float = Field(0.003, ge=0, description="rad per √m of travel")
+    flow_yaw_walk_rad: float = Field(0.002, ge=0, description="rad per √m of travel")
     view_sigma_m: float = Field(0.0007, ge=0, description="m: the view's offset by the chassis' pitch and bounce")
     view_sigma_rad: float = Field(0.001, ge=0, description="rad: the same for the heading")
     # The chassis pitches with acceleration and shifts the floor the camera sees by about its height × the pitch
