@@ -1,6 +1,6 @@
 """Odometry (robotd/estimator/odometry.py) at its contract, on small synthetic drives with a wheel encoder.
 
-The fusion filter behind it is to be redesigned, so these tests hold what any filter must keep: step() is pure
+These tests hold what any fusion behind it must keep: step() is pure
 and deterministic, reset() starts afresh, a robot standing still stays put, a straight drive is measured with
 the right sign and scale, a blank floor falls back to the wheel ('encoder'), fusion=False is the flow alone
 ('flow'), and encoder samples are taken with the frame they arrived before.
@@ -245,12 +245,6 @@ def test_samples_arriving_late_in_bursts_are_not_lost():
     assert final > 0.15
     assert steady[-1].x_m == pytest.approx(final, abs=WHEEL_TOL_M)
     assert burst[-1].x_m == pytest.approx(final, abs=WHEEL_TOL_M)
-
-
-FLAT_FIELD_STARTUP = (
-    "flat field at start-up (see tests/test_keyframe.py): a featureless floor within the first ~0.2 s is seen as "
-    "a floor standing still with quality ~0.6, the wheel is declared slipping and the estimate stops"
-)
 
 
 @pytest.mark.parametrize(
