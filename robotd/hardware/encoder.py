@@ -36,6 +36,7 @@ from dataclasses import dataclass
 from typing import TYPE_CHECKING, Protocol, runtime_checkable
 
 from robotd.hardware import ace128
+from robotd.hardware.driver_thread import DriverThread
 
 if TYPE_CHECKING:
     from robotd.hardware.imu import SerialImu
@@ -80,50 +81,20 @@ class Encoder(Protocol):
     def close(self) -> None: ...
 
 
-class EncoderThread:
-    """The common shape of a threaded driver: a stop event, a bounded join and an idempotent close().
-
-    Subclasses implement _run() (which calls _emit for each sample until _stop is set) and, if they hold a
-    device, _release().
-    """
+class EncoderThread(DriverThread):
+    """An encoder driver's thread (its life is DriverThread's): _run() calls _emit for each sample until _stop is
+    set; _release() gives the device back."""
 
     name = "encoder"
 
     def __init__(self) -> None:
+        super().__init__()
         self.stats = EncoderStats()
-        self._stop = threading.Event()
-        self._thread: threading.Thread | None = None
-        self._callback: SampleCallback | None = None
-        self.closed = False
-
-    @property
-    def problem(self) -> str | None:
-        return None
-
-    def start(self, callback: SampleCallback) -> None:
-        self._callback = callback
-        self._thread = threading.Thread(target=self._run, name=self.name, daemon=True)
-        self._thread.start()
 
     def _emit(self, t_ns: int, position: int) -> None:
         self.stats.samples += 1
         if self._callback is not None:
             self._callback(EncoderSample(t_ns, position))
-
-    def _run(self) -> None:  # pragma: no cover - overridden
-        raise NotImplementedError
-
-    def close(self) -> None:
-        if self.closed:
-            return
-        self.closed = True
-        self._stop.set()
-        if self._thread is not None:
-            self._thread.join(timeout=2.0)
-        self._release()
-
-    def _release(self) -> None:
-        pass
 
     def __enter__(self):
         return self

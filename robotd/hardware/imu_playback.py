@@ -7,47 +7,30 @@ callback on the time line of the frames they play beside, and an idempotent clos
 
 from __future__ import annotations
 
-import threading
 import time
 from collections.abc import Callable
 
 import numpy as np
 
 from robotd.estimator.imu import ImuSample
-from robotd.hardware.imu import ImuCallback, ImuStats
+from robotd.hardware.driver_thread import DriverThread
+from robotd.hardware.imu import ImuStats
 
 
-class ImuThread:
-    """The common shape of a threaded IMU driver: a stop event, a bounded join and an idempotent close().
-
-    Subclasses implement _run(), which calls _emit for each sample until _stop is set.
-    """
+class ImuThread(DriverThread):
+    """An IMU driver's thread (its life is DriverThread's): _run() calls _emit for each sample until _stop is
+    set."""
 
     name = "imu"
 
     def __init__(self) -> None:
+        super().__init__()
         self.stats = ImuStats()
-        self._stop = threading.Event()
-        self._thread: threading.Thread | None = None
-        self._callback: ImuCallback | None = None
-        self.closed = False
-
-    @property
-    def problem(self) -> str | None:
-        return None
-
-    def start(self, callback: ImuCallback) -> None:
-        self._callback = callback
-        self._thread = threading.Thread(target=self._run, name=self.name, daemon=True)
-        self._thread.start()
 
     def _emit(self, sample: ImuSample) -> None:
         self.stats.samples += 1
         if self._callback is not None:
             self._callback(sample)
-
-    def _run(self) -> None:  # pragma: no cover - overridden
-        raise NotImplementedError
 
     def _wait_until(self, due_ns: int) -> bool:
         """Sleeps until CLOCK_MONOTONIC reaches due_ns (never wakes before it); False if close() came first."""
@@ -55,14 +38,6 @@ class ImuThread:
             if self._stop.wait(delay / 1e9):
                 return False
         return not self._stop.is_set()
-
-    def close(self) -> None:
-        if self.closed:
-            return
-        self.closed = True
-        self._stop.set()
-        if self._thread is not None:
-            self._thread.join(timeout=2.0)
 
 
 class ReplayImu(ImuThread):
