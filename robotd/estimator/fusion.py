@@ -39,7 +39,9 @@ from robotd.estimator.se2 import compose, wrap_angle
 from robotd.estimator.wheel import ROBOT_WHEEL
 
 LAG_S = 0.02  # encoder samples are used once they are this old, so that daemon and replay use the same ones
-SHORT_DROPOUT_FRAMES = 3  # a dropout no longer than this returns at once: its fits are not an edge's
+# A single frame without a fit on a floor seen steadily for this many frames returns at once: it is a hiccup, not
+# the edge of a blank patch, where fits and dropouts alternate and the fits are the weakest.
+STEADY_FRAMES = 10
 
 
 class SteeringMemory:
@@ -229,6 +231,7 @@ class Fusion:
         self.memory = SteeringMemory()
         self._started = False
         self._dropout_frames = 0
+        self._seen_run = self._run_before = 0  # frames chained in a row (now, and before the dropout)
         self._strong = 0
         self._bridge = np.zeros(4)  # x, y, yaw, κ (the held steering, without a gyro)
         self._bridge_cov = np.zeros((4, 4))
@@ -257,6 +260,7 @@ class Fusion:
         self._started = True
         self.in_dropout = False
         self._dropout_frames = 0
+        self._seen_run += 1
         return wrap_angle(self.pose[2] - before[2]), r22
 
     def trusts(self, valid: bool, quality: float) -> bool:
@@ -264,7 +268,7 @@ class Fusion:
         given `return_frames` strong fits in a row."""
         if not valid:
             return False
-        if not self.in_dropout or self._dropout_frames <= SHORT_DROPOUT_FRAMES:
+        if not self.in_dropout or (self._dropout_frames <= 1 and self._run_before >= STEADY_FRAMES):
             return True
         self._strong = self._strong + 1 if quality >= self.p.return_quality else 0
         return self._strong >= self.p.return_frames
@@ -315,6 +319,7 @@ class Fusion:
         self.in_dropout = True
         self._strong = 0
         self._dropout_frames = 0
+        self._run_before, self._seen_run = self._seen_run, 0
         self._bridge = np.array([*self.pose, 0.0])
         self._bridge_cov = np.zeros((4, 4))
         self._bridge_cov[:3, :3] = self.pose_cov

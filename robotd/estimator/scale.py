@@ -38,6 +38,7 @@ MEMORY_M = 20.0  # old stretches fade over this much floor
 # The flow's distance over one window against the wheel's, beyond the encoder's quantisation: 1 % (the chassis'
 # bounce moves the camera's height, and so the flow's scale, by ±1 %; the fit's own noise).
 WINDOW_NOISE = 0.01
+NOISE_PRIOR_WINDOWS = 5.0  # how many windows' worth the nominal noise weighs against the measured scatter
 # At each end of an unbroken stretch: the encoder's quantisation (a count/√12) and the camera's pitch, which moves
 # the view by height × Δpitch (1.5 mm for 0.4° at 0.2 m) and comes back when the pitch does.
 END_NOISE_M = 0.0015
@@ -78,7 +79,7 @@ class ScaleEstimator:
         self.view_sigma_m = 0.0  # how far the view is shifted now by the chassis' pitch (set by Odometry)
         self.applied_var = MISCALIBRATED_PRIOR * MISCALIBRATED_SIGMA**2  # of the true λ about `applied`
         # Normal equations of Δw = a·Δf + b·(κΔf), a = λ, b = −λ·y: Σ of the regressors' products and with Δw.
-        self._ff = self._fk = self._kk = self._wf = self._wk = 0.0
+        self._ff = self._fk = self._kk = self._wf = self._wk = self._ww = self._n = 0.0
         self._floor_sum = 0.0
         self._var_sum = 0.0  # of the wheel sum: each unbroken stretch's two ends
         self._floor = FloorTrack()
@@ -159,6 +160,8 @@ class ScaleEstimator:
         self._kk = self._kk * fade + weight * k * k
         self._wf = self._wf * fade + weight * w * f
         self._wk = self._wk * fade + weight * w * k
+        self._ww = self._ww * fade + weight * w * w
+        self._n = self._n * fade + 1.0
         self._floor_sum = self._floor_sum * fade + f
         self._var_sum *= fade * fade
         self._solve()
@@ -174,7 +177,13 @@ class ScaleEstimator:
         a = (self._wf * kk - self._wk * self._fk) / det
         b = (self._ff * self._wk - self._fk * self._wf) / det
         self._fit = (a, b)
-        self._fit_var = kk / det
+        # The windows' scatter about the fit, against the nominal WINDOW_NOISE, with NOISE_PRIOR_WINDOWS windows'
+        # worth of belief in the nominal: a fast or blurred drive's windows disagree more, and λ is then
+        # surer of less.
+        ssr = (self._ww - 2 * a * self._wf - 2 * b * self._wk + a * a * self._ff + 2 * a * b * self._fk
+               + b * b * self._kk)  # fmt: skip
+        noise = (max(ssr, 0.0) + NOISE_PRIOR_WINDOWS) / (max(self._n - 2.0, 0.0) + NOISE_PRIOR_WINDOWS)
+        self._fit_var = max(noise, 1.0) * kk / det
 
     def _decide(self) -> None:
         off = self.scale - 1.0
