@@ -268,7 +268,9 @@ class Fusion:
         given `return_frames` strong fits in a row."""
         if not valid:
             return False
-        if not self.in_dropout or (self._dropout_frames <= 1 and self._run_before >= STEADY_FRAMES):
+        if not self._started or not self.in_dropout:
+            return True  # the first fits (a start, a restarted worker) are the floor's, not a blank edge's
+        if self._dropout_frames <= 1 and self._run_before >= STEADY_FRAMES:
             return True
         self._strong = self._strong + 1 if quality >= self.p.return_quality else 0
         return self._strong >= self.p.return_frames
