@@ -181,6 +181,9 @@ class Config(_Strict):
             raise ValueError("imu.driver 'sim' needs camera.driver 'sim': they share one simulated drive")
         if self.imu.driver == "replay" and self.camera.driver != "replay":
             raise ValueError("imu.driver 'replay' needs camera.driver 'replay': it plays the recording's imu.csv")
+        if self.imu.driver == "i2c" and self.camera.driver == "replay" and self.encoder.driver == "replay":
+            raise ValueError("imu.driver 'i2c' beside a replayed camera and encoder: the recording's clock is not "
+                             "the live IMU's; use imu.driver 'replay' (or 'none')")  # fmt: skip
         if self.imu.driver == "serial" and self.encoder.driver != "serial":
             raise ValueError("imu.driver 'serial' needs encoder.driver 'serial': $IMU lines share its port")
         if self.camera.driver == "replay" and self.camera.recording is None:

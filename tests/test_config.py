@@ -68,3 +68,22 @@ def test_a_missing_config_file_is_66_not_78(tmp_path):
 def test_loading_the_config_imports_neither_opencv_nor_zenoh():
     code = "import robotd.config, sys; assert not {'cv2', 'zenoh'} & set(sys.modules), sys.modules.keys()"
     subprocess.run([sys.executable, "-c", code], check=True)
+
+
+@pytest.mark.parametrize(
+    ("imu", "extra", "message"),
+    [
+        ({"driver": "sim"}, {}, "imu.driver 'sim' needs camera.driver 'sim'"),
+        ({"driver": "replay"}, {}, "imu.driver 'replay' needs camera.driver 'replay'"),
+        ({"driver": "serial"}, {}, "imu.driver 'serial' needs encoder.driver 'serial'"),
+        (
+            {"driver": "i2c"},
+            {"camera": {"driver": "replay", "recording": "r"}, "encoder": {"driver": "replay"}},
+            "the recording's clock is not the live IMU's",
+        ),
+    ],
+)
+def test_an_imu_driver_needs_the_drivers_it_shares_a_clock_or_a_port_with(imu, extra, message):
+    with pytest.raises(ConfigError, match=message):
+        parse({"imu": imu, **extra})
+    assert parse({"imu": {"driver": "none"}, **extra}).imu.driver == "none"
