@@ -38,7 +38,6 @@ import errno
 import logging
 import math
 import struct
-import threading
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -46,7 +45,8 @@ from typing import Any, ClassVar
 
 from robotd.errors import DeviceUnavailable
 from robotd.estimator.imu import ImuSample
-from robotd.hardware.imu import ImuCallback, ImuStats
+from robotd.hardware.driver_thread import DriverThread
+from robotd.hardware.imu import ImuStats
 
 log = logging.getLogger(__name__)
 
@@ -246,7 +246,7 @@ def _smbus2() -> Callable[[int], Any]:
     return SMBus
 
 
-class I2cImu:
+class I2cImu(DriverThread):
     """An MPU-6050/6500/9250 or LSM6DS3/LSM6DS3TR-C/LSM6DSOX on /dev/i2c-<bus>, read in a thread at rate_hz.
 
     The constructor opens the bus, finds the chip and sets it up; one that is not there raises DeviceUnavailable
@@ -278,8 +278,8 @@ class I2cImu:
             raise ValueError(f"accel_range_g must be one of {ACCEL_RANGES_G}; got {accel_range_g}")
         if not rate_hz > 0:
             raise ValueError(f"rate_hz must be positive; got {rate_hz}")
+        super().__init__()
         self.stats = ImuStats()
-        self.closed = False
         self.bus_number = bus
         self.device = f"/dev/i2c-{bus}"
         self._factory = bus_factory if bus_factory is not None else _smbus2()
@@ -291,9 +291,6 @@ class I2cImu:
         self._stuck_reads = (None if stuck_after_s is None
                              else max(STUCK_MIN_READS, math.ceil(stuck_after_s * rate_hz)))  # fmt: skip
         self._problem: str | None = None
-        self._stop = threading.Event()
-        self._thread: threading.Thread | None = None
-        self._callback: ImuCallback | None = None
         self._bus = self._open_at_start()
         try:
             self.address, self._family, self.chip = self._find(address)
@@ -361,20 +358,7 @@ class I2cImu:
     def problem(self) -> str | None:
         return self._problem
 
-    def start(self, callback: ImuCallback) -> None:
-        if self._thread is not None or self.closed:
-            return
-        self._callback = callback
-        self._thread = threading.Thread(target=self._run, name=self.name, daemon=True)
-        self._thread.start()
-
-    def close(self) -> None:
-        if self.closed:
-            return
-        self.closed = True
-        self._stop.set()
-        if self._thread is not None:
-            self._thread.join(timeout=2.0)
+    def _release(self) -> None:
         self._close_bus()
 
     def __enter__(self) -> I2cImu:
