@@ -19,25 +19,9 @@ from robotd.hardware import ace128
 from robotd.hardware.camera import Picamera2Camera
 from robotd.hardware.encoder import GpioAce128, SerialAce128, format_line, parse_line
 from robotd.hardware.illuminator import PwmIlluminator
+from tests.callbacks import Samples
 
 PINS = [5, 6, 12, 13, 16, 19, 20, 26]
-
-
-class Samples:
-    """An encoder callback that wakes the test at each sample instead of the test sleeping."""
-
-    def __init__(self) -> None:
-        self.items: list = []
-        self._cond = threading.Condition()
-
-    def __call__(self, sample) -> None:
-        with self._cond:
-            self.items.append(sample)
-            self._cond.notify_all()
-
-    def wait_for(self, predicate, timeout: float = 30.0) -> bool:
-        with self._cond:
-            return self._cond.wait_for(lambda: predicate(self.items), timeout)
 
 
 def wait_until(predicate, timeout=30.0) -> bool:

@@ -23,26 +23,10 @@ from robotd.errors import EXIT_UNAVAILABLE, DeviceUnavailable
 from robotd.hardware.encoder import SerialAce128, checksum, format_imu_line, format_line, parse_imu_line
 from robotd.hardware.imu import Imu, SerialImu
 from robotd.hardware.imu_i2c import I2cImu
+from tests.callbacks import Samples
 
 G = 9.80665
 DEG = math.pi / 180
-
-
-class Samples:
-    """A callback that wakes the test at each reading instead of the test sleeping."""
-
-    def __init__(self) -> None:
-        self.items: list = []
-        self._cond = threading.Condition()
-
-    def __call__(self, sample) -> None:
-        with self._cond:
-            self.items.append(sample)
-            self._cond.notify_all()
-
-    def wait_for(self, predicate, timeout: float = 30.0) -> bool:
-        with self._cond:
-            return self._cond.wait_for(lambda: predicate(self.items), timeout)
 
 
 # -- a fake I²C bus at the smbus2 boundary ----------------------------------------------------------------------
