@@ -10,7 +10,6 @@ import math
 import multiprocessing as mp
 import os
 import pickle
-import signal
 import struct
 import sys
 import threading
@@ -39,7 +38,6 @@ from robotd.daemon.worker import (
     WorkerReady,
     WorkerSpec,
     encode_frame,
-    worker_main,
 )
 from robotd.errors import ConfigError, DeviceUnavailable
 from robotd.estimator.imu import ImuSample
@@ -49,6 +47,7 @@ from robotd.hardware.imu_playback import ReplayImu
 from robotd.loopback import loopback_config
 from robotd.recording import ImuInfo
 from tests.e2e.imu_drive import IMU_DRIVE, imu_drive_path
+from tests.worker_harness import run_worker
 
 
 @pytest.fixture(scope="session")
@@ -170,42 +169,6 @@ def test_a_worker_that_is_gone_is_an_oserror_for_the_sender():
 
 
 # -- the worker -----------------------------------------------------------------------------------------------
-def run_worker_fed(spec: WorkerSpec, messages: list) -> list:
-    """worker_main on this thread (it sets a signal handler), fed from another: the messages may fill the pipe."""
-    import gc
-
-    frames_rx, frames_tx = mp.Pipe(duplex=False)
-    results_rx, results_tx = mp.Pipe(duplex=False)
-    replies: list = []
-
-    def feed() -> None:
-        for m in messages:
-            frames_tx.send(m)
-        frames_tx.close()
-
-    def read() -> None:
-        try:
-            while True:
-                replies.append(results_rx.recv())
-        except EOFError:
-            pass
-
-    threads = [threading.Thread(target=feed), threading.Thread(target=read)]
-    for t in threads:
-        t.start()
-    sigint = signal.getsignal(signal.SIGINT)
-    try:
-        worker_main(spec, frames_rx, results_tx)
-    finally:
-        signal.signal(signal.SIGINT, sigint)
-        gc.unfreeze()
-        results_tx.close()
-        for t in threads:
-            t.join(timeout=60)
-    assert not any(t.is_alive() for t in threads)
-    return replies
-
-
 def test_the_worker_steps_the_odometry_with_each_frames_imu_samples(imu_drive, monkeypatch):
     from robotd.estimator import odometry
 
@@ -240,7 +203,7 @@ def test_the_worker_steps_the_odometry_with_each_frames_imu_samples(imu_drive, m
             limit = 200 if seq == 10 else PIPE_ATOMIC_BYTES
             messages += [m for m, _ in encode_frame(seq, wheel_by_frame[seq], by_frame[seq], limit=limit)]
         assert sum(isinstance(m, SamplesMessage) for m in messages) >= 2
-        replies = run_worker_fed(spec, messages)
+        replies = run_worker(spec, messages)
 
     assert replies[0] == WorkerReady(os.getpid())
     assert [r for r in replies if isinstance(r, FrameDropped)] == [FrameDropped(5)]

@@ -2,50 +2,16 @@
 
 from __future__ import annotations
 
-import gc
-import multiprocessing as mp
 import os
-import signal
-import threading
 
 import numpy as np
 
 from robotd import recording
 from robotd.daemon.ring import FrameRing
-from robotd.daemon.worker import FrameDropped, FrameMessage, PoseResult, WorkerReady, WorkerSpec, worker_main
+from robotd.daemon.worker import FrameDropped, FrameMessage, PoseResult, WorkerReady, WorkerSpec
 from robotd.estimator.odometry import Odometry
 from robotd.messages import Pose
-
-
-def run_worker(spec: WorkerSpec, messages: list) -> list:
-    """worker_main on this thread (it sets a signal handler, which only the main thread may), fed messages; a
-    reader thread empties the result pipe meanwhile so the worker never blocks on it."""
-    frames_rx, frames_tx = mp.Pipe(duplex=False)
-    results_rx, results_tx = mp.Pipe(duplex=False)
-    replies: list = []
-
-    def read() -> None:
-        try:
-            while True:
-                replies.append(results_rx.recv())
-        except EOFError:
-            pass
-
-    reader = threading.Thread(target=read)
-    reader.start()
-    for m in messages:
-        frames_tx.send(m)
-    frames_tx.close()  # after the last message the worker meets EOF: it must end, not hang
-    sigint = signal.getsignal(signal.SIGINT)
-    try:
-        worker_main(spec, frames_rx, results_tx)
-    finally:
-        signal.signal(signal.SIGINT, sigint)
-        gc.unfreeze()
-        results_tx.close()
-        reader.join(timeout=30)
-    assert not reader.is_alive()
-    return replies
+from tests.worker_harness import run_worker
 
 
 def test_the_worker_loop_steps_the_odometry_on_ring_frames(short_drive):
