@@ -86,7 +86,6 @@ class Odometry:
         self._wheel_accel = 0.0  # m/s², smoothed
         self._gyro_last: tuple[int, float] | None = None  # (t_ns, yaw rate) of the latest IMU sample
         self._t_ns: int | None = None
-        self._seed = (0.0, 0.0)
         self._floor_path = 0.0  # the flow's own distance along the heading, unscaled (for λ)…
         self._floor_scaled = 0.0  # …and scaled as it was chained (for slip: a new λ must not look like one)
         self._scale_wheel: tuple[int, float] | None = None  # the latest wheel sample used, for λ
@@ -111,16 +110,10 @@ class Odometry:
         g = self._fusion.gyro
         return None if g is None or not self.fusion else g.bias
 
-    @property
-    def gyro_scale(self) -> float | None:
-        g = self._fusion.gyro
-        return None if g is None else g.scale
-
     def seed_velocity(self, vx: float, yaw_rate: float) -> None:
         """Starts from a known motion instead of standing still: used when the daemon restarts a worker."""
         if hasattr(self.estimator, "seed_velocity"):
             self.estimator.seed_velocity(vx, 0.0, yaw_rate)
-        self._seed = (vx, yaw_rate)
 
     def step(self, frame: np.ndarray, t_ns: int, encoder_samples: Iterable[tuple[int, int]] = (),
              imu_samples: Iterable[ImuSample] = ()) -> OdometryPose:  # fmt: skip

@@ -29,7 +29,6 @@ COMMIT_DELAY_NS = 200_000_000  # longer than the slip window (robotd/estimator/p
 WINDOW_M = 0.05  # of floor per ratio term; contiguous windows telescope, so their length is not the noise
 MAX_CURVATURE = 2.5  # 1/m: tighter turns (scrub, the arc's chord) are left out
 WHEEL_Y_M = 0.1  # prior σ of the encoder wheel's offset from the centre line
-MIN_QUALITY = 0.0  # every fit the chain uses
 BOUNDS = (0.85, 1.18)  # ±15 % or so of camera height: beyond that, recalibrate (robotd calibrate)
 WHEEL_SIGMA = 0.005  # the wheel's diameter against the nominal (tyres): what a calibrated camera may disagree by
 MISCALIBRATED_SIGMA = 0.05  # how far off a miscalibrated camera's scale may be…
