@@ -86,6 +86,21 @@ control:
   # null: no socket.
   socket: /run/robotd/control.sock
 
+ros2:                         # ROS 2 topics in rmw_zenoh's format, straight from the daemon (no ROS on the robot)
+  enabled: false
+  domain_id: 0
+  namespace: ""               # e.g. /robot1
+  node_name: robotd
+  distro: jazzy               # jazzy (RIHS01 type hashes, Jazzy and later) | humble (TypeHashNotSupported)
+  odom_topic: /odom           # nav_msgs/msg/Odometry, one per pose, with the filter's covariance
+  tf_topic: /tf               # odom -> base_link per pose; base_link -> camera_link (and imu_link) once a second
+  imu_topic: /imu             # sensor_msgs/msg/Imu when there is an IMU
+  frames: {odom: odom, base_link: base_link, camera: camera_link, imu: imu_link}
+
+preview:                      # robotd/<id>/image: the latest frame as JPEG, only while someone subscribes
+  hz: 2.0                     # at most this many a second
+  jpeg_quality: 80
+
 # Passed to zenoh unchanged as its own configuration (mode, endpoints, TLS, access control). A peer with the
 # defaults finds the fleet's router or laptops by multicast scouting on the robot's network.
 zenoh:

@@ -230,7 +230,7 @@ def cmd_listen(args: argparse.Namespace) -> int:
 
     summary = listen(robot=args.robot, connect=args.connect, zenoh_file=Path(args.zenoh) if args.zenoh else None,
                      tum=_output(args.tum), csv_path=_output(args.csv), duration_s=args.duration,
-                     plot_path=_output(args.plot))  # fmt: skip
+                     plot_path=_output(args.plot), image_path=_output(args.image))  # fmt: skip
     print(json.dumps(summary))
     return EXIT_OK
 
@@ -243,6 +243,27 @@ def cmd_export_mcap(args: argparse.Namespace) -> int:
                      progress=_progress("frame"))  # fmt: skip
     print(json.dumps(summary))
     return EXIT_OK
+
+
+def cmd_foxglove(args: argparse.Namespace) -> int:
+    from robotd.laptop.foxglove import serve
+
+    summary = serve(robot=args.robot, connect=args.connect, zenoh_file=Path(args.zenoh) if args.zenoh else None,
+                    host=args.host, port=args.port, duration_s=args.duration)  # fmt: skip
+    print(json.dumps(summary))
+    return EXIT_OK
+
+
+def cmd_calibrate_camera(args: argparse.Namespace) -> int:
+    from robotd.offline.calibrate_camera import main as calibrate_camera
+
+    return calibrate_camera(args)
+
+
+def cmd_doctor(args: argparse.Namespace) -> int:
+    from robotd.offline.doctor import main as doctor
+
+    return doctor(args)
 
 
 def cmd_bench(args: argparse.Namespace) -> int:
@@ -330,6 +351,15 @@ def build_parser() -> argparse.ArgumentParser:
     k.add_argument("--write", metavar="CONFIG", help="write height and mount yaw into this config, keeping comments")
     k.set_defaults(func=cmd_calibrate)
 
+    cc = sub.add_parser("calibrate-camera", help="camera intrinsics and distortion from views of a ChArUco board")
+    cc.add_argument("source", metavar="SOURCE", nargs="?",
+                    help="a robotd recording of the board moved under the camera, or a folder of images")  # fmt: skip
+    cc.add_argument("--board", metavar="SPEC", help="the board (default: the one --make-board draws)")
+    cc.add_argument("--write", metavar="CONFIG", help="put the result into this config's camera.calibration, "
+                    "keeping its comments")  # fmt: skip
+    cc.add_argument("--make-board", metavar="OUT.png|OUT.pdf", help="write a printable board and exit")
+    cc.set_defaults(func=cmd_calibrate_camera)
+
     rc = sub.add_parser("record", help="on the robot: have the running daemon record camera, encoder and IMU into OUT")
     rc.add_argument("out", metavar="OUT", help="a new directory (robotd-recording/1) the daemon may write")
     rc.add_argument("--duration", type=float, metavar="S", help="seconds of frames; default: until Ctrl-C")
@@ -349,7 +379,19 @@ def build_parser() -> argparse.ArgumentParser:
     li.add_argument("--plot", metavar="PNG", help="refresh this trajectory picture every 2 s while listening")
     li.add_argument("--zenoh", metavar="FILE", help="zenoh's own JSON5 config (TLS, access control); "
                     "--connect endpoints are added to it")  # fmt: skip
+    li.add_argument("--image", metavar="FILE.jpg", help="keep the latest camera preview (robotd/<id>/image) in "
+                    "FILE.jpg, replaced as each comes; one file per robot as for --tum")  # fmt: skip
     li.set_defaults(func=cmd_listen)
+
+    fg = sub.add_parser("foxglove", help="on the laptop: a Foxglove WebSocket server showing robots live")
+    fg.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
+                    help="a zenoh endpoint such as tcp/192.168.1.20:7447 (repeatable); default: discovery")  # fmt: skip
+    fg.add_argument("--robot", default="*", metavar="ID", help="robot_id to show (default: all, '*')")
+    fg.add_argument("--host", default="127.0.0.1", help="address to serve on (0.0.0.0: every interface)")
+    fg.add_argument("--port", type=int, default=8765, help="port to serve on; Foxglove connects to ws://HOST:PORT")
+    fg.add_argument("--zenoh", metavar="FILE", help="zenoh's own JSON5 config; --connect endpoints are added to it")
+    fg.add_argument("--duration", type=float, metavar="S", help="stop after S seconds (default: Ctrl-C)")
+    fg.set_defaults(func=cmd_foxglove)
 
     pl = sub.add_parser("plot", help="picture of a trajectory (against truth): floor path, error, yaw")
     pl.add_argument("est", metavar="EST.tum", nargs="+", help="the estimated trajectory (more: drawn together)")
@@ -375,8 +417,15 @@ def build_parser() -> argparse.ArgumentParser:
                    "takes MS per pose (the 320x240 drive only)")  # fmt: skip
     b.add_argument("--soak", type=float, metavar="MIN", help="the daemon for MIN minutes of looped replay at 120 fps: "
                    "memory growth, drops, latency minute by minute")  # fmt: skip
+    b.add_argument("--ros2", action="store_true", help="with --daemon: also with ROS 2 publishing on, and compare")
     b.add_argument("--reps", type=int, default=30, help="drives per length for --table4 (the paper made 30)")
     b.set_defaults(func=cmd_bench)
+
+    dr = sub.add_parser("doctor", help="on the robot: check every configured device, one line each, before enabling")
+    dr.add_argument("--config", default="/etc/robotd/config.yaml", metavar="FILE",
+                    help="the daemon's config (default: /etc/robotd/config.yaml)")  # fmt: skip
+    dr.add_argument("--seconds", type=float, default=3.0, metavar="S", help="how long to watch each device")
+    dr.set_defaults(func=cmd_doctor)
     return p
 
 

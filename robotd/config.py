@@ -160,6 +160,35 @@ class ControlSection(_Strict):
     socket: str | None = "/run/robotd/control.sock"
 
 
+class Ros2Frames(_Strict):
+    odom: str = "odom"
+    base_link: str = "base_link"
+    camera: str = "camera_link"
+    imu: str = "imu_link"
+
+
+class Ros2Section(_Strict):
+    """ROS 2 topics in rmw_zenoh's wire format, from the daemon itself (robotd/daemon/ros2.py); off by default."""
+
+    enabled: bool = False
+    domain_id: int = Field(0, ge=0, le=232)
+    namespace: str = Field("", pattern=r"^(/[A-Za-z][A-Za-z0-9_]*)*$", description="e.g. /robot1; empty: none")
+    node_name: str = Field("robotd", pattern=r"^[A-Za-z][A-Za-z0-9_]*$")
+    # jazzy: RIHS01 type hashes in the keys (Jazzy and later); humble: TypeHashNotSupported
+    distro: Literal["jazzy", "humble"] = "jazzy"
+    odom_topic: str = Field("/odom", pattern=r"^/?[A-Za-z][A-Za-z0-9_/]*$")
+    tf_topic: str = Field("/tf", pattern=r"^/?[A-Za-z][A-Za-z0-9_/]*$")
+    imu_topic: str = Field("/imu", pattern=r"^/?[A-Za-z][A-Za-z0-9_/]*$")
+    frames: Ros2Frames = Ros2Frames()
+
+
+class PreviewSection(_Strict):
+    """robotd/<id>/image: the latest frame as JPEG while someone subscribes, for focus and illumination."""
+
+    hz: float = Field(2.0, gt=0, le=30, description="at most this many previews a second")
+    jpeg_quality: int = Field(80, ge=10, le=100)
+
+
 class Config(_Strict):
     robot_id: str = Field("robot1", pattern=r"^[A-Za-z0-9_-]+$", description="used in the Zenoh key robotd/<id>/…")
     camera: CameraSection = CameraSection()
@@ -170,6 +199,8 @@ class Config(_Strict):
     health: HealthSection = HealthSection()
     estimator: EstimatorSection = EstimatorSection()
     control: ControlSection = ControlSection()
+    ros2: Ros2Section = Ros2Section()
+    preview: PreviewSection = PreviewSection()
     # Passed to zenoh unchanged as its own configuration (peer/client mode, endpoints, TLS, access control).
     zenoh: dict[str, Any] = Field(default_factory=dict)
 

@@ -5,6 +5,9 @@ Keys (<id> is the config's robot_id), JSON payloads in UTF-8 with encoding appli
 - robotd/<id>/health  one Health a second, and a last one with state "stopped" on shutdown
 - robotd/<id>/status  a queryable answering with Status: the latest health and the effective configuration
 - robotd/<id>/alive   a liveliness token, present while the daemon runs
+- robotd/<id>/imu     one Imu per IMU reading (200 a second), only with an IMU, dropped under congestion
+- robotd/<id>/image   the camera preview, only while someone subscribes, at most preview.hz a second: the payload
+                      is the frame as JPEG (encoding image/jpeg), the attachment an ImageInfo as JSON
 """
 
 from __future__ import annotations
@@ -68,6 +71,25 @@ class Health(_Message):
     grey_level: float = 0.0
     flow_scale: float = Field(1.0, description="the flow's scale error as the wheel sees it (robotd/scale.py)")
     reason: str = ""
+
+
+class Imu(_Message):
+    """One IMU reading, in the IMU's own axes (as imu.csv; config imu.mount turns them into the base frame)."""
+
+    t_ns: int = Field(description="CLOCK_MONOTONIC nanoseconds, the frames' clock")
+    gyro_rps: tuple[float, float, float] = Field(description="angular rate about the IMU's x, y, z, rad/s")
+    accel_mps2: tuple[float, float, float] = Field(description="specific force along the IMU's x, y, z, m/s²")
+
+
+class ImageInfo(_Message):
+    """What travels beside a preview JPEG, as the sample's attachment."""
+
+    t_ns: int = Field(description="capture time of the frame, CLOCK_MONOTONIC nanoseconds")
+    seq: int = Field(ge=0, description="the frame's sequence number, as in its Pose")
+    width: int
+    height: int
+    grey_level: float = Field(description="the frame's mean grey level, 0–255 (what the illuminator holds)")
+    led_duty: float = Field(ge=0.0, le=1.0, description="the illuminator's PWM duty when it was taken")
 
 
 class Status(_Message):
