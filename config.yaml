@@ -7,8 +7,9 @@ camera:
   driver: picamera2           # picamera2 (the robot) | replay (camera.recording) | sim (renders camera.sim live)
   width: 320                  # output size: the Y plane of a YUV420 stream
   height: 240
-  fps: 120.0                  # through FrameDurationLimits; the stock OV5647 driver tops out at 640x480 @ 58.9
-  sensor_size: [640, 480]     # the sensor mode to scale from
+  fps: 58.92                  # through FrameDurationLimits: the most the stock OV5647 driver's 640x480 mode gives;
+                              # more is asked at the mode's maximum (logged), and health judges against that
+  sensor_size: [640, 480]     # the sensor mode (OV5647: 640x480 @ 58.92, 1296x972 @ 43-46, 1920x1080 @ 31-33)
   exposure_us: 2000           # fixed: the illuminator, not auto-exposure, sets the brightness
   analogue_gain: 2.0
   calibration:                # at the output size; OV5647 with the 3.6 mm lens (53.5° across)
@@ -49,7 +50,7 @@ illuminator:
   mock: false                 # true: gpiozero's MockFactory instead of a real pin
 
 worker:
-  ring_slots: 32              # frames in the shared-memory ring: 0.27 s at 120 fps the worker may fall behind
+  ring_slots: 32              # frames in the shared-memory ring the worker may fall behind: 0.54 s at 58.9 fps
   max_failures: 5             # a worker that dies this often...
   failure_window_s: 60.0      # ...within this long is left down: health says failed (restarts back off meanwhile)
 

@@ -83,9 +83,13 @@ class CameraSection(_Strict):
     driver: Literal["picamera2", "replay", "sim"] = "picamera2"
     width: int = Field(320, ge=16, le=4056)
     height: int = Field(240, ge=16, le=3040)
-    fps: float = Field(120.0, gt=0, le=240)
-    # The sensor mode: with the stock kernel the OV5647's fastest is 640×480 at 58.9 fps.
-    sensor_size: tuple[int, int] | None = None
+    # What the stock OV5647 driver delivers in its fastest sensor mode, 640×480 (picamera2 reports 58.92 fps for
+    # it; 90 fps needs a patched kernel). A higher rate than the mode's is asked at the mode's maximum, with a log
+    # line (robotd/hardware/camera.py), and health judges the frame rate against what was asked.
+    fps: float = Field(58.92, gt=0, le=240)
+    # The sensor mode to scale from (the OV5647's: 640×480 at 58.92 fps, 1296×972 at 43–46, 1920×1080 at
+    # 31–33, 2592×1944 at 15.6, as libcamera's versions report them); null: libcamera picks one for the output.
+    sensor_size: tuple[int, int] | None = (640, 480)
     exposure_us: int = Field(2000, ge=10, le=1_000_000)
     analogue_gain: float = Field(2.0, ge=1.0, le=16.0)
     recording: str | None = Field(None, description="for the replay driver")
@@ -142,7 +146,8 @@ class IlluminatorSection(_Strict):
 
 
 class WorkerSection(_Strict):
-    # 32 frames: 0.27 s at 120 fps that the worker may fall behind (a scheduling hiccup) before frames are lost.
+    # 32 frames that the worker may fall behind (a scheduling hiccup) before frames are lost: 0.54 s at the stock
+    # camera's 58.9 fps, 0.27 s at a patched kernel's 120.
     ring_slots: int = Field(32, ge=3, le=256)
     # A worker that dies is restarted after 0.1 s, doubling with each death in the window; this many deaths
     # within failure_window_s and it is left down: health says "failed" with the reason.

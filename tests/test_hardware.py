@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import importlib.machinery
 import itertools
+import logging
 import os
 import sys
 import threading
@@ -262,6 +264,89 @@ def test_picamera2_driver_configures_yuv_fixed_exposure_and_releases_buffers(mon
     cam.close()
     cam.close()
     assert fake.log[-2:] == [("stop",), ("close",)]
+
+
+# picamera2's sensor_modes for the stock OV5647 driver (libcamera on Raspberry Pi OS Bookworm), the keys it has.
+STOCK_OV5647_MODES = [
+    {"size": (640, 480), "fps": 58.92, "bit_depth": 10, "crop_limits": (16, 0, 2560, 1920)},
+    {"size": (1296, 972), "fps": 46.34, "bit_depth": 10, "crop_limits": (0, 0, 2592, 1944)},
+    {"size": (1920, 1080), "fps": 32.81, "bit_depth": 10, "crop_limits": (348, 434, 1928, 1080)},
+    {"size": (2592, 1944), "fps": 15.63, "bit_depth": 10, "crop_limits": (0, 0, 2592, 1944)},
+]
+
+
+class FakeStockOv5647(FakePicamera2):
+    sensor_modes = STOCK_OV5647_MODES
+
+
+@pytest.fixture
+def stock_picamera2(monkeypatch):
+    module = types.ModuleType("picamera2")
+    module.__spec__ = importlib.machinery.ModuleSpec("picamera2", None)  # found, as the daemon looks for it
+    module.Picamera2 = FakeStockOv5647
+    monkeypatch.setitem(sys.modules, "picamera2", module)
+    FakePicamera2.h, FakePicamera2.w = 240, 320
+
+
+def _frame_duration_us(fake) -> tuple[int, int]:
+    ((_, kw),) = [e for e in fake.log if e[0] == "create_video_configuration"]
+    return kw["controls"]["FrameDurationLimits"]
+
+
+def test_picamera2_asks_an_unreachable_rate_at_the_sensor_modes_maximum_and_says_so(stock_picamera2, caplog):
+    cam = Picamera2Camera(320, 240, 120.0, exposure_us=1500, analogue_gain=2.0, sensor_size=(640, 480))
+    with caplog.at_level(logging.WARNING, logger="robotd.hardware.camera"):
+        cam.open()
+    assert cam.asked_fps == 58.92 and cam.fps == 120.0
+    assert _frame_duration_us(FakePicamera2.instances[-1]) == (16972, 16972)  # 1 / 58.92 fps
+    (line,) = [r.getMessage() for r in caplog.records]
+    assert "camera.fps 120.00" in line and "640×480 sensor mode" in line and "58.92" in line
+    cam.close()
+    caplog.clear()
+    cam.open()  # a restart after a fault asks the same, without saying it again
+    assert _frame_duration_us(FakePicamera2.instances[-1]) == (16972, 16972) and not caplog.records
+    cam.close()
+
+
+@pytest.mark.parametrize(("fps", "sensor_size", "asked"), [
+    (58.92, (640, 480), 58.92),  # the default: what the mode gives, no clamp
+    (30.0, (640, 480), 30.0),  # slower than the mode: as asked
+    (60.0, (1920, 1080), 32.81),  # another mode, its own maximum
+    (120.0, None, 58.92),  # no mode named: the fastest any mode gives
+    (120.0, (800, 600), 120.0),  # no such mode: libcamera picks one, the rate is asked as configured
+])  # fmt: skip
+def test_picamera2_rate_is_clamped_to_the_named_modes_maximum(stock_picamera2, fps, sensor_size, asked):
+    cam = Picamera2Camera(320, 240, fps, exposure_us=1000, analogue_gain=1.0, sensor_size=sensor_size)
+    assert cam.probe() == pytest.approx(asked)
+    assert FakePicamera2.instances[-1].log[-1] == ("close",)  # probing leaves the camera free for open()
+    cam.open()
+    assert _frame_duration_us(FakePicamera2.instances[-1])[0] == round(1e6 / asked)
+    cam.close()
+
+
+def test_the_daemon_judges_the_frame_rate_against_the_rate_asked_of_the_camera(stock_picamera2):
+    from gpiozero.pins.mock import MockFactory, MockPWMPin
+
+    from robotd.config import parse
+    from robotd.daemon.drivers import build_drivers
+    from robotd.daemon.health import Counters, HealthReporter, LatencyWindow
+
+    cfg = parse({"camera": {"fps": 120.0}, "encoder": {"driver": "none"}, "illuminator": {"mock": True}})
+    with build_drivers(cfg, pin_factory=MockFactory(pin_class=MockPWMPin)) as drivers:
+        assert drivers.nominal_fps == 58.92  # the clamp, known before the camera is first opened for frames
+        window = LatencyWindow()
+        health = HealthReporter(robot_id="r", config={}, counters=Counters(), window=window,
+                                nominal_fps=drivers.nominal_fps, illuminator=drivers.illuminator,
+                                encoder=None)  # fmt: skip
+        now = time.monotonic_ns()
+        for k in range(40):  # 40 frames in the last second: under half of 120, not of 58.92
+            window.add(now - k * 20_000_000, 1.0)
+        assert health.health().state == "ok"
+        health.window = window = LatencyWindow()
+        for k in range(25):  # 25 is under half of what was asked
+            window.add(now - k * 40_000_000, 1.0)
+        h = health.health()
+        assert h.state == "degraded" and "under half of the 58.9 asked of the camera" in h.reason
 
 
 def test_picamera2_missing_is_a_clear_error(monkeypatch):

@@ -51,6 +51,7 @@ class Drivers:
     """The devices a Service runs, and what the rest of the daemon must know about them.
 
     camera_model is the calibration the frames need (a recording's or the simulator's own, else the config's);
+    nominal_fps the frame rate asked of the camera (picamera2's: camera.fps clamped to its sensor mode's maximum);
     fuse_wheel says whether wheel samples will come, decided before the worker starts; imu_info is the IMU's
     rate and mount (a recording's or the simulator's own, else the config's imu section), None without an IMU.
     close() closes every device, in the reverse of the order they were built (the LED last, so it goes dark
@@ -213,6 +214,9 @@ def build_drivers(cfg: Config, *, replay: Path | Recording | None = None, pin_fa
                 raise DeviceUnavailable(f"camera.driver: {Picamera2Camera.NOT_INSTALLED}")
             camera = Picamera2Camera(c.width, c.height, c.fps, exposure_us=c.exposure_us,
                                      analogue_gain=c.analogue_gain, sensor_size=c.sensor_size)  # fmt: skip
+            # The rate the camera will be asked, after the clamp to its sensor mode's maximum: what health
+            # judges the frames against and a recording states.
+            nominal_fps = camera.probe()
         if c.faults:
             from robotd.hardware.faults import FaultyCamera
 

@@ -4,7 +4,9 @@ Each counter has one writer (the capture thread, the worker supervisor, the came
 and IMU callbacks); the reporter only reads them. A part that misbehaves reports (state, reason) through a problem
 source; the first source with a problem decides the state, so a failed worker outranks a stalled camera. An
 encoder or IMU whose driver reports a problem (a port or bus that went away) makes an otherwise "ok" daemon
-"degraded", the estimate going on without it.
+"degraded", the estimate going on without it. The frame rate is judged against the rate asked of the camera
+(nominal_fps: picamera2's after the clamp to its sensor mode's maximum, a replay's recorded one), so a stock
+camera asked for more than it can give is not "degraded" for delivering its most.
 """
 
 from __future__ import annotations
@@ -111,7 +113,8 @@ class HealthReporter:
             if problem is not None:
                 state, reason = problem
             elif fps < 0.5 * self.nominal_fps and not self._finished():
-                state, reason = "degraded", f"{fps:.0f} frames a second, under half of {self.nominal_fps:.0f}"
+                state, reason = "degraded", (f"{fps:.0f} frames a second, under half of the "
+                                             f"{self.nominal_fps:.1f} asked of the camera")  # fmt: skip
         enc = self._encoder.stats if self._encoder is not None else None
         if state == "ok" and self._encoder is not None and self._encoder.problem is not None:
             state, reason = "degraded", f"encoder: {self._encoder.problem}"

@@ -8,10 +8,13 @@ sensor's, not the arrival time); replay keeps the recording's own times.
 from __future__ import annotations
 
 import contextlib
+import logging
 import time
 from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
+
+log = logging.getLogger(__name__)
 
 
 @runtime_checkable
@@ -106,12 +109,24 @@ class ReplayCamera:
             self._file = None
 
 
+def fastest_rate(sensor_modes: list[dict[str, Any]], sensor_size: tuple[int, int] | None) -> float | None:
+    """The highest frame rate among picamera2's `sensor_modes` of that size (of any size when None); None when
+    no mode has that size (libcamera then picks the nearest, whose rate is its own business)."""
+    rates = [float(m["fps"]) for m in sensor_modes
+             if m.get("fps") and (sensor_size is None or tuple(m.get("size", ())) == tuple(sensor_size))]  # fmt: skip
+    return max(rates) if rates else None
+
+
 class Picamera2Camera:
     """The OV5647 through picamera2 (Raspberry Pi OS only; imported when opened, never before).
 
     The Y plane of a YUV420 stream at the configured size, fixed exposure and analogue gain (auto-exposure
     off, so it does not fight the illuminator's loop), the frame rate through FrameDurationLimits, and the
     request's SensorTimestamp. Requests are released as soon as the frame is copied out.
+
+    A rate the sensor mode cannot deliver (the stock driver's 640×480 mode tops out at 58.92 fps; the QVGA
+    120 fps of the data sheet was never implemented) is asked at the mode's maximum instead, with a log line:
+    `asked_fps` is the rate asked of the camera, which the daemon's health judges the frames against.
     """
 
     def __init__(
@@ -126,6 +141,7 @@ class Picamera2Camera:
         buffer_count: int = 4,
     ) -> None:
         self.width, self.height, self.fps = width, height, fps
+        self.asked_fps = fps  # fps, or the sensor mode's maximum once the camera has told it
         self.exposure_us, self.analogue_gain = exposure_us, analogue_gain
         self.sensor_size = sensor_size
         self.buffer_count = buffer_count
@@ -145,15 +161,53 @@ class Picamera2Camera:
         except ValueError:  # sys.modules["picamera2"] is None: imports of it are blocked
             return False
 
+    def _clamp_rate(self, cam: Any) -> None:
+        """asked_fps from the configured rate and the sensor mode's maximum, which picamera2 reports."""
+        try:
+            modes = list(cam.sensor_modes)
+        except Exception as e:  # an old picamera2, a driver that lists no modes: ask for the rate as configured
+            log.debug("camera: no sensor modes (%s); asking %.2f fps as configured", e, self.fps)
+            return
+        top = fastest_rate(modes, self.sensor_size)
+        if top is None:
+            log.warning("camera: no sensor mode is %s (picamera2 lists %s); asking %.2f fps as configured",
+                        self.sensor_size, [tuple(m.get("size", ())) for m in modes], self.fps)  # fmt: skip
+            return
+        asked = min(self.fps, top)
+        if asked < self.fps and asked != self.asked_fps:
+            size = self.sensor_size
+            where = f"the {size[0]}×{size[1]} sensor mode" if size else "the fastest sensor mode"
+            log.warning("camera: camera.fps %.2f is more than %s delivers; asking its maximum, %.2f fps",
+                        self.fps, where, top)  # fmt: skip
+        self.asked_fps = asked
+
+    def probe(self) -> float:
+        """Opens the camera just long enough to learn the rate it will be asked (asked_fps), and returns it; the
+        configured rate if the camera cannot be opened now (open() will say why, and retries)."""
+        try:
+            from picamera2 import Picamera2
+
+            cam = Picamera2()
+        except Exception as e:
+            log.debug("camera: cannot probe its sensor modes (%s)", e)
+            return self.asked_fps
+        try:
+            self._clamp_rate(cam)
+        finally:
+            with contextlib.suppress(Exception):
+                cam.close()
+        return self.asked_fps
+
     def open(self) -> None:
         try:
             from picamera2 import Picamera2
         except ImportError as e:
             raise CameraError(self.NOT_INSTALLED) from e
-        frame_us = round(1e6 / self.fps)
         cam = None
         try:
             cam = Picamera2()
+            self._clamp_rate(cam)  # before configure(): picamera2 lists the modes by configuring each
+            frame_us = round(1e6 / self.asked_fps)
             sensor = {"output_size": self.sensor_size} if self.sensor_size else {}
             config = cam.create_video_configuration(
                 main={"size": (self.width, self.height), "format": "YUV420"},
