@@ -69,6 +69,9 @@ class SimSection(_Strict):
     seed: int = 0
     speed_scale: float = Field(1.0, gt=0)
     all_effects: bool = True
+    # Drills (docs/doctor.md): dead_led — the floor's light does not follow the LED's duty; stuck_encoder — the
+    # wheel's position never changes.
+    faults: list[Literal["dead_led", "stuck_encoder"]] = Field(default_factory=list)
 
 
 class CameraFault(_Strict):

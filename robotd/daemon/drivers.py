@@ -206,9 +206,9 @@ def build_drivers(cfg: Config, *, replay: Path | Recording | None = None, pin_fa
                 im = cfg.imu.mount
                 mount_deg = (math.degrees(im.roll_rad), math.degrees(im.pitch_rad), math.degrees(im.yaw_rad))
                 spec = replace(spec, imu=ImuSpec(rate_hz=cfg.imu.rate_hz, mount_deg=mount_deg))
-            rig = SimRig(spec.with_all_effects() if s.all_effects else spec)
+            rig = SimRig(spec.with_all_effects() if s.all_effects else spec, faults=s.faults)
             camera_model = rig.camera_model  # the simulator's exact calibration
-            camera = rig.camera()
+            camera = rig.camera(duty=lambda: illuminator.duty)  # the floor as bright as the LED makes it
         else:
             if not Picamera2Camera.installed():
                 raise DeviceUnavailable(f"camera.driver: {Picamera2Camera.NOT_INSTALLED}")

@@ -5,11 +5,22 @@ Frames are rendered when due (at most `fps`); a renderer slower than that simply
 stamped with its true capture time, as a slow camera would. The IMU's samples are the simulator's own
 (robotd/sim/imu.py, drawn once when the rig is built, exactly as `robotd simulate --imu` writes them), each
 handed on when its time comes.
+
+The floor is lit by the LEDs, plus a little ambient light leaking under the chassis: the simulated camera's grey
+level is proportional to AMBIENT_LIGHT + (1 - AMBIENT_LIGHT) · duty / NOMINAL_DUTY, with the duty the LED's pin
+is driven at (PWM averages to a light proportional to it). At duty 0.5, the default start_duty, frames are exactly
+as `robotd simulate` renders them (the floors' mean grey ≈ 75), and the illuminator's loop lifts them into its
+default band (100–140) at duty ≈ 0.7 (≈ 118 at the default max_duty 0.8). With the LED off they are ≈ 4.
+
+Drills (camera.sim.faults, docs/doctor.md), for practice and for the tests of `robotd doctor`: `dead_led` leaves
+the floor at the ambient light whatever the duty (a burnt-out LED string, a broken MOSFET or wire), `stuck_encoder`
+reports the wheel's first position for ever (a seized encoder, a loose shaft coupling).
 """
 
 from __future__ import annotations
 
 import time
+from collections.abc import Callable, Iterable
 
 import numpy as np
 
@@ -20,13 +31,25 @@ from robotd.sim.imu import ImuSamples, sample_imu
 from robotd.sim.simulate import SimSpec, _substream, build, encoder_positions
 from robotd.sim.trajectory import make_drive
 
+AMBIENT_LIGHT = 0.05  # the floor's light with the LED off, as a share of its light at NOMINAL_DUTY
+NOMINAL_DUTY = 0.5  # the duty at which the floor is as bright as the renderer's own brightness
+FAULTS = ("dead_led", "stuck_encoder")
+
+
+def light_at(duty: float) -> float:
+    """The floor's light at an LED duty, relative to the renderer's brightness."""
+    return AMBIENT_LIGHT + (1.0 - AMBIENT_LIGHT) * max(0.0, duty) / NOMINAL_DUTY
+
 
 class SimRig:
     """One simulated drive shared by the camera, the encoder and (with spec.imu) the IMU; the drive starts when
-    the camera opens."""
+    the camera opens. `faults` are drills from FAULTS."""
 
-    def __init__(self, spec: SimSpec) -> None:
+    def __init__(self, spec: SimSpec, faults: Iterable[str] = ()) -> None:
         self.spec = spec
+        self.faults = frozenset(faults)
+        if unknown := self.faults - set(FAULTS):
+            raise ValueError(f"unknown simulated faults {sorted(unknown)}; known: {', '.join(FAULTS)}")
         motion = spec.chassis_motion(make_drive(spec.scenario, speed_scale=spec.speed_scale))
         self.drive, self.renderer = build(spec, motion)
         self.camera_model = spec.camera_model()
@@ -37,8 +60,9 @@ class SimRig:
             self.imu_samples = sample_imu(self.drive, spec.imu, motion, seed=_substream(spec.seed, 2))
         self.mono_t0_ns = 0
 
-    def camera(self) -> SimCamera:
-        return SimCamera(self)
+    def camera(self, duty: Callable[[], float] | None = None) -> SimCamera:
+        """The camera; `duty()` is the LED's duty when a frame is taken (None: lit as `robotd simulate` renders)."""
+        return SimCamera(self, duty)
 
     def encoder(self, rate_hz: float = 500.0) -> SimEncoder:
         return SimEncoder(self, rate_hz)
@@ -50,8 +74,9 @@ class SimRig:
 
 
 class SimCamera:
-    def __init__(self, rig: SimRig) -> None:
+    def __init__(self, rig: SimRig, duty: Callable[[], float] | None = None) -> None:
         self.rig = rig
+        self._duty = duty
         self.width, self.height = rig.spec.width, rig.spec.height
         self._k = 0
         self.closed = False
@@ -77,7 +102,11 @@ class SimCamera:
         t = (due - rig.mono_t0_ns) / 1e9
         if t > rig.drive.duration_s:
             return None
-        np.copyto(out, rig.renderer.render(t))
+        if self._duty is None:
+            light = 1.0
+        else:
+            light = AMBIENT_LIGHT if "dead_led" in rig.faults else light_at(self._duty())
+        np.copyto(out, rig.renderer.render(t, light))
         self._k += 1
         return due
 
@@ -95,12 +124,18 @@ class SimEncoder(EncoderThread):
 
     def _run(self) -> None:
         rig = self.rig
+        stuck = "stuck_encoder" in rig.faults
+        first: int | None = None
         while not self._stop.wait(self._period):
             now = time.monotonic_ns()
             t = (now - rig.mono_t0_ns) / 1e9
             if t > rig.drive.duration_s:
                 return
-            self._emit(now, int(encoder_positions(rig.drive, np.array([t]), rig.spec)[0]))
+            position = int(encoder_positions(rig.drive, np.array([t]), rig.spec)[0])
+            if stuck:
+                first = position if first is None else first
+                position = first
+            self._emit(now, position)
 
 
 class SimImu(ImuThread):

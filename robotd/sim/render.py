@@ -191,7 +191,10 @@ class Renderer:
         wy = y[:, None] + s * bx + c * by
         return self.floor.sample(wx, wy)
 
-    def render(self, t_s: float) -> np.ndarray:
+    def render(self, t_s: float, light: float = 1.0) -> np.ndarray:
+        """The frame captured at t_s; `light` scales the light on the floor (1: `brightness`, as `robotd simulate`
+        renders; the live simulated camera follows the LED's duty with it), before noise, as a real sensor sees
+        more or less light."""
         e = self.effects
         if self.chassis is None:
             footprint = (self.bx, self.by)
@@ -208,7 +211,7 @@ class Renderer:
             img /= k
         else:
             img = self._sample_at(t_rows, footprint)
-        img = img * (self.light if self.light is not None else self.brightness)
+        img = img * ((self.light if self.light is not None else self.brightness) * light)
         if e.gain_jitter:
             img *= float(1.0 + self.rng.normal(0.0, e.gain_jitter))
         if e.noise_sigma:
