@@ -102,13 +102,14 @@ class SimCamera:
         t = (due - rig.mono_t0_ns) / 1e9
         if t > rig.drive.duration_s:
             return None
-        if self._duty is None:
-            light = 1.0
-        else:
-            light = AMBIENT_LIGHT if "dead_led" in rig.faults else light_at(self._duty())
-        np.copyto(out, rig.renderer.render(t, light))
+        np.copyto(out, rig.renderer.render(t, self._light()))
         self._k += 1
         return due
+
+    def _light(self) -> float:
+        if self._duty is None:
+            return 1.0
+        return AMBIENT_LIGHT if "dead_led" in self.rig.faults else light_at(self._duty())
 
     def close(self) -> None:
         self.closed = True
