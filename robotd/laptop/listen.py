@@ -2,15 +2,18 @@
 
 Zenoh's threads only put (key, bytes) on a queue; the main thread parses with the shared message models,
 writes TUM/CSV (flushed after every batch, so an interrupted session keeps what it received), keeps the
-terminal view and, with --plot, refreshes a picture. Sequence numbers reveal poses that never arrived
-(dropped on the robot or lost on the way): the view calls them gaps.
+terminal view, with --plot refreshes a picture and with --image keeps the latest camera preview in a file.
+Sequence numbers reveal poses that never arrived (dropped on the robot or lost on the way): the view calls
+them gaps.
 """
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import json
 import math
+import os
 import queue
 import signal
 import sys
@@ -25,7 +28,7 @@ import numpy as np
 from pydantic import ValidationError
 
 from robotd.errors import ConfigError, InputMissing, OutputError, Unavailable, UsageError
-from robotd.messages import Health, Pose, key
+from robotd.messages import Health, ImageInfo, Pose, key
 from robotd.tum import Trajectory, format_pose
 from robotd.zenoh_config import describe
 
@@ -34,6 +37,16 @@ LOG_EVERY_S = 1.0  # the same lines when the output is not a terminal
 PLOT_EVERY_S = 2.0
 CSV_FIELDS = ["robot", "t_ns", "seq", "x_m", "y_m", "yaw_rad", "vx_mps", "yaw_rate_rps", "quality", "source", "slip",
               "cov_xx", "cov_xy", "cov_xyaw", "cov_yy", "cov_yyaw", "cov_yawyaw"]  # fmt: skip
+
+
+def is_one_robot(pattern: str) -> bool:
+    """Whether a --robot names one robot rather than a key-expression wildcard (then outputs are per robot)."""
+    return not any(ch in pattern for ch in "*$")
+
+
+def per_robot_path(path: Path, robot_id: str) -> Path:
+    """An output's file for one robot of a fleet: FILE's name with .<id> before its suffix (run.tum → run.alpha.tum)."""
+    return path.with_name(f"{path.stem}.{robot_id}{path.suffix}")
 
 
 def zenoh_config(connect: list[str], config_file: Path | None):
@@ -90,6 +103,9 @@ class RobotView:
     yaw: array = field(default_factory=lambda: array("d"))
     tum: TextIO | None = None
     tum_path: Path | None = None
+    images: int = 0
+    image_path: Path | None = None
+    image_info: ImageInfo | None = None
 
     def rate(self, now: float) -> float:
         while self.arrivals and self.arrivals[0] < now - 1.0:
@@ -118,13 +134,16 @@ class RobotView:
 
 class Listener:
     def __init__(self, robot: str, *, tum: Path | None = None, csv_path: Path | None = None,
-                 keep_track: bool = False) -> None:  # fmt: skip
+                 keep_track: bool = False, image_path: Path | None = None) -> None:  # fmt: skip
         self.robot = robot
         self.robots: dict[str, RobotView] = {}
         self.inbox: queue.SimpleQueue[tuple[str, bytes, float]] = queue.SimpleQueue()
+        # (key, JPEG, ImageInfo JSON or None): the preview's info travels as the sample's attachment
+        self.image_inbox: queue.SimpleQueue[tuple[str, bytes, bytes | None]] = queue.SimpleQueue()
         self.malformed = 0
         self._tum = tum
-        self._one_robot = not any(ch in robot for ch in "*$")
+        self._image_path = image_path
+        self._one_robot = is_one_robot(robot)
         self._keep_track = keep_track
         self._csv_file = None
         self._csv = None
@@ -137,6 +156,11 @@ class Listener:
     def on_sample(self, sample) -> None:
         self.inbox.put((str(sample.key_expr), sample.payload.to_bytes(), time.monotonic()))
 
+    def on_image(self, sample) -> None:
+        att = sample.attachment
+        info = att.to_bytes() if att is not None else None
+        self.image_inbox.put((str(sample.key_expr), sample.payload.to_bytes(), info))
+
     # main thread
     def _view(self, robot_id: str) -> RobotView:
         v = self.robots.get(robot_id)
@@ -144,10 +168,13 @@ class Listener:
             v = self.robots[robot_id] = RobotView(robot_id)
             if self._tum is not None:
                 t = self._tum
-                path = t if self._one_robot else t.with_name(f"{t.stem}.{robot_id}{t.suffix}")
+                path = t if self._one_robot else per_robot_path(t, robot_id)
                 v.tum, v.tum_path = _open_for_writing(path), path
                 if not self._one_robot:
                     print(f"robotd listen: writing {robot_id}'s poses to {path}", file=sys.stderr)
+            if self._image_path is not None:
+                im = self._image_path
+                v.image_path = im if self._one_robot else per_robot_path(im, robot_id)
         return v
 
     def drain(self) -> int:
@@ -171,11 +198,41 @@ class Listener:
                     v.health_msgs += 1
             except ValidationError:
                 self.malformed += 1
+        n += self._drain_images()
         for v in touched:
             if v.tum is not None:
                 v.tum.flush()
         if touched and self._csv_file is not None:
             self._csv_file.flush()
+        return n
+
+    def _drain_images(self) -> int:
+        """Writes the latest preview of each robot in this batch (older ones would only be overwritten)."""
+        n = 0
+        latest: dict[str, tuple[bytes, ImageInfo]] = {}
+        while True:
+            try:
+                key_expr, jpeg, attachment = self.image_inbox.get_nowait()
+            except queue.Empty:
+                break
+            n += 1
+            parts = key_expr.split("/")
+            if len(parts) != 3 or parts[2] != "image":
+                continue
+            info = None
+            if attachment is not None and jpeg.startswith(b"\xff\xd8"):  # JPEG's start-of-image marker
+                with contextlib.suppress(ValidationError):
+                    info = ImageInfo.model_validate_json(attachment)
+            if info is None:
+                self.malformed += 1
+                continue
+            latest[parts[1]] = (jpeg, info)
+            self._view(parts[1]).images += 1
+        for robot_id, (jpeg, info) in latest.items():
+            v = self._view(robot_id)
+            v.image_info = info
+            if v.image_path is not None:
+                _replace_file(v.image_path, jpeg)
         return n
 
     def _on_pose(self, v: RobotView, p: Pose, arrival: float, touched: set) -> None:
@@ -223,6 +280,12 @@ class Listener:
                          "last_seq": v.last_seq, "state": v.health.state if v.health else None}  # fmt: skip
             if v.tum_path is not None:
                 robots[r]["tum"] = str(v.tum_path)
+            if v.image_path is not None:
+                robots[r]["images"] = v.images
+                robots[r]["image"] = str(v.image_path) if v.image_info is not None else None
+            if v.image_info is not None:
+                robots[r]["grey_level"] = round(v.image_info.grey_level, 1)
+                robots[r]["led_duty"] = round(v.image_info.led_duty, 3)
         return {"duration_s": round(elapsed_s, 3), "robots": robots, "malformed": self.malformed}
 
     def close(self) -> None:
@@ -231,6 +294,17 @@ class Listener:
                 v.tum.close()
         if self._csv_file is not None:
             self._csv_file.close()
+
+
+def _replace_file(path: Path, data: bytes) -> None:
+    """Written aside and renamed: an image viewer watching the file never shows half a picture."""
+    tmp = path.with_name(f".{path.name}.tmp")
+    try:
+        tmp.write_bytes(data)
+        os.replace(tmp, path)
+    except OSError as e:
+        tmp.unlink(missing_ok=True)
+        raise OutputError(f"cannot write {path}: {e.strerror}") from None
 
 
 def _open_for_writing(path: Path) -> TextIO:
@@ -264,9 +338,9 @@ class _View:
 
 
 def listen(*, robot: str, connect: list[str], zenoh_file: Path | None, tum: Path | None, csv_path: Path | None,
-           duration_s: float | None, plot_path: Path | None) -> dict:  # fmt: skip
+           duration_s: float | None, plot_path: Path | None, image_path: Path | None = None) -> dict:  # fmt: skip
     conf = zenoh_config(connect, zenoh_file)
-    listener = Listener(robot, tum=tum, csv_path=csv_path, keep_track=plot_path is not None)
+    listener = Listener(robot, tum=tum, csv_path=csv_path, keep_track=plot_path is not None, image_path=image_path)
     stopping = False
 
     def on_term(*_: object) -> None:
@@ -282,7 +356,10 @@ def listen(*, robot: str, connect: list[str], zenoh_file: Path | None, tum: Path
         session = open_session(conf)
         try:
             subs = [session.declare_subscriber(key(robot, topic), listener.on_sample) for topic in ("pose", "health")]
-            print(f"robotd listen: subscribed to robotd/{robot}/pose and /health", file=sys.stderr, flush=True)
+            if image_path is not None:  # only then: the daemon encodes previews only while someone subscribes
+                subs.append(session.declare_subscriber(key(robot, "image"), listener.on_image))
+            also = " and /image" if image_path is not None else ""
+            print(f"robotd listen: subscribed to robotd/{robot}/pose, /health{also}", file=sys.stderr, flush=True)
             try:
                 while not stopping:
                     now = time.monotonic()
