@@ -73,28 +73,30 @@ class PathTrace:
 
     def __init__(self, step_m: float = PATH_STEP_M, turn_rad: float = PATH_TURN_RAD,
                  max_poses: int = PATH_MAX_POSES) -> None:  # fmt: skip
+        self._steps = (step_m, turn_rad)
         self.step_m, self.turn_rad, self.max_poses = step_m, turn_rad, max_poses
-        self.poses: list = []  # foxglove.messages.Pose, made once per kept point
-        self._last: tuple[float, float, float] | None = None
+        self.points: list[tuple[float, float, float]] = []  # (x, y, yaw) of each kept pose
+        self.poses: list = []  # the same as foxglove.messages.Pose, made once per kept point
         self.changed = False
 
     def add(self, x: float, y: float, yaw: float) -> bool:
-        if self._last is not None:
-            lx, ly, lyaw = self._last
+        if self.points:
+            lx, ly, lyaw = self.points[-1]
             turn = abs(math.remainder(yaw - lyaw, math.tau))
             if math.hypot(x - lx, y - ly) < self.step_m and turn < self.turn_rad:
                 return False
-        self._last = (x, y, yaw)
+        self.points.append((x, y, yaw))
         self.poses.append(_fg_pose(x, y, yaw))
         if len(self.poses) > self.max_poses:
-            self.poses = self.poses[::2]
+            self.points, self.poses = self.points[::2], self.poses[::2]
             self.step_m *= 2.0
             self.turn_rad *= 2.0
         self.changed = True
         return True
 
     def clear(self) -> None:
-        self.poses, self._last, self.changed = [], None, True
+        self.points, self.poses, self.changed = [], [], True
+        self.step_m, self.turn_rad = self._steps
 
 
 def _fg_pose(x: float, y: float, yaw: float):
