@@ -1,5 +1,6 @@
 """The listener (robotd/laptop/listen.py) in-process: parsing, gaps and restarts, TUM and CSV files, the view's
-lines and summary; fed by hand and through real zenoh sessions on 127.0.0.1 with scouting off."""
+lines and summary, --image's preview files; fed by hand and through real zenoh sessions on 127.0.0.1 with
+scouting off."""
 
 from __future__ import annotations
 
@@ -7,13 +8,15 @@ import csv
 import threading
 from pathlib import Path
 
+import cv2
+import numpy as np
 import pytest
 
-from robotd.errors import ConfigError, InputMissing, Unavailable, UsageError
-from robotd.laptop.listen import Listener, open_session, zenoh_config
+from robotd.errors import ConfigError, InputMissing, OutputError, Unavailable, UsageError
+from robotd.laptop.listen import Listener, listen, open_session, zenoh_config
 from robotd.loopback import free_port, loopback_config
 from robotd.loopback import open_session as open_loopback
-from robotd.messages import Health, Pose, key
+from robotd.messages import Health, ImageInfo, Pose, key
 from robotd.tum import read_tum
 
 
@@ -171,3 +174,78 @@ def test_the_listener_receives_from_a_real_session():
     assert li.malformed == 0 and v.restarts == 0 and v.health.state == "degraded"
     assert v.poses == len(first_seq) and v.last_seq == first_seq[-1] < seq
     assert v.poses + v.gaps == v.last_seq - first_seq[0] + 1  # every sequence number either arrived or is a gap
+
+
+def jpeg(level: int) -> bytes:
+    ok, data = cv2.imencode(".jpg", np.full((24, 32), level, np.uint8))
+    assert ok
+    return data.tobytes()
+
+
+def info(seq: int, grey: float = 120.0) -> str:
+    return ImageInfo(t_ns=seq, seq=seq, width=32, height=24, grey_level=grey, led_duty=0.25).model_dump_json()
+
+
+def test_image_keeps_the_latest_preview_per_robot_and_refuses_malformed_ones(tmp_path: Path):
+    li = Listener("*", image_path=tmp_path / "cam.jpg")
+    for level in (10, 20, 30):
+        li.image_inbox.put((key("alpha", "image"), jpeg(level), info(level, grey=float(level)).encode()))
+    li.image_inbox.put((key("beta", "image"), jpeg(200), info(1).encode()))
+    li.image_inbox.put((key("beta", "image"), jpeg(90), None))  # no ImageInfo attached
+    li.image_inbox.put((key("beta", "image"), b"PNG?", info(2).encode()))  # not a JPEG
+    li.image_inbox.put((key("beta", "image"), jpeg(90), b'{"seq": 3}'))  # an ImageInfo it is not
+    assert li.drain() == 7
+    assert li.malformed == 3
+    assert (tmp_path / "cam.alpha.jpg").read_bytes() == jpeg(30)
+    assert (tmp_path / "cam.beta.jpg").read_bytes() == jpeg(200)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["cam.alpha.jpg", "cam.beta.jpg"]  # no temporary left
+    s = li.summary(1.0)["robots"]
+    assert s["alpha"]["images"] == 3 and s["alpha"]["image"] == str(tmp_path / "cam.alpha.jpg")
+    assert (s["alpha"]["grey_level"], s["alpha"]["led_duty"]) == (30.0, 0.25)
+    assert s["beta"]["images"] == 1
+    li.close()
+
+
+def test_image_for_one_robot_is_the_file_given_and_an_unwritable_one_is_an_output_error(tmp_path: Path):
+    li = Listener("solo", image_path=tmp_path / "solo.jpg")
+    li.image_inbox.put((key("solo", "image"), jpeg(50), info(0).encode()))
+    li.drain()
+    assert (tmp_path / "solo.jpg").read_bytes() == jpeg(50)
+    bad = Listener("solo", image_path=tmp_path / "missing" / "solo.jpg")
+    bad.image_inbox.put((key("solo", "image"), jpeg(50), info(0).encode()))
+    with pytest.raises(OutputError, match=r"missing/solo\.jpg"):
+        bad.drain()
+
+
+def test_listen_image_receives_the_preview_from_a_real_session(tmp_path: Path):
+    """listen() itself, as `robotd listen --image` calls it, with a peer that publishes previews (the JPEG as
+    payload, its ImageInfo as attachment) while someone subscribes, as the daemon does."""
+    port = free_port()
+    out = tmp_path / "bot.jpg"
+    stop = threading.Event()
+    put: list[int] = []
+
+    def robot_side(session) -> None:
+        pub = session.declare_publisher(key("bot", "image"))
+        while not stop.is_set() and len(put) < 2000:
+            if pub.matching_status.matching:  # only while someone subscribes
+                level = 5 * (len(put) % 50)
+                pub.put(jpeg(level), attachment=info(len(put)))
+                put.append(level)
+            stop.wait(0.02)
+        pub.undeclare()
+
+    with open_loopback(loopback_config(listen=port)) as robot:
+        t = threading.Thread(target=robot_side, args=(robot,))
+        t.start()
+        try:
+            summary = listen(robot="bot", connect=[f"tcp/127.0.0.1:{port}"], zenoh_file=None, tum=None, csv_path=None,
+                             duration_s=3.0, plot_path=None, image_path=out)  # fmt: skip
+        finally:
+            stop.set()
+            t.join(10)
+    got = summary["robots"]["bot"]
+    assert put and 1 <= got["images"] <= len(put) and summary["malformed"] == 0
+    assert got["image"] == str(out)
+    assert out.read_bytes() in {jpeg(level) for level in put}
+    assert cv2.imdecode(np.frombuffer(out.read_bytes(), np.uint8), cv2.IMREAD_GRAYSCALE).shape == (24, 32)
