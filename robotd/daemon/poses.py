@@ -1,7 +1,9 @@
 """The result path: the worker's PoseResults become published Poses, one unbroken line across worker restarts.
 
 Each pose also feeds the latency window, the counters health reports, every ILLUMINATOR_EVERY-th frame's
-grey level the LED's loop, and the first one tells systemd the daemon is ready.
+grey level the LED's loop, and the first one tells systemd the daemon is ready. after_publish(pose, arrival_ns),
+when set, runs once the pose is out on robotd/<id>/pose and its latency taken (the ROS 2 topics): what it costs
+delays the poses that follow, not this one.
 """
 
 from __future__ import annotations
@@ -14,6 +16,7 @@ from robotd.daemon.health import Counters, LatencyWindow
 from robotd.daemon.notify import Notifier
 from robotd.daemon.worker import SE2, PoseResult
 from robotd.hardware.illuminator import Illuminator
+from robotd.messages import Pose
 
 log = logging.getLogger(__name__)
 
@@ -30,6 +33,7 @@ class PoseStream:
         self.illuminator = illuminator
         self.notifier = notifier
         self.publish = publish
+        self.after_publish: Callable[[Pose, int], None] | None = None
         self.origin: SE2 = (0.0, 0.0, 0.0)  # where the current worker started
         self.last_pose: SE2 = (0.0, 0.0, 0.0)
         self.last_velocity: tuple[float, float] = (0.0, 0.0)  # (vx, yaw rate): a new worker starts from it
@@ -42,6 +46,8 @@ class PoseStream:
         self.publish(pose.model_dump_json())
         now = time.monotonic_ns()
         self.window.add(now, (now - r.arrival_ns) / 1e6)
+        if self.after_publish is not None:
+            self.after_publish(pose, r.arrival_ns)
         self.last_pose = (pose.x_m, pose.y_m, pose.yaw_rad)
         self.last_velocity = (r.vx_mps, r.yaw_rate_rps)
         c.frames_processed += 1

@@ -1,4 +1,5 @@
-"""Zenoh publishing: pose, health, a read-only status queryable and a liveliness token.
+"""Zenoh publishing: pose, health, IMU readings, the camera preview, a read-only status queryable and a liveliness
+token; `session` is the one Zenoh session the daemon opens, which the ROS 2 topics (ros2.py) share.
 
 The config's `zenoh:` section is given to zenoh unchanged as its own configuration, so peer or client mode,
 routers, TLS and access control are all zenoh's. Nothing received over the network changes the daemon: the
@@ -40,6 +41,9 @@ class Publisher:
         drop = zenoh.CongestionControl.DROP
         self._pose = self._session.declare_publisher(key(robot_id, "pose"), encoding=json_enc, congestion_control=drop)
         self._health = self._session.declare_publisher(key(robot_id, "health"), encoding=json_enc)
+        self._imu = self._session.declare_publisher(key(robot_id, "imu"), encoding=json_enc, congestion_control=drop)
+        self._image = self._session.declare_publisher(key(robot_id, "image"), encoding=zenoh.Encoding.IMAGE_JPEG,
+                                                      congestion_control=drop)  # fmt: skip
         self._status_key = key(robot_id, "status")
         first = Status(robot_id=robot_id, version=__version__, health=None, config=config or {"robot_id": robot_id})
         self._status_json = first.model_dump_json()
@@ -59,6 +63,24 @@ class Publisher:
         """Whether anyone on the network subscribes to this robot's poses now."""
         return bool(self._pose.matching_status.matching)
 
+    def publish_imu(self, payload: str) -> None:
+        self._imu.put(payload)
+
+    def has_imu_subscribers(self) -> bool:
+        return bool(self._imu.matching_status.matching)
+
+    def publish_image(self, jpeg: bytes, info: str) -> None:
+        """A preview: the JPEG as the payload, its ImageInfo (JSON) as the attachment."""
+        self._image.put(jpeg, attachment=info)
+
+    def has_image_subscribers(self) -> bool:
+        return bool(self._image.matching_status.matching)
+
+    @property
+    def session(self):
+        """The zenoh.Session, for the ROS 2 publishers (closed with this Publisher)."""
+        return self._session
+
     def publish_health(self, payload: str) -> None:
         self._health.put(payload)
 
@@ -69,7 +91,7 @@ class Publisher:
         if self.closed:
             return
         self.closed = True
-        for entity in (self._token, self._queryable, self._pose, self._health):
+        for entity in (self._token, self._queryable, self._pose, self._health, self._imu, self._image):
             with contextlib.suppress(Exception):
                 entity.undeclare()
         self._session.close()

@@ -3,7 +3,9 @@
 The devices come built (drivers.py); everything that holds a resource is entered into one AsyncExitStack in
 dependency order and unwound in reverse: the LED (already off), Zenoh, the frame ring, the flow worker
 (supervisor.py), the camera (capture.py), the control socket, the encoder, the IMU. The parts talk through callbacks
-wired here: capture → frame handoff → worker → pose stream (poses.py) → Zenoh; health.py reads them all.
+wired here: capture → frame handoff → worker → pose stream (poses.py) → Zenoh; health.py reads them all. The
+loop also publishes the IMU's readings (robotd/<id>/imu), the camera preview (preview.py) and, with ros2.enabled,
+the ROS 2 topics (ros2.py) on the same Zenoh session.
 """
 
 from __future__ import annotations
@@ -27,19 +29,24 @@ from robotd.daemon.drivers import Drivers, build_drivers
 from robotd.daemon.health import Counters, HealthReporter, LatencyWindow
 from robotd.daemon.notify import Notifier
 from robotd.daemon.poses import PoseStream
+from robotd.daemon.preview import Preview
 from robotd.daemon.publisher import Publisher
 from robotd.daemon.recorder import Recorder
 from robotd.daemon.ring import FrameRing
+from robotd.daemon.ros2 import MOUNTS_PERIOD_S, Ros2Publisher
 from robotd.daemon.supervisor import StartWorker, WorkerSupervisor
 from robotd.daemon.worker import MAX_PENDING, NO_SAMPLES, WorkerProcess, WorkerSpec
 from robotd.estimator.imu import ImuSample
 from robotd.estimator.wheel import WheelOdometer
 from robotd.hardware.encoder import EncoderSample
+from robotd.messages import Imu, Pose
 from robotd.recording import Recording
 
 log = logging.getLogger(__name__)
 
 WORKER_START_TIMEOUT_S = 60.0  # a Pi 2 importing OpenCV from an SD card is slow
+IMU_PUBLISH_S = 0.05  # the loop publishes the IMU's readings at least this often (and after every pose)
+IMU_WAITING = 1024  # readings kept for the loop to publish (5 s at 200 Hz); beyond, the oldest go
 
 OpenPublisher = Callable[..., Any]  # (robot_id, zenoh section, config=...) -> a Publisher-like context manager
 
@@ -61,6 +68,10 @@ class Service:
         # IMU thread → capture thread. Bounded: a camera that stays down hands no frame over for as long as the
         # IMU goes on (200 a second); the newest wait, as many as the frame pipe's sender would keep (MAX_PENDING).
         self._imu: deque[ImuSample] = deque(maxlen=MAX_PENDING)
+        self._imu_out: deque[ImuSample] = deque(maxlen=IMU_WAITING)  # IMU thread → loop, to publish
+        self._publisher: Any = None
+        self._ros: Ros2Publisher | None = None
+        self.preview: Preview | None = None
         self._recorder: Recorder | None = None
         self._ring: FrameRing | None = None
         self._stop = asyncio.Event()
@@ -90,6 +101,9 @@ class Service:
         wheel = [self._wheel.popleft() for _ in range(n)] if n else NO_SAMPLES
         imu = [self._imu.popleft() for _ in range(m)] if m else NO_SAMPLES
         recorder = self._recorder  # one read: the loop may swap it meanwhile
+        preview = self.preview
+        if preview is not None:
+            preview.frame_captured(seq)
         if recorder is not None:
             recorder.offer(seq, wheel, imu)
         if not self.worker.send_frame(seq, wheel, imu):
@@ -105,6 +119,7 @@ class Service:
         """IMU thread: every reading goes to the worker's filter with the next frame."""
         self.counters.imu_samples += 1
         self._imu.append(sample)
+        self._imu_out.append(sample)
 
     # -- recordings (robotd record, through the control socket) ---------------------------------------------
     def start_recording(self, path: Path, duration_s: float | None) -> Recorder:
@@ -155,6 +170,36 @@ class Service:
         if self.camera.ended and self.worker.idle:
             self.stop("end of recording")
 
+    def _publish_imu(self) -> None:
+        """The IMU readings that came since the last call: robotd/<id>/imu (while someone subscribes) and ROS."""
+        n = len(self._imu_out)
+        if not n:
+            return
+        samples = [self._imu_out.popleft() for _ in range(n)]
+        pub = self._publisher
+        if pub.has_imu_subscribers():
+            for s in samples:
+                pub.publish_imu(Imu(t_ns=s.t_ns, gyro_rps=s.gyro, accel_mps2=s.accel).model_dump_json())
+        if self._ros is not None:
+            self._ros.publish_imu(samples)
+
+    def _after_pose(self, pose: Pose, arrival_ns: int) -> None:
+        if self._ros is not None:
+            self._ros.publish_pose(pose, arrival_ns)
+        if self._imu_out:
+            self._publish_imu()
+
+    async def _imu_loop(self) -> None:
+        while True:  # when no pose comes (a camera down) the readings still go out
+            await asyncio.sleep(IMU_PUBLISH_S)
+            self._publish_imu()
+
+    async def _mounts_loop(self) -> None:
+        assert self._ros is not None
+        while True:
+            self._ros.publish_mounts()
+            await asyncio.sleep(MOUNTS_PERIOD_S)
+
     def _publish_health_now(self) -> None:
         self.health.publish()
 
@@ -191,9 +236,18 @@ class Service:
                 log.info("zenoh session open; publishing under robotd/%s/", cfg.robot_id)
                 self.health.sink = publisher
                 self.poses.publish = publisher.publish_pose
+                self._publisher = publisher
                 cam = d.camera_model
+                if cfg.ros2.enabled:  # closed before the session it publishes on
+                    self._ros = Ros2Publisher(publisher.session, cfg.ros2, camera=cam.mount, imu=d.imu_info)
+                    stack.callback(self._ros.close)
+                if self._ros is not None or d.imu is not None:
+                    self.poses.after_publish = self._after_pose
                 self._ring = stack.enter_context(FrameRing(None, cfg.worker.ring_slots, cam.height, cam.width,
                                                            create=True))  # fmt: skip
+                self.preview = Preview(self._ring, publisher, d.illuminator, hz=cfg.preview.hz,
+                                       jpeg_quality=cfg.preview.jpeg_quality)  # fmt: skip
+                stack.callback(self.preview.close)  # before the ring it reads closes
                 self.worker.start()
                 stack.callback(self.worker.close)
                 # The spawned worker takes a moment to import OpenCV; frames before that would only be dropped.
@@ -215,6 +269,11 @@ class Service:
                 self.health.publish()
                 tasks.append(asyncio.create_task(self._health_loop()))
                 tasks.append(asyncio.create_task(self.camera.run()))
+                tasks.append(asyncio.create_task(self.preview.run()))
+                if d.imu is not None:
+                    tasks.append(asyncio.create_task(self._imu_loop()))
+                if self._ros is not None:
+                    tasks.append(asyncio.create_task(self._mounts_loop()))
                 if self.notifier.watchdog_s:
                     tasks.append(asyncio.create_task(self._watchdog_loop()))
                 log.info("running")
