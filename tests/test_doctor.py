@@ -1,0 +1,239 @@
+"""`robotd doctor` against the sim and replay drivers: a healthy robot passes, each fault gives its ✘ line."""
+
+from __future__ import annotations
+
+import io
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import yaml
+
+from robotd.config import load, parse
+from robotd.errors import EXIT_CONFIG, EXIT_NOINPUT, EXIT_OK, EXIT_UNAVAILABLE
+from robotd.loopback import loopback_config
+from robotd.offline import doctor
+from robotd.offline.doctor import FAIL, PASS, SKIP, WARN, Report, Unit
+
+SECONDS = 0.6
+NO_UNIT = Unit(None, user="robotd-doctor-test-nobody")
+
+
+def sim_config(tmp_path: Path, *, faults=(), **sections) -> Path:
+    doc = {
+        "camera": {"driver": "sim", "fps": 30,
+                   "sim": {"scenario": "patrol", "all_effects": False, "faults": list(faults)}},
+        "encoder": {"driver": "sim", "poll_hz": 200},
+        "imu": {"driver": "sim"},
+        "illuminator": {"mock": True},
+        "control": {"socket": str(tmp_path / "control.sock")},
+        "zenoh": loopback_config(),
+    }  # fmt: skip
+    for k, v in sections.items():
+        doc[k] = {**doc.get(k, {}), **v}
+    path = tmp_path / "config.yaml"
+    path.write_text(yaml.safe_dump(doc))
+    return path
+
+
+def run_doctor(config: Path, seconds: float = SECONDS) -> tuple[int, dict[str, tuple[str, str]]]:
+    out = io.StringIO()
+    code = doctor.run(config, seconds, out, unit=NO_UNIT)
+    return code, checks_of(out.getvalue())
+
+
+def checks_of(text: str) -> dict[str, tuple[str, str]]:
+    """{check name: (mark, the rest of its line)} from doctor's output."""
+    found = {}
+    for line in text.splitlines():
+        if line[:1] in (PASS, FAIL, WARN, SKIP):
+            name, _, rest = line[2:].partition(": ")
+            found[name] = (line[0], rest)
+    return found
+
+
+def test_a_healthy_simulated_robot_passes_every_check_as_a_real_process(tmp_path):
+    robotd = Path(sys.executable).with_name("robotd")
+    out = subprocess.run([str(robotd), "doctor", "--config", str(sim_config(tmp_path)), "--seconds", str(SECONDS)],
+                         capture_output=True, text=True, timeout=60)  # fmt: skip
+    assert out.returncode == EXIT_OK, out.stdout + out.stderr
+    checks = checks_of(out.stdout)
+    assert {m for m, _ in checks.values()} <= {PASS, SKIP}, out.stdout
+    for name in ("config valid", "camera opens", "frame rate", "frame timestamps increase", "LED follows its duty",
+                 "LED band reachable", "image sharpness", "IMU readings", "encoder codes valid", "encoder turns",
+                 "zenoh opens", "control socket"):  # fmt: skip
+        assert checks[name][0] == PASS, name
+    # What does not apply to simulated devices is skipped, not failed.
+    for name in ("IMU answers WHO_AM_I", "IMU bias at rest", "unit's groups"):
+        assert checks[name][0] == SKIP, name
+    assert "Traceback" not in out.stderr
+
+
+def test_a_dead_led_fails_because_the_grey_level_does_not_follow_the_duty(tmp_path):
+    code, checks = run_doctor(sim_config(tmp_path, faults=["dead_led"]))
+    assert code == EXIT_UNAVAILABLE
+    mark, text = checks["LED follows its duty"]
+    assert mark == FAIL and "does not follow the duty" in text and "MOSFET" in text
+    assert checks["LED band reachable"][0] == FAIL
+    assert checks["image sharpness"][0] == SKIP  # too dark to judge
+    assert checks["encoder turns"][0] == PASS and checks["frame rate"][0] == PASS  # the rest still works
+
+
+def test_a_stuck_encoder_fails_encoder_turns(tmp_path):
+    code, checks = run_doctor(sim_config(tmp_path, faults=["stuck_encoder"]))
+    assert code == EXIT_UNAVAILABLE
+    assert checks["encoder codes valid"][0] == PASS  # its codes are valid, they just never change
+    mark, text = checks["encoder turns"]
+    assert mark == FAIL and text.startswith("stayed at position") and "stuck" in text
+    assert checks["LED follows its duty"][0] == PASS
+
+
+def test_an_absent_i2c_imu_fails_who_am_i_and_the_other_devices_are_still_checked(tmp_path):
+    code, checks = run_doctor(sim_config(tmp_path, imu={"driver": "i2c", "bus": 99}))
+    assert code == EXIT_UNAVAILABLE
+    mark, text = checks["IMU answers WHO_AM_I"]
+    assert mark == FAIL and "/dev/i2c-99 does not exist" in text and "imu.bus" in text
+    assert checks["IMU readings"][0] == SKIP and checks["IMU bias at rest"][0] == SKIP
+    assert checks["camera opens"][0] == PASS and checks["encoder turns"][0] == PASS
+
+
+def test_a_missing_camera_recording_fails_camera_opens(tmp_path):
+    cfg = tmp_path / "config.yaml"
+    cfg.write_text(yaml.safe_dump({"camera": {"driver": "replay", "recording": str(tmp_path / "gone")},
+                                   "encoder": {"driver": "replay"}, "illuminator": {"mock": True},
+                                   "control": {"socket": None}, "zenoh": loopback_config()}))  # fmt: skip
+    code, checks = run_doctor(cfg)
+    assert code == EXIT_UNAVAILABLE
+    mark, text = checks["camera opens"]
+    assert mark == FAIL and "no such recording" in text and "camera.recording" in text
+    assert checks["frame rate"][0] == SKIP and checks["zenoh opens"][0] == PASS
+
+
+def test_replay_cannot_judge_the_led_and_passes_the_rest(tmp_path, short_drive):
+    cfg = tmp_path / "config.yaml"
+    cfg.write_text(yaml.safe_dump({"camera": {"driver": "replay", "recording": str(short_drive), "replay_loops": 20},
+                                   "encoder": {"driver": "replay"}, "illuminator": {"mock": True},
+                                   "control": {"socket": None}, "zenoh": loopback_config()}))  # fmt: skip
+    code, checks = run_doctor(cfg)
+    assert code == EXIT_OK, checks
+    mark, text = checks["LED follows its duty"]
+    assert mark == SKIP and "replay: the LED cannot be judged" in text
+    assert checks["image sharpness"][0] == PASS  # the recorded floor is in focus
+    assert checks["encoder turns"][0] == PASS and checks["IMU readings"][0] == SKIP
+
+
+def test_an_invalid_or_missing_config_is_one_line_with_check_configs_exit_codes(tmp_path):
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("camera: {driver: nonsense}\n")
+    assert run_doctor(bad)[0] == EXIT_CONFIG
+    code, checks = run_doctor(tmp_path / "absent.yaml")
+    assert code == EXIT_NOINPUT and checks["config valid"][0] == FAIL
+
+
+def test_zenoh_that_cannot_connect_and_a_socket_directory_that_is_not_there_fail(tmp_path):
+    from robotd.loopback import free_port
+
+    cfg = sim_config(tmp_path, zenoh=loopback_config(mode="client", connect=free_port()),
+                     control={"socket": str(tmp_path / "not-there" / "control.sock")})  # fmt: skip
+    report = Report(io.StringIO())
+    c = load(cfg)
+    doctor.check_zenoh(report, c)
+    doctor.check_control_socket(report, c, NO_UNIT)
+    zenoh_check, socket_check = report.checks
+    assert zenoh_check.mark == FAIL and "router" in zenoh_check.todo
+    assert socket_check.mark == FAIL and "does not exist" in socket_check.detail
+
+
+def test_the_units_runtime_directory_is_made_by_systemd():
+    report = Report(io.StringIO())
+    cfg = parse({"control": {"socket": "/run/robotd/control.sock"}})
+    doctor.check_control_socket(report, cfg, Unit(Path("robotd.service"), runtime_directory="robotd"))
+    assert report.checks[0].mark == PASS and "RuntimeDirectory" in report.checks[0].detail
+
+
+def test_groups_follow_the_configured_drivers_and_the_units_user():
+    robot = parse({"camera": {"driver": "picamera2"}, "encoder": {"driver": "serial"}, "imu": {"driver": "i2c"}})
+    assert set(doctor.needed_groups(robot)) == {"video", "gpio", "dialout", "i2c"}
+    sim = parse({"camera": {"driver": "sim"}, "encoder": {"driver": "sim"}, "illuminator": {"mock": True}})
+    assert doctor.needed_groups(sim) == {}
+    report = Report(io.StringIO())
+    doctor.check_groups(report, robot, NO_UNIT)
+    (c,) = report.checks
+    assert c.mark == FAIL and "no user" in c.detail and "useradd" in c.todo
+
+
+def test_the_shipped_unit_names_its_user_groups_and_runtime_directory():
+    unit = Unit.read(Path(__file__).resolve().parents[1] / "systemd/robotd.service")
+    assert unit.user == "robotd" and unit.runtime_directory == "robotd"
+    assert set(unit.groups) == {"video", "gpio", "dialout", "i2c"}
+
+
+class StillImu:
+    """A live IMU at rest with a given bias: its readings arrive as soon as it is started."""
+
+    chip, address, device, problem, closed = "MPU-6050", 0x68, "/dev/i2c-1", None, False
+
+    def __init__(self, bias_dps: float, n: int = 300) -> None:
+        self.bias, self.n = math.radians(bias_dps), n
+
+    def start(self, callback) -> None:
+        from robotd.estimator.imu import ImuSample
+
+        for k in range(self.n):
+            callback(ImuSample(k * 5_000_000, (0.001 * (-1) ** k, 0.0, self.bias), (0.0, 0.0, 9.81)))
+
+    def close(self) -> None:
+        self.closed = True
+
+
+@pytest.mark.parametrize(("bias_dps", "mark"), [(0.4, PASS), (4.0, WARN)])
+def test_the_gyro_bias_at_rest_warns_over_three_degrees_a_second(bias_dps, mark):
+    report = Report(io.StringIO())
+    imu = StillImu(bias_dps)
+    doctor.check_imu(report, parse({"imu": {"driver": "i2c"}}), imu, 0.01, failed=False)
+    checks = {c.name: c for c in report.checks}
+    assert checks["IMU answers WHO_AM_I"].mark == PASS and "MPU-6050 at 0x68" in checks["IMU answers WHO_AM_I"].detail
+    assert checks["IMU readings"].mark == PASS
+    bias = checks["IMU bias at rest"]
+    assert bias.mark == mark and f"z {bias_dps:+.2f} °/s" in bias.detail
+    assert imu.closed
+
+
+def test_sharpness_falls_with_defocus_under_the_threshold():
+    import cv2
+
+    from robotd.hardware.sim import SimRig
+    from robotd.sim.simulate import SimSpec
+
+    frame = SimRig(SimSpec("straight-1m", textures=("camera",))).renderer.render(0.5)
+    sharp = doctor.sharpness(frame)
+    blurred = doctor.sharpness(cv2.GaussianBlur(frame, (0, 0), 3.0))
+    assert sharp > doctor.SHARPNESS_MIN > blurred
+    assert doctor.sharpness(frame // 2) == pytest.approx(sharp, rel=0.1)  # detail, not light
+
+
+def test_the_simulated_camera_follows_the_led_and_the_daemons_loop_brings_it_into_the_band():
+    import numpy as np
+
+    from robotd.daemon.drivers import build_drivers
+    from robotd.hardware.sim import light_at
+
+    cfg = parse({"camera": {"driver": "sim", "fps": 60, "sim": {"scenario": "straight-1m", "all_effects": False}},
+                 "encoder": {"driver": "none"}, "illuminator": {"mock": True}})  # fmt: skip
+    with build_drivers(cfg) as d:
+        led, cam = d.illuminator, d.camera
+        buf = np.empty((cam.height, cam.width), np.uint8)
+        cam.open()
+        cam.read_into(buf)
+        dark = float(buf.mean())
+        led.on()
+        cam.read_into(buf)
+        lit = float(buf.mean())
+        assert lit / dark == pytest.approx(light_at(cfg.illuminator.start_duty) / light_at(0.0), rel=0.05)
+        lo, hi = cfg.illuminator.band
+        for _ in range(30):  # the daemon's loop, one step per frame
+            cam.read_into(buf)
+            led.update(float(buf.mean()))
+        assert lo <= float(buf.mean()) <= hi and led.duty <= cfg.illuminator.max_duty
