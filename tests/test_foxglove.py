@@ -19,12 +19,15 @@ import numpy as np
 import pytest
 
 from robotd.bench.foxglove import FoxgloveClient, _wait_line
+from robotd.config import Config
+from robotd.estimator.camera_model import Mount, mount_rotation
+from robotd.estimator.imu import mount_rotation as imu_rotation
 from robotd.estimator.se2 import quaternion_to_yaw
-from robotd.laptop.foxglove import Bridge, PathTrace, WallClock, _robot_topics, start_server
+from robotd.laptop.foxglove import Bridge, PathTrace, WallClock, _robot_topics, mounts_from_status, start_server
 from robotd.laptop.listen import open_session, zenoh_config
 from robotd.loopback import free_port, loopback_config
 from robotd.loopback import open_session as open_loopback
-from robotd.messages import Health, ImageInfo, Imu, Pose, key
+from robotd.messages import Health, ImageInfo, Imu, Pose, Status, key
 
 ROBOTD = [sys.executable, "-m", "robotd.cli"]
 TOPICS = ["pose", "tf", "path", "robotd/pose", "health", "imu", "camera/image", "camera/info"]
@@ -75,6 +78,13 @@ class Running:
         self.bridge.close()
 
 
+def _rotation(x: float, y: float, z: float, w: float) -> np.ndarray:
+    """The rotation matrix of a unit quaternion (xyzw)."""
+    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+                     [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+                     [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])  # fmt: skip
+
+
 def publish_until(put, done, what: str, limit: int = 1000) -> int:
     """Puts (put(i)) until done() holds: a new subscription takes a moment to reach the publisher."""
     for i in range(limit):
@@ -87,6 +97,11 @@ def publish_until(put, done, what: str, limit: int = 1000) -> int:
 def test_the_bridge_advertises_a_robot_when_it_appears_and_delivers_its_keys_decoded():
     zport = free_port()
     with open_loopback(loopback_config(listen=zport)) as robot:
+        cam_mount = {"x_m": 0.1, "y_m": 0.02, "height_m": 0.25, "pitch_rad": 0.05, "yaw_rad": 0.1}
+        imu_mount = {"roll_rad": 0.0, "pitch_rad": 0.0, "yaw_rad": math.pi / 2}
+        config = {"camera": {"calibration": {"mount": cam_mount}}, "imu": {"driver": "i2c", "mount": imu_mount}}
+        status = Status(robot_id="alpha", version="test", health=None, config=config).model_dump_json()
+        queryable = robot.declare_queryable(key("alpha", "status"), lambda q: q.reply(key("alpha", "status"), status))
         run = Running("*", zport)
         try:
             with FoxgloveClient(f"ws://127.0.0.1:{run.server.port}") as fg:
@@ -133,15 +148,27 @@ def test_the_bridge_advertises_a_robot_when_it_appears_and_delivers_its_keys_dec
                 stamps = [m.timestamp.seconds * 10**9 + m.timestamp.nanos for m in got]
                 assert np.diff(stamps).tolist() == np.diff([sent[s].t_ns for s in seqs]).tolist()
                 assert abs(stamps[0] - fg.data["/alpha/pose"][0][1]) < 10**9  # beside the server's log time
-                tfs = fg.messages("/alpha/tf")
-                assert tfs
-                for m in tfs:
-                    (t,) = m.transforms
+                tfs = [t for m in fg.messages("/alpha/tf") for t in m.transforms]
+                odom_tfs = [t for t in tfs if t.child_frame_id == "alpha/base_link"]
+                assert odom_tfs
+                for t in odom_tfs:
                     p = sent[round(t.translation.x / 0.01)]
                     assert (t.parent_frame_id, t.child_frame_id) == ("alpha/odom", "alpha/base_link")
                     assert t.translation.y == pytest.approx(p.y_m)
                     r = t.rotation
                     assert quaternion_to_yaw(r.x, r.y, r.z, r.w) == pytest.approx(p.yaw_rad)
+                # base_link → camera and → imu from the mounts in the daemon's status, re-sent once a second.
+                assert fg.wait_for(lambda c: len(c.messages("/alpha/tf")) > len(odom_tfs), 10)
+                mounts = {t.child_frame_id: t for m in fg.messages("/alpha/tf") for t in m.transforms
+                          if t.parent_frame_id == "alpha/base_link"}  # fmt: skip
+                assert set(mounts) == {"alpha/camera", "alpha/imu"}
+                cam = mounts["alpha/camera"]
+                assert (cam.translation.x, cam.translation.y, cam.translation.z) == pytest.approx((0.1, 0.02, 0.25))
+                q = cam.rotation
+                want = mount_rotation(Mount(0.1, 0.02, 0.25, 0.05, 0.1))
+                assert _rotation(q.x, q.y, q.z, q.w) == pytest.approx(want, abs=1e-9)
+                q = mounts["alpha/imu"].rotation
+                assert _rotation(q.x, q.y, q.z, q.w) == pytest.approx(imu_rotation(0.0, 0.0, math.pi / 2), abs=1e-9)
                 raw = fg.messages("/alpha/robotd/pose")
                 assert Pose.model_validate(raw[-1]) in sent.values()
                 # The path: its last pose is the robot's latest, every kept pose a published one.
@@ -194,6 +221,7 @@ def test_the_bridge_advertises_a_robot_when_it_appears_and_delivers_its_keys_dec
                 assert fg.unexpected == []
         finally:
             run.close()
+            queryable.undeclare()
     s = run.bridge.summary(1.0)
     assert s["malformed"] == 2 and s["clients"] == 1
     assert set(s["robots"]) == {"alpha", "beta"}
@@ -212,6 +240,17 @@ def test_one_named_robot_has_the_plain_frame_names():
     assert solo.channels["pose"].topic() == "/solo/pose" and fleet.channels["imu"].topic() == "/r2/imu"
     solo.close()
     fleet.close()
+
+
+def test_mounts_come_from_the_daemons_effective_configuration():
+    cfg = Config(robot_id="x").model_dump(mode="json")  # what the status queryable carries
+    ((child, xyz, q),) = mounts_from_status(Status(robot_id="x", version="v", health=None, config=cfg))  # no IMU
+    m = cfg["camera"]["calibration"]["mount"]
+    assert child == "camera" and xyz == (m["x_m"], m["y_m"], m["height_m"])
+    want = mount_rotation(Mount(m["x_m"], m["y_m"], m["height_m"], m["pitch_rad"], m["yaw_rad"]))
+    assert _rotation(*q) == pytest.approx(want, abs=1e-9)
+    with pytest.raises(KeyError):  # a configuration without them: the bridge then shows none
+        mounts_from_status(Status(robot_id="x", version="v", health=None, config={"robot_id": "x"}))
 
 
 def test_the_path_stays_bounded_and_spans_the_whole_drive():

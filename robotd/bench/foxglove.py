@@ -1,11 +1,11 @@
 """`python -m robotd.bench.foxglove`: does `robotd foxglove` keep up with a fleet? (4 robots × 120 poses/s)
 
 A zenoh router on loopback; `robotd foxglove --connect` it as a real process; one Publisher per robot (the
-daemon's own Zenoh publisher) putting poses at the rate for the duration, and health once a second; a plain
-WebSocket client of Foxglove's protocol (FoxgloveClient, no foxglove-sdk in it) subscribed to every robot's
-pose, tf, robotd/pose, path and health. Measured: poses delivered to the client per robot (of those put, and
-the bridge's own count), latency from put to the client's receipt (one machine, one clock), the bridge's CPU
-from /proc. Needs the dev extra (websockets, protobuf).
+daemon's own Zenoh publisher) putting poses at the rate for the duration, health once a second and, with
+--imu-rate, IMU readings; a plain WebSocket client of Foxglove's protocol (FoxgloveClient, no foxglove-sdk in
+it) subscribed to every robot's pose, tf, robotd/pose, path, health and imu. Measured: poses delivered to the
+client per robot (of those put, and the bridge's own count), latency from put to the client's receipt (one
+machine, one clock), the bridge's CPU from /proc. Needs the dev extra (websockets, protobuf).
 
 FoxgloveClient is also what tests/test_foxglove.py checks the bridge with.
 """
@@ -23,6 +23,8 @@ import sys
 import threading
 import time
 from collections import defaultdict
+
+from robotd.messages import Health, Imu, Pose, key
 
 SUBPROTOCOL = "foxglove.sdk.v1"
 CLK_TCK = os.sysconf("SC_CLK_TCK")
@@ -167,65 +169,74 @@ def _wait_line(stream, needle: str, timeout_s: float) -> str:
     return got[-1]
 
 
-def run(robots: int = 4, rate_hz: float = 120.0, seconds: float = 10.0) -> dict:
+def run(robots: int = 4, rate_hz: float = 120.0, seconds: float = 10.0, imu_hz: float = 0.0) -> dict:
     from robotd.daemon.publisher import Publisher
     from robotd.loopback import free_port, loopback_config, open_session
-    from robotd.messages import Health, Pose
 
     ids = [f"r{i + 1}" for i in range(robots)]
     zport, wsport = free_port(), free_port()
     router = open_session(loopback_config(mode="router", listen=zport))
-    bridge = subprocess.Popen([sys.executable, "-m", "robotd.cli", "foxglove", "--connect", f"tcp/127.0.0.1:{zport}",
-                               "--port", str(wsport)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)  # fmt: skip
+    cmd = [sys.executable, "-m", "robotd.cli", "foxglove", "--connect", f"tcp/127.0.0.1:{zport}", "--port", str(wsport)]
+    bridge = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     pubs: list = []
-    client = None
+    imu_session = client = None
     try:
         _wait_line(bridge.stderr, "serving", 30)
         pubs = [Publisher(r, loopback_config(mode="client", connect=zport)) for r in ids]
+        imu_session = open_session(loopback_config(mode="client", connect=zport))
+        imu_pubs = [imu_session.declare_publisher(key(r, "imu")) for r in ids]
         deadline = time.monotonic() + 20
         while not all(p.has_pose_subscribers() for p in pubs) and time.monotonic() < deadline:
             time.sleep(0.05)
         client = FoxgloveClient(f"ws://127.0.0.1:{wsport}")
-        # A first pose from each robot makes its channels; then subscribe, then the measured stream.
-        topics = [f"/{r}/{t}" for r in ids for t in ("pose", "tf", "robotd/pose", "path", "health")]
-        for seq in range(200):
-            if client.wait_for(lambda c: all(t in c.channels for t in topics), 0.05):
-                break
-            for r, p in zip(ids, pubs, strict=True):
-                p.publish_pose(_pose(Pose, 0, 0).model_dump_json())
+        # Poses until every robot's channels are advertised; then subscribe; then the measured stream.
+        topics = [f"/{r}/{t}" for r in ids for t in ("pose", "tf", "robotd/pose", "path", "health", "imu")]
+        seq0 = 0
+        while seq0 < 200 and not client.wait_for(lambda c: all(t in c.channels for t in topics), 0.05):
+            for p in pubs:
+                p.publish_pose(_pose(seq0).model_dump_json())
+            seq0 += 1
         client.subscribe(topics)
         time.sleep(1.0)  # the subscription reaches the server
         n = int(seconds * rate_hz)
         sent_ns: dict[str, list[int]] = {r: [0] * n for r in ids}
 
-        def drive(r: str, pub) -> None:
+        def drive(i: int) -> None:
+            pub, imu_pub, r = pubs[i], imu_pubs[i], ids[i]
             t0 = time.monotonic()
-            for seq in range(1, n + 1):
-                sent_ns[r][seq - 1] = time.monotonic_ns()
-                pub.publish_pose(_pose(Pose, seq, seq * 1e-3).model_dump_json())
-                if seq % int(rate_hz) == 0:
-                    pub.publish_health(_health(Health).model_dump_json())
-                time.sleep(max(0.0, t0 + seq / rate_hz - time.monotonic()))
+            imus = 0
+            for k in range(n):
+                sent_ns[r][k] = time.monotonic_ns()
+                pub.publish_pose(_pose(seq0 + k).model_dump_json())
+                if (k + 1) % int(rate_hz) == 0:
+                    pub.publish_health(_health().model_dump_json())
+                while imu_hz and imus < (k + 1) * imu_hz / rate_hz:
+                    imu_pub.put(Imu(t_ns=time.monotonic_ns(), gyro_rps=(0.0, 0.0, 0.1),
+                                    accel_mps2=(0.0, 0.0, 9.81)).model_dump_json())  # fmt: skip
+                    imus += 1
+                time.sleep(max(0.0, t0 + (k + 1) / rate_hz - time.monotonic()))
 
         cpu0, wall0 = _cpu_s(bridge.pid), time.monotonic()
-        threads = [threading.Thread(target=drive, args=(r, p)) for r, p in zip(ids, pubs, strict=True)]
+        threads = [threading.Thread(target=drive, args=(i,)) for i in range(robots)]
         for t in threads:
             t.start()
         for t in threads:
             t.join()
-        client.wait_for(lambda c: all(c.count(f"/{r}/pose") >= n for r in ids), 10.0)
+        client.wait_for(lambda c: all(c.count(f"/{r}/pose") >= seq0 + n for r in ids), 5.0)
         cpu, wall = _cpu_s(bridge.pid) - cpu0, time.monotonic() - wall0
         lat_ms, delivered = [], {}
         for r in ids:
-            got = [(recv, msg) for (recv, _, _), msg in zip(client.data[f"/{r}/pose"], client.messages(f"/{r}/pose"),
-                                                            strict=True)]  # fmt: skip
+            with client._cond:
+                receipts = [recv for recv, _, _ in client.data[f"/{r}/pose"]]
             seqs = set()
-            for recv, msg in got:
-                seq = round(msg.pose.position.x * 1e3)
-                if 1 <= seq <= n:
-                    seqs.add(seq)
-                    lat_ms.append((recv - sent_ns[r][seq - 1]) / 1e6)
+            for recv, msg in zip(receipts, client.messages(f"/{r}/pose"), strict=True):
+                k = round(msg.pose.position.x * 1e3) - seq0
+                if 0 <= k < n:
+                    seqs.add(k)
+                    lat_ms.append((recv - sent_ns[r][k]) / 1e6)
             delivered[r] = len(seqs)
+        imu_delivered = {r: client.count(f"/{r}/imu") for r in ids}
+        path_messages = {r: client.count(f"/{r}/path") for r in ids}
         bridge.send_signal(signal.SIGINT)
         out, err = bridge.communicate(timeout=30)
         if bridge.returncode != 0 or not out.strip():
@@ -236,25 +247,29 @@ def run(robots: int = 4, rate_hz: float = 120.0, seconds: float = 10.0) -> dict:
             client.close()
         for p in pubs:
             p.close()
+        if imu_session is not None:
+            imu_session.close()
         router.close()
         if bridge.poll() is None:
             bridge.kill()
     lat_ms.sort()
-    q = lambda f: round(lat_ms[min(len(lat_ms) - 1, int(f * len(lat_ms)))], 2) if lat_ms else None  # noqa: E731
-    return {"robots": robots, "rate_hz": rate_hz, "seconds": seconds, "poses_put_per_robot": n,
+
+    def q(f: float) -> float | None:
+        return round(lat_ms[min(len(lat_ms) - 1, int(f * len(lat_ms)))], 2) if lat_ms else None
+
+    return {"robots": robots, "rate_hz": rate_hz, "imu_hz": imu_hz, "seconds": seconds, "poses_put_per_robot": n,
             "poses_delivered": delivered, "delivered_fraction": round(sum(delivered.values()) / (n * robots), 4),
-            "latency_ms": {"p50": q(0.5), "p99": q(0.99), "max": q(1.0)},
-            "bridge_cpu_percent_of_a_core": round(100.0 * cpu / wall, 1),
-            "path_messages": {r: client.count(f"/{r}/path") for r in ids},
+            "imu_delivered": imu_delivered, "latency_ms": {"p50": q(0.5), "p99": q(0.99), "max": q(1.0)},
+            "bridge_cpu_percent_of_a_core": round(100.0 * cpu / wall, 1), "path_messages": path_messages,
             "bridge_summary": summary}  # fmt: skip
 
 
-def _pose(Pose, seq: int, x: float):  # noqa: N803 (the model class, passed in)
-    return Pose(t_ns=time.monotonic_ns(), seq=seq, x_m=x, y_m=0.0, yaw_rad=0.0, vx_mps=0.12, yaw_rate_rps=0.0,
-                cov=[1e-6, 0, 0, 0, 1e-6, 0, 0, 0, 1e-4], quality=0.9, source="fused")  # fmt: skip
+def _pose(seq: int) -> Pose:
+    return Pose(t_ns=time.monotonic_ns(), seq=seq, x_m=seq * 1e-3, y_m=0.0, yaw_rad=0.0, vx_mps=0.12,
+                yaw_rate_rps=0.0, cov=[1e-6, 0, 0, 0, 1e-6, 0, 0, 0, 1e-4], quality=0.9, source="fused")  # fmt: skip
 
 
-def _health(Health):  # noqa: N803
+def _health() -> Health:
     return Health(state="ok", t_ns=time.monotonic_ns(), fps=120.0, frames_dropped=0, worker_restarts=0,
                   latency_ms_p50=1.0, latency_ms_p99=2.0, led_duty=0.5, encoder_invalid=0, uptime_s=1.0)  # fmt: skip
 
@@ -264,8 +279,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--robots", type=int, default=4)
     ap.add_argument("--rate", type=float, default=120.0, help="poses per second per robot")
     ap.add_argument("--seconds", type=float, default=10.0)
+    ap.add_argument("--imu-rate", type=float, default=0.0, help="IMU readings per second per robot (the daemon: 200)")
     a = ap.parse_args(argv)
-    print(json.dumps(run(a.robots, a.rate, a.seconds)))
+    print(json.dumps(run(a.robots, a.rate, a.seconds, a.imu_rate)))
     return 0
 
 

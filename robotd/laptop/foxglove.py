@@ -14,7 +14,10 @@ Foxglove's own schemas go protobuf-encoded, robotd's models as JSON with their J
 
 Frames: with --robot naming one robot, odom, base_link, imu and camera, the names of export-mcap (and of the
 daemon's ROS 2 /tf but for imu_link, camera_link); with a wildcard, each robot's own tree, <id>/odom → <id>/base_link,
-so that a fleet's transforms do not overwrite each other.
+so that a fleet's transforms do not overwrite each other. base_link → camera and base_link → imu come from the
+mounts in the daemon's configuration, which its status queryable (robotd/<id>/status) answers with: asked when
+the robot appears (again every STATUS_RETRY_S until it answers) and re-sent on /<id>/tf every STATIC_EVERY_S, so
+that a client that subscribes late gets them too.
 
 Stamps: the daemon stamps with the robot's CLOCK_MONOTONIC; Foxglove's timeline, and its 3D panel's transform
 look-ups, are wall-clock. Each robot's stamps are moved onto this laptop's clock by one offset taken at its
@@ -43,13 +46,15 @@ from pydantic import ValidationError
 from robotd.errors import Unavailable, UsageError
 from robotd.estimator.se2 import yaw_to_quaternion
 from robotd.laptop.listen import is_one_robot, open_session, zenoh_config
-from robotd.messages import Health, ImageInfo, Imu, Pose, key
+from robotd.messages import Health, ImageInfo, Imu, Pose, Status, key
 
 PATH_STEP_M = 0.01  # a path pose per cm of travel (or per PATH_TURN_RAD of turn on the spot)
 PATH_TURN_RAD = math.radians(2.0)
 PATH_MAX_POSES = 2000  # past it every other pose goes and the step doubles: a long patrol costs what a short one does
 PATH_EVERY_S = 0.5
 REBASE_NS = 1_000_000_000
+STATUS_RETRY_S = 5.0
+STATIC_EVERY_S = 1.0
 KINDS = ("pose", "health", "imu", "image")
 CAMERA_TOPIC = "camera/image"
 
@@ -135,6 +140,9 @@ class RobotTopics:
     last_pose: Pose | None = None
     last_stamp_ns: int = 0
     path_sent_at: float = 0.0
+    mounts: list | None = None  # [(child frame, xyz, quaternion xyzw)] from the daemon's status, once it answered
+    status_asked_at: float = -math.inf
+    static_sent_at: float = -math.inf
 
     def close(self) -> None:
         for ch in self.channels.values():
@@ -195,6 +203,13 @@ class Bridge:
     def on_unsubscribe(self, client, channel) -> None:
         self.inbox.put(("unsubscribe", client.id, channel.topic))
 
+    def _on_status_reply(self, robot_id: str):
+        def on_reply(reply) -> None:  # zenoh's thread
+            if reply.ok is not None:
+                self.inbox.put(("status", robot_id, reply.ok.payload.to_bytes()))
+
+        return on_reply
+
     # main thread
     def attach(self, session) -> None:
         self._session = session
@@ -216,7 +231,9 @@ class Bridge:
                 event = self.inbox.get_nowait()
         except queue.Empty:
             pass
-        self._send_paths(time.monotonic())
+        now = time.monotonic()
+        self._send_paths(now)
+        self._send_mounts(now)
         return n
 
     def _handle(self, event: tuple) -> None:
@@ -230,6 +247,9 @@ class Bridge:
                 getattr(self, f"_on_{parts[2]}")(r, payload, attachment, arrival_ns)
             except ValidationError:
                 self.malformed += 1
+            return
+        if event[0] == "status":
+            self._on_status(*event[1:])
             return
         kind, client_id, topic = event
         self.clients.add(client_id)
@@ -253,7 +273,7 @@ class Bridge:
             self._image_subs.pop(robot_id).undeclare()
 
     def _on_pose(self, r: RobotTopics, payload: bytes, _att, arrival_ns: int) -> None:
-        from foxglove.messages import FrameTransform, FrameTransforms, PoseInFrame, Quaternion, Vector3
+        from foxglove.messages import FrameTransforms, PoseInFrame
 
         p = Pose.model_validate_json(payload)
         r.counts["pose"] += 1
@@ -273,10 +293,7 @@ class Bridge:
             if ch["pose"].has_sinks():
                 ch["pose"].log(PoseInFrame(timestamp=stamp, frame_id=fr["odom"], pose=pose))
             if ch["tf"].has_sinks():
-                qx, qy, qz, qw = yaw_to_quaternion(p.yaw_rad)
-                tf = FrameTransform(timestamp=stamp, parent_frame_id=fr["odom"], child_frame_id=fr["base_link"],
-                                    translation=Vector3(x=p.x_m, y=p.y_m, z=0.0),
-                                    rotation=Quaternion(x=qx, y=qy, z=qz, w=qw))  # fmt: skip
+                tf = _transform(wall, fr["odom"], fr["base_link"], (p.x_m, p.y_m, 0.0), yaw_to_quaternion(p.yaw_rad))
                 ch["tf"].log(FrameTransforms(transforms=[tf]))
         if ch["robotd_pose"].has_sinks():
             ch["robotd_pose"].log(payload)  # validated: the daemon's JSON is the schema's
@@ -311,6 +328,37 @@ class Bridge:
                                                 format="jpeg"))  # fmt: skip
         r.channels["image_info"].log(attachment)
 
+    def _on_status(self, robot_id: str, payload: bytes) -> None:
+        r = self.robots.get(robot_id)
+        if r is None or r.mounts is not None:
+            return
+        try:
+            status = Status.model_validate_json(payload)
+        except ValidationError:
+            self.malformed += 1
+            r.mounts = []  # do not ask again and again
+            return
+        try:
+            r.mounts = mounts_from_status(status)
+        except (ValidationError, KeyError, TypeError):  # a configuration without the mounts: none to show
+            r.mounts = []
+
+    def _send_mounts(self, now: float) -> None:
+        from foxglove.messages import FrameTransforms
+
+        for r in self.robots.values():
+            if r.mounts is None:
+                if self._session is not None and now - r.status_asked_at >= STATUS_RETRY_S:
+                    r.status_asked_at = now
+                    self._session.get(key(r.robot_id, "status"), self._on_status_reply(r.robot_id))
+                continue
+            ch = r.channels["tf"]
+            if r.mounts and now - r.static_sent_at >= STATIC_EVERY_S and ch.has_sinks():
+                r.static_sent_at = now
+                stamp = time.time_ns()
+                ch.log(FrameTransforms(transforms=[_transform(stamp, r.frames["base_link"], r.frames[child], xyz, q)
+                                                   for child, xyz, q in r.mounts]))  # fmt: skip
+
     def _send_paths(self, now: float) -> None:
         from foxglove.messages import PosesInFrame
 
@@ -338,6 +386,32 @@ class Bridge:
             r.close()
 
 
+def mounts_from_status(status: Status) -> list[tuple[str, tuple, tuple]]:
+    """base_link → camera and, with an IMU, base_link → imu, from the daemon's effective configuration: [(child
+    frame name, translation xyz, rotation quaternion xyzw)]. The IMU's place is not configured, only its axes:
+    at base_link's origin, as export-mcap puts it."""
+    from robotd.config import ImuMount, Mount
+    from robotd.estimator import camera_model, imu
+    from robotd.laptop.export_mcap import _quaternion
+
+    cfg = status.config
+    m = Mount.model_validate(cfg["camera"]["calibration"]["mount"])
+    r_cam = camera_model.mount_rotation(camera_model.Mount(m.x_m, m.y_m, m.height_m, m.pitch_rad, m.yaw_rad))
+    out = [("camera", (m.x_m, m.y_m, m.height_m), _quaternion(r_cam))]
+    if cfg.get("imu", {}).get("driver", "none") != "none":
+        im = ImuMount.model_validate(cfg["imu"]["mount"])
+        out.append(("imu", (0.0, 0.0, 0.0), _quaternion(imu.mount_rotation(im.roll_rad, im.pitch_rad, im.yaw_rad))))
+    return out
+
+
+def _transform(wall_ns: int, parent: str, child: str, xyz, q):
+    from foxglove.messages import FrameTransform, Quaternion, Vector3
+
+    return FrameTransform(timestamp=_stamp(wall_ns), parent_frame_id=parent, child_frame_id=child,
+                          translation=Vector3(x=float(xyz[0]), y=float(xyz[1]), z=float(xyz[2])),
+                          rotation=Quaternion(x=float(q[0]), y=float(q[1]), z=float(q[2]), w=float(q[3])))  # fmt: skip
+
+
 def start_server(ctx, listener, host: str, port: int):
     """The SDK's WebSocket server; a port in use is Unavailable (69), an address not of this machine UsageError."""
     import foxglove
@@ -345,7 +419,7 @@ def start_server(ctx, listener, host: str, port: int):
     try:
         return foxglove.start_server(name="robotd", host=host, port=port, context=ctx, server_listener=listener)
     except RuntimeError as e:  # FoxgloveError: Failed to bind port: <the OS's reason>
-        reason = str(e).split(": ", 1)[-1]
+        reason = str(e).removeprefix("FoxgloveError: ").removeprefix("Failed to bind port: ")
         if "in use" in reason:
             raise Unavailable(f"--port {port}: {host}:{port} is already in use (another robotd foxglove?); stop "
                               "it or give another --port") from None  # fmt: skip
