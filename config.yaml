@@ -40,6 +40,8 @@ imu:
   gyro_range_dps: 500
   accel_range_g: 4
   mount: {roll_rad: 0.0, pitch_rad: 0.0, yaw_rad: 0.0}   # the IMU's axes in the base frame (REP-103)
+  gyro_bias_rps: 0.0          # yaw rate read standing still, and the gyro's turn over the true one
+  gyro_scale: 1.0             # (`robotd calibrate --imu`): where the fusion starts; it keeps learning both
 
 illuminator:
   pin: 18                     # BCM; the MOSFET's gate (hardware PWM on 12, 13, 18, 19)

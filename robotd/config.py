@@ -137,6 +137,13 @@ class ImuSection(_Strict):
     gyro_range_dps: Literal[125, 250, 500, 1000, 2000] = 500
     accel_range_g: Literal[2, 4, 8, 16] = 4
     mount: ImuMount = ImuMount()
+    # The gyro's calibration (`robotd calibrate --imu`): measured yaw rate = gyro_scale · true + gyro_bias_rps, about
+    # the base frame's z axis. The fusion starts from them and goes on learning both (a power-on bias differs).
+    gyro_bias_rps: float = Field(0.0, ge=-0.5, le=0.5, description="rad/s the gyro reads about z standing still")
+    gyro_scale: float = Field(1.0, ge=0.5, le=1.5, description="the gyro's turn over the true turn")
+
+
+GYRO_CALIBRATION_KEYS = {"gyro_bias_rps", "gyro_scale"}
 
 
 class IlluminatorSection(_Strict):
@@ -211,6 +218,32 @@ class Config(_Strict):
     preview: PreviewSection = PreviewSection()
     # Passed to zenoh unchanged as its own configuration (peer/client mode, endpoints, TLS, access control).
     zenoh: dict[str, Any] = Field(default_factory=dict)
+
+    @model_validator(mode="before")
+    @classmethod
+    def _gyro_calibration_to_the_fusion(cls, data: Any) -> Any:
+        """imu.gyro_bias_rps and imu.gyro_scale are the fusion's starting point: copied into estimator.fusion,
+        the parameters the daemon's and replay's fusion are built from (their one home stays the imu section)."""
+        if not isinstance(data, dict):
+            return data
+        est = data.get("estimator")
+        fusion = est.get("fusion") if isinstance(est, dict) else getattr(est, "fusion", None)
+        if isinstance(fusion, dict) and GYRO_CALIBRATION_KEYS & fusion.keys():
+            raise ValueError("estimator.fusion: the gyro's calibration is set as imu.gyro_bias_rps and "
+                             "imu.gyro_scale, not here")  # fmt: skip
+        imu = data.get("imu")
+        values = ({k: imu[k] for k in GYRO_CALIBRATION_KEYS if k in imu} if isinstance(imu, dict)
+                  else {k: getattr(imu, k) for k in GYRO_CALIBRATION_KEYS} if isinstance(imu, ImuSection)
+                  else {})  # fmt: skip
+        if not values:
+            return data
+        if isinstance(est, EstimatorSection):
+            est = est.model_dump()
+        est = dict(est) if isinstance(est, dict) else {}
+        if isinstance(fusion, FusionParams):
+            fusion = fusion.model_dump()
+        est["fusion"] = {**(fusion if isinstance(fusion, dict) else {}), **values}
+        return {**data, "estimator": est}
 
     @model_validator(mode="after")
     def _drivers_have_what_they_need(self) -> Config:

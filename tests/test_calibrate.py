@@ -1,4 +1,5 @@
-"""Calibration recovers a known camera height and mount yaw from a straight drive, and writes them back."""
+"""Calibration recovers a known camera height, mount yaw, wheel diameter and gyro bias and scale from simulated
+drives, refuses to write nonsense, and writes what it finds back into a config."""
 
 from __future__ import annotations
 
@@ -12,61 +13,219 @@ import pytest
 import yaml
 
 from robotd.config import load
-from robotd.errors import ConfigError
-from robotd.offline.calibrate import calibrate, write_into_config
+from robotd.errors import EXIT_DATAERR, EXIT_USAGE
+from robotd.estimator.fusion import Fusion
+from robotd.offline.calibrate import CalibrationRejected, calibrate, write_results
+from robotd.sim.floor import Band
+from robotd.sim.imu import ImuSpec
 from robotd.sim.simulate import SimSpec, simulate
 
+REPO_CONFIG = Path(__file__).resolve().parent.parent / "config.yaml"
 TRUE_HEIGHT, TRUE_YAW_DEG = 0.21, 2.0
+WHEEL_SCALE = 1.03  # the true wheel is 3 % larger than the 58 mm the recording states
+STOCK_FPS = 58.92
+
+
+def _cli(*args: str, timeout: float = 120) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "robotd.cli", "calibrate", *args], capture_output=True, text=True,
+                          timeout=timeout)  # fmt: skip
+
+
+def _config(tmp_path: Path) -> Path:
+    cfg = tmp_path / "config.yaml"
+    cfg.write_text(REPO_CONFIG.read_text())
+    return cfg
+
+
+def _relabelled(src: Path, dst: Path, edit) -> Path:
+    """A recording sharing src's files, with its recording.yaml edited: another calibration claimed, same drive."""
+    dst.mkdir()
+    for f in src.iterdir():
+        if f.name != "recording.yaml":
+            (dst / f.name).symlink_to(f)
+    meta = yaml.safe_load((src / "recording.yaml").read_text())
+    edit(meta)
+    (dst / "recording.yaml").write_text(yaml.safe_dump(meta, sort_keys=False))
+    return dst
 
 
 @pytest.fixture(scope="module")
 def miscalibrated_drive(tmp_path_factory) -> Path:
-    """A 3 m straight drive whose recording.yaml claims 0.20 m and 0° while the camera sat at 0.21 m and 2°."""
+    """A 3 m straight drive at the stock camera's rate whose recording.yaml claims 0.20 m and 0° while the camera
+    sat at 0.21 m and 2°, and a 58 mm wheel that is 3 % larger."""
     out = tmp_path_factory.mktemp("cal") / "rec"
-    spec = SimSpec("straight-3m", textures=("brick",), seed=21, speed_scale=1.5, camera_height_m=TRUE_HEIGHT,
-                   mount_yaw_deg=TRUE_YAW_DEG).with_all_effects()  # fmt: skip
+    spec = SimSpec("straight-3m", fps=STOCK_FPS, textures=("brick",), seed=21, speed_scale=1.5,
+                   camera_height_m=TRUE_HEIGHT, mount_yaw_deg=TRUE_YAW_DEG, wheel_scale=WHEEL_SCALE,
+                   recorded_camera_height_m=0.20).with_all_effects()  # fmt: skip
     simulate(out, spec)
-    meta = yaml.safe_load((out / "recording.yaml").read_text())
-    meta["camera"]["mount"].update(height_m=0.20, yaw_rad=0.0)
-    (out / "recording.yaml").write_text(yaml.safe_dump(meta, sort_keys=False))
+    return _relabelled(out, out.parent / "claimed", lambda m: m["camera"]["mount"].update(height_m=0.20, yaw_rad=0.0))
+
+
+@pytest.fixture(scope="module")
+def calibrated_wheel_drive(miscalibrated_drive) -> Path:
+    """The same drive once the wheel is calibrated: its recording states the true diameter."""
+
+    def true_wheel(meta):
+        meta["encoder"]["wheel_diameter_m"] = 0.058 * WHEEL_SCALE
+
+    return _relabelled(miscalibrated_drive, miscalibrated_drive.parent / "wheel-known", true_wheel)
+
+
+@pytest.fixture(scope="module")
+def blank_drive(tmp_path_factory) -> Path:
+    """The issue's example: a straight metre where most frames see a blank floor and give no flow."""
+    out = tmp_path_factory.mktemp("blank") / "rec"
+    simulate(out, SimSpec("straight-1m", fps=STOCK_FPS, textures=("brick",), seed=5,
+                          featureless=(Band(0.1, 0.95),)).with_all_effects())  # fmt: skip
     return out
 
 
-@pytest.mark.parametrize("reference", ["distance", "encoder"])
-def test_calibration_recovers_height_to_1pct_and_yaw_to_0_2_deg(miscalibrated_drive, reference):
-    if reference == "distance":
-        r = calibrate(miscalibrated_drive, distance_m=3.0)
-    else:
-        r = calibrate(miscalibrated_drive, use_encoder=True)
+@pytest.fixture(scope="module")
+def turns_drive(tmp_path_factory) -> Path:
+    """Standing still, two full turns, standing still, with a gyro whose z scale is 3 % off and a bias."""
+    out = tmp_path_factory.mktemp("turns") / "rec"
+    simulate(out, SimSpec("two-turns", fps=STOCK_FPS, textures=("brick",), seed=7, speed_scale=1.5,
+                          imu=ImuSpec(gyro_scale_error=0.03)).with_all_effects())  # fmt: skip
+    return out
+
+
+# -- mount ------------------------------------------------------------------------------------------------------
+def test_calibration_from_a_known_distance_recovers_height_yaw_and_the_wheel(miscalibrated_drive):
+    r = calibrate(miscalibrated_drive, distance_m=3.0)
     assert r["height_m"] == pytest.approx(TRUE_HEIGHT, rel=0.01)
     assert math.degrees(r["mount_yaw_rad"]) == pytest.approx(TRUE_YAW_DEG, abs=0.2)
     assert 0 < r["height_std_m"] < 0.01 and 0 < r["mount_yaw_std_rad"] < math.radians(0.5)
+    w = r["wheel"]
+    assert w["wheel_diameter_m"] == pytest.approx(0.058 * WHEEL_SCALE, rel=0.003)  # the target: 0.3 % from 3 m
+    assert 0 < w["wheel_diameter_std_m"] < 0.003 * w["wheel_diameter_m"] and w["was"]["wheel_diameter_m"] == 0.058
+    assert r["check"] == {"passed": True, "reasons": [], "checks": r["check"]["checks"]}
+    names = {
+        "frames_with_flow",
+        "segments_straight",
+        "segments_agree_with_wheel",
+        "height_plausible",
+        "wheel_plausible",
+    }
+    assert names <= r["check"]["checks"].keys()
 
 
-def test_write_keeps_comments_and_validates(tmp_path):
-    repo_cfg = Path(__file__).resolve().parent.parent / "config.yaml"
-    cfg = tmp_path / "config.yaml"
-    cfg.write_text(repo_cfg.read_text())
-    write_into_config(cfg, 0.2137, 0.0123)
+def test_calibration_against_a_calibrated_wheel_recovers_height_and_yaw(calibrated_wheel_drive):
+    r = calibrate(calibrated_wheel_drive, use_encoder=True)
+    assert r["reference"] == "encoder" and "wheel" not in r  # the wheel is the reference, not calibrated
+    assert r["height_m"] == pytest.approx(TRUE_HEIGHT, rel=0.01)
+    assert math.degrees(r["mount_yaw_rad"]) == pytest.approx(TRUE_YAW_DEG, abs=0.2)
+    assert 0 < r["height_std_m"] < 0.01 and 0 < r["mount_yaw_std_rad"] < math.radians(0.5)
+    assert r["check"]["passed"] and r["segment_scale_spread"] < 0.05
+
+
+def test_a_drive_that_mostly_saw_no_floor_fails_its_check_and_is_not_written(blank_drive, tmp_path):
+    r = calibrate(blank_drive, distance_m=1.0)
+    assert not r["check"]["passed"]
+    assert r["frames_with_flow"] < 0.8 * r["frames"] and not r["check"]["checks"]["frames_with_flow"]
+    assert any("gave a flow fit" in reason for reason in r["check"]["reasons"])
+    cfg = _config(tmp_path)
+    before = cfg.read_text()
+    with pytest.raises(CalibrationRejected, match="fails its check"):
+        write_results(cfg, r)
+    assert cfg.read_text() == before
+    out = _cli(str(blank_drive), "--distance", "1.0", "--write", str(cfg))
+    assert out.returncode == EXIT_DATAERR and cfg.read_text() == before
+    (line,) = out.stderr.strip().splitlines()
+    assert line.startswith(f"robotd calibrate: not writing {cfg}: the result fails its check (only ")
+    assert json.loads(out.stdout)["written"] == []  # the result is still shown
+    forced = _cli(str(blank_drive), "--distance", "1.0", "--write", str(cfg), "--force")
+    assert forced.returncode == 0 and "written anyway" in forced.stderr
+    assert load(cfg).camera.calibration.mount.height_m == pytest.approx(json.loads(forced.stdout)["height_m"])
+
+
+def test_write_keeps_comments_and_adds_what_a_config_lacks(tmp_path):
+    cfg = _config(tmp_path)
+    result = {"height_m": 0.2137, "mount_yaw_rad": 0.0123, "wheel": {"wheel_diameter_m": 0.05912},
+              "gyro": {"gyro_bias_rps": -0.0021, "gyro_scale": 1.0123},
+              "check": {"passed": True, "reasons": []}}  # fmt: skip
+    written = write_results(cfg, result)
+    assert set(written) == {"camera.calibration.mount.height_m", "camera.calibration.mount.yaw_rad",
+                            "encoder.wheel_diameter_m", "imu.gyro_bias_rps", "imu.gyro_scale"}  # fmt: skip
     text = cfg.read_text()
     assert "# robotd configuration" in text and "# rolling-shutter readout" in text
-    mount = load(cfg).camera.calibration.mount
-    assert mount.height_m == pytest.approx(0.2137) and mount.yaw_rad == pytest.approx(0.0123)
-    assert text.count("\n") == repo_cfg.read_text().count("\n")  # nothing else moved
+    assert text.count("\n") == REPO_CONFIG.read_text().count("\n")  # nothing else moved
+    c = load(cfg)
+    assert c.camera.calibration.mount.height_m == pytest.approx(0.2137)
+    assert c.camera.calibration.mount.yaw_rad == pytest.approx(0.0123)
+    assert c.encoder.wheel_diameter_m == pytest.approx(0.05912)
+    assert (c.imu.gyro_bias_rps, c.imu.gyro_scale) == pytest.approx((-0.0021, 1.0123))
     bare = tmp_path / "bare.yaml"
     bare.write_text("robot_id: r\n")
-    with pytest.raises(ConfigError, match="no camera section"):
-        write_into_config(bare, 0.2, 0.0)
+    write_results(bare, {"height_m": 0.2, "mount_yaw_rad": 0.01, "check": {"passed": True, "reasons": []}})
+    assert load(bare).camera.calibration.mount.yaw_rad == pytest.approx(0.01)
 
 
-def test_calibrate_cli(miscalibrated_drive, tmp_path):
-    cfg = tmp_path / "c.yaml"
-    cfg.write_text((Path(__file__).resolve().parent.parent / "config.yaml").read_text())
-    out = subprocess.run([sys.executable, "-m", "robotd.cli", "calibrate", str(miscalibrated_drive), "--encoder",
-                          "--write", str(cfg)], capture_output=True, text=True, timeout=120)  # fmt: skip
+def test_calibrate_cli(miscalibrated_drive, calibrated_wheel_drive, tmp_path):
+    cfg = _config(tmp_path)
+    out = _cli(str(miscalibrated_drive), "--distance", "3.0", "--write", str(cfg))
     assert out.returncode == 0, out.stderr
     r = json.loads(out.stdout)
-    assert load(cfg).camera.calibration.mount.height_m == pytest.approx(r["height_m"], abs=1e-5)
-    both = subprocess.run([sys.executable, "-m", "robotd.cli", "calibrate", str(miscalibrated_drive)],
-                          capture_output=True, text=True, timeout=60)  # fmt: skip
-    assert both.returncode == 64
+    assert r["against"] == str(cfg) and r["written_to"] == str(cfg)
+    c = load(cfg)
+    assert c.camera.calibration.mount.height_m == pytest.approx(r["height_m"], abs=1e-5)
+    assert c.encoder.wheel_diameter_m == pytest.approx(r["wheel"]["wheel_diameter_m"], abs=1e-7)
+    neither = _cli(str(miscalibrated_drive))
+    assert neither.returncode == EXIT_USAGE and "--imu" in neither.stderr
+    both = _cli(str(miscalibrated_drive), "--distance", "3", "--encoder")
+    assert both.returncode == EXIT_USAGE
+
+
+# -- gyro -------------------------------------------------------------------------------------------------------
+def _true_gyro(rec: Path) -> tuple[float, float]:
+    sim = yaml.safe_load((rec / "recording.yaml").read_text())["simulation"]["imu"]
+    return sim["gyro_bias_rps"][2], sim["gyro_scale"][2]  # the IMU is mounted level: its z is the base's
+
+
+def test_gyro_bias_from_standstill_and_scale_from_two_turns(turns_drive):
+    bias, scale = _true_gyro(turns_drive)
+    assert abs(scale - 1.0) == pytest.approx(0.03)  # far enough off one that recovering it means something
+    g = calibrate(turns_drive, imu=True)["gyro"]
+    assert g["gyro_scale"] == pytest.approx(scale, rel=0.005)  # the target: 0.5 % from two turns
+    assert 0 < g["gyro_scale_std"] < 0.005
+    assert g["gyro_bias_rps"] == pytest.approx(bias, abs=math.radians(0.02))
+    assert 0 < g["gyro_bias_std_rps"] < math.radians(0.05) and g["standstill_s"] >= 2.0
+    assert g["turned_rad"] == pytest.approx(4 * math.pi, rel=0.01)
+
+
+def test_gyro_calibration_is_refused_without_turns_or_an_imu(miscalibrated_drive, turns_drive, tmp_path):
+    # The turns drive cut off after its first standstill (a recording that ended early: complete: false).
+    still = _relabelled(turns_drive, tmp_path / "still", lambda m: m.update(complete=False))
+    stamps = (turns_drive / "frames.csv").read_text().splitlines()
+    (still / "frames.csv").unlink()
+    (still / "frames.csv").write_text("\n".join(stamps[: 1 + int(2.5 * STOCK_FPS)]) + "\n")
+    r = calibrate(still, imu=True)
+    assert r["check"]["checks"]["standstill"] and not r["check"]["checks"]["turns"]
+    assert r["gyro"]["gyro_bias_rps"] is not None and r["gyro"]["gyro_scale"] is None
+    assert _cli(str(still), "--imu", "--write", str(_config(tmp_path))).returncode == EXIT_DATAERR
+    # Judged against a config whose gyro scale is far from what the drive shows.
+    cfg = _config(tmp_path)
+    cfg.write_text(cfg.read_text().replace("gyro_scale: 1.0 ", "gyro_scale: 1.3 "))
+    assert load(cfg).imu.gyro_scale == 1.3
+    judged = calibrate(turns_drive, imu=True, against=cfg)
+    assert not judged["check"]["checks"]["gyro_scale_plausible"]
+    assert any("gyro scale" in reason for reason in judged["check"]["reasons"])
+    # A recording without imu.csv.
+    out = _cli(str(miscalibrated_drive), "--imu")
+    assert out.returncode == EXIT_DATAERR and "imu.csv" in out.stderr
+
+
+def test_imu_alone_writes_the_gyro_keys_and_the_fusion_starts_from_them(turns_drive, tmp_path):
+    cfg = _config(tmp_path)
+    out = _cli(str(turns_drive), "--imu", "--write", str(cfg))
+    assert out.returncode == 0, out.stderr
+    r = json.loads(out.stdout)
+    assert set(r["written"]) == {"imu.gyro_bias_rps", "imu.gyro_scale"} and "height_m" not in r
+    c = load(cfg)
+    assert c.imu.gyro_bias_rps == pytest.approx(r["gyro"]["gyro_bias_rps"], abs=1e-9)
+    assert c.imu.gyro_scale == pytest.approx(r["gyro"]["gyro_scale"], abs=1e-9)
+    # The daemon and replay build their fusion from estimator.fusion: the calibration is its starting point.
+    gyro = Fusion(c.estimator.fusion, gyro=True).gyro
+    assert gyro is not None
+    assert (gyro.bias, gyro.scale) == pytest.approx((r["gyro"]["gyro_bias_rps"], r["gyro"]["gyro_scale"]))
+    plain = Fusion(load(REPO_CONFIG).estimator.fusion, gyro=True).gyro
+    assert plain is not None and (plain.bias, plain.scale) == (0.0, 1.0)

@@ -113,7 +113,9 @@ class GyroCalibration:
 
     def __init__(self, p: FusionParams) -> None:
         self.p = p
-        self.x = np.zeros(2)
+        # The configured calibration (imu.gyro_bias_rps, imu.gyro_scale) is where the filter starts, with the noise
+        # model's uncertainty about it (a power-on bias is not the one calibrated): it goes on learning from there.
+        self.x = np.array([p.gyro_bias_rps, p.gyro_scale - 1.0])
         self.P = np.diag([p.gyro_bias_sigma_rps**2, p.gyro_scale_sigma**2])
         self.segments = 0
 

@@ -87,6 +87,11 @@ class FusionParams(_Params):
     gyro_bias_sigma_rps: float = Field(0.01, gt=0, description="rad/s (0.57 °/s) before any calibration")
     gyro_bias_walk_rps_rts: float = Field(5e-5, ge=0, description="rad/s per √s")
     gyro_scale_sigma: float = Field(0.01, ge=0)
+    # The gyro's calibration the filter starts from (measured = gyro_scale · true + gyro_bias_rps). Its one home in
+    # the config is the imu section (imu.gyro_bias_rps, imu.gyro_scale), which robotd/config.py copies here: not
+    # a key of estimator.fusion, and left out of its dumps.
+    gyro_bias_rps: float = Field(0.0, ge=-0.5, le=0.5, exclude=True)
+    gyro_scale: float = Field(1.0, ge=0.5, le=1.5, exclude=True)
     gyro_segment_s: float = Field(0.25, gt=0, description="the flow's heading calibrates the gyro over this long")
     # Slip: wheel and floor distances are compared over slip_window_s and may differ by slip_tol_m plus
     # slip_tol_frac of the distance; the wheel stays distrusted slip_hold_s after a disagreement.

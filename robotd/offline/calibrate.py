@@ -1,43 +1,139 @@
-"""`robotd calibrate`: camera height and mount yaw from a straight drive.
+"""`robotd calibrate`: camera height and mount yaw, the wheel's diameter and the gyro's bias and scale, from
+drives recorded on the robot; each result with its uncertainty and a check that refuses nonsense.
 
-The floor points the camera model produces scale with the camera height, so on a straight drive the flow's
-path length is wrong by exactly the height's ratio; a mount yaw error turns the flow's direction of travel away
-from the base frame's x axis by the same angle. Given the true length (`--distance`) or the wheel's
+Mount. The floor points the camera model produces scale with the camera height, so on a straight drive the
+flow's path length is wrong by exactly the height's ratio; a mount yaw error turns the flow's direction of travel
+away from the base frame's x axis by the same angle. Given the true length (`--distance`) or the wheel's
 (`--encoder`), both follow, and a second pass with the corrected model refines them (pitch couples the two a
-little).
+little). Uncertainty: with the encoder, the drive is cut into segments and the spread of the per-segment
+estimates gives the standard error; with a known distance, the estimator's own end-point covariance and the
+stated accuracy of the distance do.
 
-Uncertainty: with the encoder, the drive is cut into segments and the spread of the per-segment estimates
-gives the standard error; with a known distance, the estimator's own end-point covariance and the stated
-accuracy of the distance do.
+Wheel. With `--distance` and an encoder.csv, the counts over the drive give the wheel's effective diameter:
+distance × counts_per_rev / (π × counts), uncertain by a count at either end and by the distance's accuracy.
+
+Gyro (`--imu`). The bias is the mean yaw rate where the robot stands still (the wheel and the flow both still);
+the scale is the gyro's turn, bias taken out, against the flow's change of heading over the turns (the
+keyframe chain's rotation does not depend on the camera height). Measured ω = scale · ω_true + bias, as the
+fusion's GyroCalibration models it, so the results are its starting point.
+
+The check. Every result is judged before it may be written: enough frames with flow, the drive's segments
+consistent with one another, enough standstill and turning for the gyro, and each value within a plausible range
+of the configured one (PLAUSIBLE). The verdict and its reasons are in the result's "check"; write_results
+refuses a result that fails it (CalibrationRejected, exit 65) unless forced.
 """
 
 from __future__ import annotations
 
 import itertools
 import math
-import re
-from dataclasses import replace
+from dataclasses import dataclass, field, replace
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 from robotd import recording
-from robotd.errors import ConfigError, ConfigMissing, OutputError, RecordingError
+from robotd.errors import EXIT_DATAERR, RecordingError, RobotdError
 from robotd.estimator.camera_model import CameraModel
 from robotd.estimator.flow import KeyframeFlow, KeyframeParams
 
 SEGMENTS = 8
+MIN_FLOW_FRACTION = 0.8  # of the frames (of the turns' frames, for the gyro) must give a flow fit
+# How far a result may be from the configured value and still be believed: beyond, it is a bad drive or a
+# wrong reference far more often than a camera that moved this much.
+PLAUSIBLE_HEIGHT_FRAC = 0.30
+PLAUSIBLE_YAW_RAD = math.radians(10.0)
+PLAUSIBLE_WHEEL_FRAC = 0.10
+PLAUSIBLE_GYRO_SCALE_FRAC = 0.10
+PLAUSIBLE_GYRO_BIAS_RPS = math.radians(5.0)
+# The drive's segments must agree: the flow's length against the wheel's within this relative scatter, its
+# direction within this angle (a straight drive).
+MAX_SEGMENT_SCALE_SPREAD = 0.05
+MAX_SEGMENT_ANGLE_SPREAD_RAD = math.radians(2.0)
+MIN_WHEEL_COUNTS = 100  # 0.14 m of the stock wheel: less and the count's quantisation dominates
+# Standstill: no wheel count and less than this flow within STILL_WINDOW_S either side of a frame.
+STILL_WINDOW_S = 0.1
+STILL_FLOW_M = 0.0005
+STILL_MARGIN_S = 0.1  # trimmed off each end of a standstill (the chassis settling)
+MIN_STILL_RUN_S = 0.3
+MIN_STANDSTILL_S = 1.0
+MIN_TURN_RAD = 2 * math.pi  # one full turn at least for the scale
 
 
-def _flow_track(rec: recording.Recording, camera: CameraModel, params: KeyframeParams | None):
+class CalibrationRejected(RobotdError):
+    """A calibration's result failed its check and was not written (without --force)."""
+
+    exit_code = EXIT_DATAERR
+
+
+@dataclass
+class Verdict:
+    """The check of one calibration: each test's name and whether it passed, and why each failure failed."""
+
+    checks: dict[str, bool] = field(default_factory=dict)
+    reasons: list[str] = field(default_factory=list)
+
+    def test(self, name: str, passed: bool, reason: str) -> bool:
+        self.checks[name] = bool(passed)
+        if not passed:
+            self.reasons.append(reason)
+        return bool(passed)
+
+    @property
+    def passed(self) -> bool:
+        return all(self.checks.values())
+
+    def as_json(self) -> dict:
+        return {"passed": self.passed, "reasons": list(self.reasons), "checks": dict(self.checks)}
+
+
+@dataclass(frozen=True)
+class Configured:
+    """The values a calibration is judged against (the config it would be written into, else the recording's)."""
+
+    source: str
+    height_m: float
+    yaw_rad: float
+    wheel_diameter_m: float | None
+    gyro_scale: float = 1.0
+
+    @classmethod
+    def from_config(cls, path: Path) -> Configured:
+        from robotd.config import load
+
+        cfg = load(path)
+        m = cfg.camera.calibration.mount
+        return cls(str(path), m.height_m, m.yaw_rad, cfg.encoder.wheel_diameter_m, cfg.imu.gyro_scale)
+
+    @classmethod
+    def from_recording(cls, rec: recording.Recording) -> Configured:
+        m = rec.camera.mount
+        wheel = rec.encoder.info.wheel_diameter_m if rec.encoder is not None else None
+        return cls("recording", m.height_m, m.yaw_rad, wheel)
+
+
+@dataclass
+class FlowTrack:
+    """The flow alone over a recording: the pose at every frame, whether the frame gave a fit, the last cov."""
+
+    xy: np.ndarray
+    yaw: np.ndarray  # unwrapped
+    valid: np.ndarray
+    yaw_var: np.ndarray  # the estimator's own variance of yaw, growing along its chain
+    cov: np.ndarray
+
+
+def _flow_track(rec: recording.Recording, camera: CameraModel, params: KeyframeParams | None) -> FlowTrack:
     est = KeyframeFlow(camera, params)
-    xy = np.empty((len(rec), 2))
+    n = len(rec)
+    xy, yaw, valid, yaw_var = np.empty((n, 2)), np.empty(n), np.zeros(n, bool), np.zeros(n)
     cov = np.zeros((3, 3))
-    for i in range(len(rec)):
+    for i in range(n):
         s = est.step(np.array(rec.frames[i]), int(rec.t_ns[i]))
-        xy[i] = s.pose[:2]
+        xy[i], yaw[i], valid[i], yaw_var[i] = s.pose[:2], s.pose[2], s.valid, s.cov[2, 2]
         cov = s.cov
-    return xy, cov
+    return FlowTrack(xy, np.unwrap(yaw), valid, yaw_var, cov)
 
 
 def _encoder_distance_at(rec: recording.Recording) -> np.ndarray:
@@ -51,50 +147,79 @@ def _with(camera: CameraModel, height_m: float, yaw_rad: float) -> CameraModel:
     return replace(camera, mount=replace(camera.mount, height_m=height_m, yaw_rad=yaw_rad))
 
 
-def calibrate(
-    rec_path: Path,
-    *,
-    distance_m: float | None = None,
-    distance_std_m: float = 0.002,
-    use_encoder: bool = False,
-    params: KeyframeParams | None = None,
-) -> dict:
-    rec = recording.load(rec_path, with_truth=False)
+def _pct(x: float) -> str:
+    return f"{100 * x:.1f} %"
+
+
+# -- mount ------------------------------------------------------------------------------------------------------
+def _mount(rec: recording.Recording, distance_m: float | None, distance_std_m: float, use_encoder: bool,
+           params: KeyframeParams | None, ref: Configured, verdict: Verdict) -> tuple[dict, FlowTrack]:  # fmt: skip
     cam0 = rec.camera
     height, yaw = cam0.mount.height_m, cam0.mount.yaw_rad
     wheel = _encoder_distance_at(rec) if use_encoder else None
     if wheel is not None:
         distance_m = float(wheel[-1] - wheel[0])
     if distance_m is None or distance_m <= 0.2:
-        raise RecordingError(f"{rec_path}: a straight drive of at least 0.2 m is needed (got {distance_m} m)")
+        raise RecordingError(f"{rec.path}: a straight drive of at least 0.2 m is needed (got {distance_m} m)")
     for _ in range(2):
-        xy, cov = _flow_track(rec, _with(cam0, height, yaw), params)
-        d = xy[-1] - xy[0]
+        track = _flow_track(rec, _with(cam0, height, yaw), params)
+        d = track.xy[-1] - track.xy[0]
         flow_len = float(np.hypot(*d))
         if flow_len < 1e-3:
-            raise RecordingError(f"{rec_path}: the flow saw no motion; is this a drive?")
+            raise RecordingError(f"{rec.path}: the flow saw no motion; is this a drive?")
         height *= distance_m / flow_len
         # The flow says the robot went off at this angle; it drove straight ahead, so the camera is turned.
         yaw -= math.atan2(d[1], d[0])
+    xy = track.xy
+    # Per-segment estimates: their directions must agree (a straight drive, a flow that held), and against the
+    # wheel (when there is one: a ratio, so the wheel's own diameter does not matter) their lengths too.
+    ref_wheel = wheel if wheel is not None else (_encoder_distance_at(rec) if rec.encoder is not None else None)
+    cut = np.linspace(0, len(rec) - 1, SEGMENTS + 1).round().astype(int)
+    ratios, angles = [], []
+    for a, b in itertools.pairwise(cut):
+        seg = xy[b] - xy[a]
+        if np.hypot(*seg) <= 0.02:
+            continue
+        angles.append(math.atan2(seg[1], seg[0]))
+        if ref_wheel is not None and ref_wheel[b] - ref_wheel[a] > 0.02:
+            ratios.append((ref_wheel[b] - ref_wheel[a]) / np.hypot(*seg))
     if wheel is not None:
-        # Per-segment estimates against the wheel: their spread is the honest uncertainty.
-        cut = np.linspace(0, len(rec) - 1, SEGMENTS + 1).round().astype(int)
-        ratios, angles = [], []
-        for a, b in itertools.pairwise(cut):
-            seg = xy[b] - xy[a]
-            ref = wheel[b] - wheel[a]
-            if np.hypot(*seg) > 0.02 and ref > 0.02:
-                ratios.append(ref / np.hypot(*seg))
-                angles.append(math.atan2(seg[1], seg[0]))
         n = len(ratios)
         height_std = height * float(np.std(ratios, ddof=1)) / math.sqrt(n) if n > 2 else float("nan")
-        yaw_std = float(np.std(angles, ddof=1)) / math.sqrt(n) if n > 2 else float("nan")
+        yaw_std = float(np.std(angles, ddof=1)) / math.sqrt(len(angles)) if len(angles) > 2 else float("nan")
     else:
-        along = math.sqrt(max(cov[0, 0], 0.0))
+        along = math.sqrt(max(track.cov[0, 0], 0.0))
         height_std = height * math.hypot(along, distance_std_m) / distance_m
-        yaw_std = math.sqrt(max(cov[1, 1], 0.0)) / distance_m
-    return {
-        "recording": str(rec_path),
+        yaw_std = math.sqrt(max(track.cov[1, 1], 0.0)) / distance_m
+
+    n, with_flow = len(rec), int(track.valid.sum())
+    verdict.test("frames_with_flow", with_flow >= MIN_FLOW_FRACTION * n,
+                 f"only {with_flow} of {n} frames gave a flow fit ({_pct(with_flow / n)}; at least "
+                 f"{_pct(MIN_FLOW_FRACTION)} needed): drive over a floor the camera sees, lit")  # fmt: skip
+    spread_angle = float(np.std(angles, ddof=1)) if len(angles) > 2 else float("inf")
+    verdict.test("segments_straight", spread_angle <= MAX_SEGMENT_ANGLE_SPREAD_RAD,
+                 f"the drive's segments head {math.degrees(spread_angle):.2f}° apart (at most "
+                 f"{math.degrees(MAX_SEGMENT_ANGLE_SPREAD_RAD):.0f}°): drive straight, over floor seen all the "
+                 "way")  # fmt: skip
+    spread_scale = None
+    if ref_wheel is not None:
+        spread_scale = float(np.std(ratios, ddof=1) / np.mean(ratios)) if len(ratios) > 2 else float("inf")
+        verdict.test("segments_agree_with_wheel", spread_scale <= MAX_SEGMENT_SCALE_SPREAD,
+                     f"the flow's length against the wheel's differs by {_pct(spread_scale)} from segment to "
+                     f"segment (at most {_pct(MAX_SEGMENT_SCALE_SPREAD)}): the flow lost the floor, or the wheel "
+                     "slipped")  # fmt: skip
+    off = height / ref.height_m - 1.0
+    verdict.test("height_plausible", abs(off) <= PLAUSIBLE_HEIGHT_FRAC,
+                 f"camera height {height:.4f} m is {_pct(off)} from the configured {ref.height_m:.4f} m (more "
+                 f"than ±{_pct(PLAUSIBLE_HEIGHT_FRAC)})")  # fmt: skip
+    dyaw = math.remainder(yaw - ref.yaw_rad, 2 * math.pi)
+    verdict.test(
+        "mount_yaw_plausible",
+        abs(dyaw) <= PLAUSIBLE_YAW_RAD,
+        f"mount yaw {math.degrees(yaw):.2f}° is {math.degrees(dyaw):+.2f}° from the configured "
+        f"{math.degrees(ref.yaw_rad):.2f}° (more than ±{math.degrees(PLAUSIBLE_YAW_RAD):.0f}°)",
+    )
+    result = {
         "reference": "encoder" if wheel is not None else "distance",
         "distance_m": round(distance_m, 4),
         "height_m": round(height, 5),
@@ -102,67 +227,215 @@ def calibrate(
         "mount_yaw_rad": round(yaw, 5),
         "mount_yaw_std_rad": round(yaw_std, 5),
         "mount_yaw_deg": round(math.degrees(yaw), 3),
+        "frames": n,
+        "frames_with_flow": with_flow,
+        "segment_angle_spread_deg": round(math.degrees(spread_angle), 3) if len(angles) > 2 else None,
+        "segment_scale_spread": None if spread_scale is None or math.isinf(spread_scale) else round(spread_scale, 5),
         "was": {"height_m": cam0.mount.height_m, "mount_yaw_rad": cam0.mount.yaw_rad},
+    }
+    return result, track
+
+
+# -- wheel ------------------------------------------------------------------------------------------------------
+def _wheel(rec: recording.Recording, distance_m: float, distance_std_m: float, ref: Configured,
+           verdict: Verdict) -> dict:  # fmt: skip
+    enc = rec.encoder
+    assert enc is not None
+    counts = int(enc.unwrapped_counts()[-1])
+    cpr = enc.info.counts_per_rev
+    if counts <= 0:
+        raise RecordingError(f"{rec.path}: the wheel encoder counted {counts} over the drive; is it a drive "
+                             "forwards, with the encoder on a driven wheel?")  # fmt: skip
+    diameter = distance_m * cpr / (math.pi * counts)
+    # A count's quantisation at either end (±1 count over the drive) and the distance's stated accuracy.
+    rel_std = math.hypot(1.0 / counts, distance_std_m / distance_m)
+    verdict.test("wheel_counts", counts >= MIN_WHEEL_COUNTS,
+                 f"the wheel counted only {counts} (at least {MIN_WHEEL_COUNTS}): drive further")  # fmt: skip
+    was = ref.wheel_diameter_m or enc.info.wheel_diameter_m
+    off = diameter / was - 1.0
+    verdict.test("wheel_plausible", abs(off) <= PLAUSIBLE_WHEEL_FRAC,
+                 f"wheel diameter {1000 * diameter:.2f} mm is {_pct(off)} from the configured {1000 * was:.2f} mm "
+                 f"(more than ±{_pct(PLAUSIBLE_WHEEL_FRAC)}): is --distance the drive's length?")  # fmt: skip
+    return {
+        "wheel_diameter_m": round(diameter, 6),
+        "wheel_diameter_std_m": round(diameter * rel_std, 6),
+        "counts": counts,
+        "counts_per_rev": cpr,
+        "was": {"wheel_diameter_m": enc.info.wheel_diameter_m},
     }
 
 
-_NUMBER = r"-?\d+(?:\.\d*)?(?:[eE][-+]?\d+)?"
+# -- gyro -------------------------------------------------------------------------------------------------------
+def _runs(mask: np.ndarray) -> list[tuple[int, int]]:
+    """[start, end) index ranges where mask is True."""
+    edges = np.flatnonzero(np.diff(np.concatenate([[0], mask.astype(np.int8), [0]])))
+    return list(zip(edges[::2].tolist(), edges[1::2].tolist(), strict=True))
 
 
-def _updated_config(path: Path, height_m: float, yaw_rad: float) -> str:
-    """The config file's text with camera.calibration.mount height_m and yaw_rad set, everything else (comments
-    included) as it was; validated. ConfigMissing (66) if there is no such file, ConfigError (78) otherwise."""
-    import yaml
+def _standstill(rec: recording.Recording, track: FlowTrack) -> np.ndarray:
+    """Frames where the robot stood still: the flow moved less than STILL_FLOW_M and the wheel not a count within
+    STILL_WINDOW_S either side (a frame without a flow fit is not known to be still)."""
+    t = rec.t_ns.astype(np.float64) * 1e-9
+    lo = np.searchsorted(t, t - STILL_WINDOW_S)
+    hi = np.searchsorted(t, t + STILL_WINDOW_S, side="right") - 1
+    path = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(track.xy, axis=0).T))])
+    turned = np.concatenate([[0.0], np.cumsum(np.abs(np.diff(track.yaw)))])
+    still = (path[hi] - path[lo] < STILL_FLOW_M) & (turned[hi] - turned[lo] < STILL_FLOW_M / 0.2)
+    invalid = np.concatenate([[0], np.cumsum(~track.valid)])
+    still &= invalid[hi + 1] - invalid[lo] == 0
+    if rec.encoder is not None:
+        counts = np.interp(t, rec.encoder.t_ns.astype(np.float64) * 1e-9, rec.encoder.unwrapped_counts())
+        still &= np.abs(np.round(counts[hi]) - np.round(counts[lo])) == 0
+    return still
 
-    from robotd.config import parse
 
-    try:
-        text = path.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise ConfigMissing(f"{path}: no such config file to write the calibration into; give an existing "
-                            "config.yaml (copy the one in the checkout)") from None  # fmt: skip
-    except (OSError, UnicodeDecodeError) as e:
-        raise ConfigError(f"{path}: cannot read it ({e})") from None
-    lines = text.splitlines(keepends=True)
-    # The camera section runs from its top-level key to the next top-level key.
-    start = next((i for i, ln in enumerate(lines) if re.match(r"camera\s*:", ln)), None)
-    if start is None:
-        raise ConfigError(f"{path}: has no camera section to write the calibration into")
-    end = next((i for i in range(start + 1, len(lines)) if re.match(r"[A-Za-z_]", lines[i])), len(lines))
-    done = set()
-    for i in range(start, end):
-        for key, value in (("height_m", height_m), ("yaw_rad", yaw_rad)):
-            new, n = re.subn(rf"(\b{key}\s*:\s*){_NUMBER}", rf"\g<1>{value:.5f}", lines[i])
-            if n:
-                lines[i] = new
-                done.add(key)
-    if done != {"height_m", "yaw_rad"}:
-        raise ConfigError(f"{path}: camera.calibration.mount must spell out height_m and yaw_rad to be updated")
-    updated = "".join(lines)
-    try:
-        doc = yaml.safe_load(updated)
-    except yaml.YAMLError:
-        raise ConfigError(f"{path}: is not valid YAML; fix it before writing the calibration into it") from None
-    parse(doc, str(path))
-    return updated
+def _gyro(rec: recording.Recording, track: FlowTrack, ref: Configured, verdict: Verdict) -> dict:
+    imu = rec.imu
+    if imu is None:
+        raise RecordingError(f"{rec.path}: has no imu.csv; record with the IMU on (imu.driver) for --imu")
+    wz = imu.gyro @ imu.info.rotation()[2]  # the yaw rate about the base frame's z axis
+    ti = imu.t_ns.astype(np.float64) * 1e-9
+    t = rec.t_ns.astype(np.float64) * 1e-9
+    # Standstills, trimmed at both ends, and the IMU samples inside them.
+    in_still = np.zeros(len(ti), bool)
+    runs = []
+    for a, b in _runs(_standstill(rec, track)):
+        t0, t1 = t[a] + STILL_MARGIN_S, t[b - 1] - STILL_MARGIN_S
+        if t1 - t0 >= MIN_STILL_RUN_S:
+            runs.append((a, b))
+            in_still |= (ti >= t0) & (ti <= t1)
+    still_s = sum(t[b - 1] - t[a] - 2 * STILL_MARGIN_S for a, b in runs)
+    if not verdict.test("standstill", still_s >= MIN_STANDSTILL_S and in_still.sum() >= 10,
+                        f"the robot stood still for {still_s:.1f} s (at least {MIN_STANDSTILL_S:.0f} s needed, wheel "
+                        "and floor both still): record a standstill before (and after) the turns"):  # fmt: skip
+        return {"gyro_bias_rps": None, "gyro_scale": None, "standstill_s": round(still_s, 2)}
+    samples = wz[in_still]
+    bias = float(samples.mean())
+    # White noise over the samples; where there are several standstills, their scatter too (the bias walks).
+    bias_std = float(samples.std(ddof=1)) / math.sqrt(len(samples))
+    means = [float(wz[(ti >= t[a] + STILL_MARGIN_S) & (ti <= t[b - 1] - STILL_MARGIN_S)].mean()) for a, b in runs]
+    if len(means) > 1:
+        bias_std = max(bias_std, float(np.std(means, ddof=1)) / math.sqrt(len(means)))
+    verdict.test("gyro_bias_plausible", abs(bias) <= PLAUSIBLE_GYRO_BIAS_RPS,
+                 f"gyro bias {math.degrees(bias):.2f} °/s is more than {math.degrees(PLAUSIBLE_GYRO_BIAS_RPS):.0f} "
+                 "°/s: was the robot moved, or is imu.mount wrong?")  # fmt: skip
+    out: dict[str, Any] = {"gyro_bias_rps": round(bias, 7), "gyro_bias_std_rps": round(bias_std, 7),
+                           "gyro_bias_dps": round(math.degrees(bias), 4),
+                           "standstill_s": round(still_s, 2)}  # fmt: skip
+    # The turns: from the end of the first standstill to the start of the last; with one standstill, between it
+    # and the recording's far end.
+    (first_a, first_b), (last_a, _) = runs[0], runs[-1]
+    if len(runs) > 1:
+        a, b = first_b - 1, last_a
+    elif first_a < len(t) - first_b:  # standing still at the start
+        a, b = first_b - 1, len(t) - 1
+    else:
+        a, b = 0, first_a
+    flow_turn = float(track.yaw[b] - track.yaw[a])
+    out["turned_rad"] = round(flow_turn, 4)
+    with_flow = float(track.valid[a : b + 1].mean()) if b > a else 0.0
+    verdict.test("turns", abs(flow_turn) >= MIN_TURN_RAD,
+                 f"the flow saw {math.degrees(abs(flow_turn)):.0f}° of turning (at least "
+                 f"{math.degrees(MIN_TURN_RAD):.0f}° needed): drive full circles between the standstills")  # fmt: skip
+    verdict.test("turns_with_flow", with_flow >= MIN_FLOW_FRACTION,
+                 f"only {_pct(with_flow)} of the turns' frames gave a flow fit (at least "
+                 f"{_pct(MIN_FLOW_FRACTION)}): turn over a floor the camera sees")  # fmt: skip
+    if abs(flow_turn) < 0.5:  # nothing to take a ratio of
+        out.update(gyro_scale=None, gyro_scale_std=None)
+        return out
+    # ∫ω dt at each frame time: the gyro's turn between any two frames, bias taken out.
+    integral = np.concatenate([[0.0], np.cumsum(0.5 * (wz[1:] + wz[:-1]) * np.diff(ti))])
+    gyro_at = np.interp(t, ti, integral) - bias * (t - t[0])
+    scale = float((gyro_at[b] - gyro_at[a]) / flow_turn)
+    cut = np.linspace(a, b, SEGMENTS + 1).round().astype(int)
+    g = np.array([gyro_at[j] - gyro_at[i] for i, j in itertools.pairwise(cut)])
+    f = np.array([track.yaw[j] - track.yaw[i] for i, j in itertools.pairwise(cut)])
+    resid = g - scale * f
+    # Uncertainty: the scatter of the segments about the one scale, the flow's own heading error over the turns
+    # and the bias' over their time.
+    flow_sd = math.sqrt(max(float(track.yaw_var[b] - track.yaw_var[a]), 0.0))
+    scatter = math.sqrt(len(g) * float(resid @ resid) / (len(g) - 1))
+    scale_std = math.sqrt(scatter**2 + (scale * flow_sd) ** 2 + (bias_std * (t[b] - t[a])) ** 2) / abs(flow_turn)
+    off = scale / ref.gyro_scale - 1.0
+    verdict.test("gyro_scale_plausible", abs(off) <= PLAUSIBLE_GYRO_SCALE_FRAC,
+                 f"gyro scale {scale:.4f} is {_pct(off)} from the configured {ref.gyro_scale:.4f} (more than "
+                 f"±{_pct(PLAUSIBLE_GYRO_SCALE_FRAC)}): is imu.mount right?")  # fmt: skip
+    out.update(gyro_scale=round(scale, 6), gyro_scale_std=round(scale_std, 6))
+    return out
+
+
+# -- the command ------------------------------------------------------------------------------------------------
+def calibrate(
+    rec_path: Path,
+    *,
+    distance_m: float | None = None,
+    distance_std_m: float = 0.002,
+    use_encoder: bool = False,
+    imu: bool = False,
+    against: Path | None = None,
+    params: KeyframeParams | None = None,
+) -> dict:
+    """Calibrates what the arguments ask: the mount (and with --distance and an encoder the wheel) from a straight
+    drive, the gyro (imu) from standstills and turns. Values are judged against the config at `against`, else
+    against the recording's own calibration; the result's "check" holds the verdict."""
+    rec = recording.load(rec_path, with_truth=False)
+    ref = Configured.from_config(against) if against is not None else Configured.from_recording(rec)
+    verdict = Verdict()
+    result: dict[str, Any] = {"recording": str(rec_path), "against": ref.source}
+    track = None
+    if distance_m is not None or use_encoder:
+        mount, track = _mount(rec, distance_m, distance_std_m, use_encoder, params, ref, verdict)
+        result.update(mount)
+        if distance_m is not None and rec.encoder is not None:
+            result["wheel"] = _wheel(rec, distance_m, distance_std_m, ref, verdict)
+    if imu:
+        if track is None:
+            track = _flow_track(rec, rec.camera, params)
+            n, with_flow = len(rec), int(track.valid.sum())
+            result.update(frames=n, frames_with_flow=with_flow)
+        result["gyro"] = _gyro(rec, track, ref, verdict)
+    result["check"] = verdict.as_json()
+    return result
+
+
+def updates_of(result: dict) -> dict[str, float]:
+    """The config keys a result sets: the mount, the wheel's diameter, the gyro's bias and scale, those it has."""
+    out: dict[str, float] = {}
+    if "height_m" in result:
+        out["camera.calibration.mount.height_m"] = result["height_m"]
+        out["camera.calibration.mount.yaw_rad"] = result["mount_yaw_rad"]
+    if "wheel" in result:
+        out["encoder.wheel_diameter_m"] = result["wheel"]["wheel_diameter_m"]
+    gyro = result.get("gyro") or {}
+    if gyro.get("gyro_bias_rps") is not None:
+        out["imu.gyro_bias_rps"] = gyro["gyro_bias_rps"]
+    if gyro.get("gyro_scale") is not None:
+        out["imu.gyro_scale"] = gyro["gyro_scale"]
+    return out
+
+
+WRITTEN_KEYS = ("camera.calibration.mount.height_m", "camera.calibration.mount.yaw_rad", "encoder.wheel_diameter_m",
+                "imu.gyro_bias_rps", "imu.gyro_scale")  # fmt: skip
 
 
 def check_config_to_write(path: Path) -> None:
-    """Everything write_into_config needs, checked before a calibration runs: the file exists, can be updated
-    (it spells out the keys and stays valid) and may be written (OutputError, 73)."""
-    _updated_config(path, 0.2, 0.0)
-    try:
-        with open(path, "a", encoding="utf-8"):
-            pass
-    except OSError as e:
-        raise OutputError(f"cannot write {path}: {e.strerror or e}") from None
+    """Everything writing needs, checked before a calibration runs: the file exists, is valid, can take every key
+    a calibration writes and may be replaced (ConfigMissing 66, ConfigError 78, OutputError 73)."""
+    from robotd.offline.config_edit import check_can_set
+
+    check_can_set(path, WRITTEN_KEYS)
 
 
-def write_into_config(path: Path, height_m: float, yaw_rad: float) -> None:
-    """Sets camera.calibration.mount height_m and yaw_rad in a config file, keeping everything else (comments
-    included) as it was; the result is validated before it replaces the file."""
-    updated = _updated_config(path, height_m, yaw_rad)
-    try:
-        path.write_text(updated, encoding="utf-8")
-    except OSError as e:
-        raise OutputError(f"cannot write {path}: {e.strerror or e}") from None
+def write_results(path: Path, result: dict, *, force: bool = False) -> list[str]:
+    """Writes a result's values into the config at path, keeping its comments; returns the keys written.
+    CalibrationRejected (65) if the result failed its check, unless force."""
+    from robotd.offline.config_edit import set_values
+
+    check = result["check"]
+    if not check["passed"] and not force:
+        raise CalibrationRejected(f"not writing {path}: the result fails its check ({'; '.join(check['reasons'])}); "
+                                  "--force writes it anyway")  # fmt: skip
+    updates = updates_of(result)
+    if updates:
+        set_values(path, updates)
+    return list(updates)

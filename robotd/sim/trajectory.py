@@ -68,6 +68,13 @@ class Drive:
         kappas.append(np.zeros_like(ts[0]))
         t0, s0 = start_pause_s, 0.0
         for leg in legs:
+            if leg.length_m == 0.0:  # a pause alone: standing still for pause_s
+                tp = np.arange(0.0, leg.pause_s, DT_S)
+                ts.append(t0 + tp)
+                ss.append(np.full_like(tp, s0))
+                kappas.append(np.zeros_like(tp))
+                t0 += leg.pause_s
+                continue
             t, d = _speed_profile(abs(leg.length_m), leg.speed_mps, leg.accel_mps2)
             bs, bk = zip(*leg.curvature, strict=True)
             kappa = np.interp(d, bs, bk)
@@ -156,6 +163,17 @@ def _circle(radius: float = 0.4, speed: float = 0.2) -> list[Leg]:
     return [Leg(length, speed_mps=speed, curvature=((0.0, 0.0), (ramp, k), (length - ramp, k), (length, 0.0)))]
 
 
+def _two_turns(radius: float = 0.35, speed: float = 0.3, still_s: float = 2.0) -> list[Leg]:
+    """Standing still, then two full turns, then still again: what `robotd calibrate --imu` needs (the gyro's bias
+    from the standstills, its scale from 4π of heading against the flow's)."""
+    ramp = 0.05
+    length = 4 * math.pi * radius + ramp
+    k = 1.0 / radius
+    turns = Leg(length, speed_mps=speed, curvature=((0.0, 0.0), (ramp, k), (length - ramp, k), (length, 0.0)),
+                pause_s=still_s)  # fmt: skip
+    return [Leg(0.0, pause_s=still_s), turns]
+
+
 SCENARIOS: dict[str, Callable[[], list[Leg]]] = {
     "straight-1m": lambda: [Leg(1.0)],
     "straight-3m": lambda: [Leg(3.0)],
@@ -167,6 +185,7 @@ SCENARIOS: dict[str, Callable[[], list[Leg]]] = {
     "patrol": lambda: _square() * 4,  # four laps of the square, about a minute: for soak and daemon benchmarks
     # Three laps of a 1.5 m square, 17.1 m in 75 s: a long drive for heading drift (15 m+).
     "patrol-17m": lambda: _square(side=1.5) * 3,
+    "two-turns": _two_turns,  # 2 s still, two full left turns (0.35 m radius, 4.4 m), 2 s still: gyro calibration
 }
 
 
