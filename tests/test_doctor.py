@@ -99,6 +99,14 @@ def test_an_absent_i2c_imu_fails_who_am_i_and_the_other_devices_are_still_checke
     assert checks["camera opens"][0] == PASS and checks["encoder turns"][0] == PASS
 
 
+def test_a_band_out_of_reach_under_max_duty_fails(tmp_path):
+    code, checks = run_doctor(sim_config(tmp_path, illuminator={"max_duty": 0.5}))  # the sim's floor: 75 at 0.5
+    assert code == EXIT_UNAVAILABLE
+    mark, text = checks["LED band reachable"]
+    assert mark == FAIL and "stays under the band [100, 140]" in text and "max_duty 0.5" in text
+    assert checks["LED follows its duty"][0] == PASS
+
+
 def test_a_missing_camera_recording_fails_camera_opens(tmp_path):
     cfg = tmp_path / "config.yaml"
     cfg.write_text(yaml.safe_dump({"camera": {"driver": "replay", "recording": str(tmp_path / "gone")},
@@ -237,3 +245,143 @@ def test_the_simulated_camera_follows_the_led_and_the_daemons_loop_brings_it_int
             cam.read_into(buf)
             led.update(float(buf.mean()))
         assert lo <= float(buf.mean()) <= hi and led.duty <= cfg.illuminator.max_duty
+
+
+# -- the robot's own drivers: picamera2 (a stand-in module), the LED and the ACE-128 on gpiozero's MockFactory pins --
+class BenchCamera:
+    """picamera2's Picamera2 as robotd uses it, over a textured floor lit by the LED on the mock pin: the frames'
+    brightness is the pin's duty (plus a little ambient light), 30 frames a second, SensorTimestamp on
+    CLOCK_MONOTONIC."""
+
+    factory = None  # the MockFactory whose LED pin lights the floor
+    sensor_modes = ({"size": (640, 480), "fps": 58.92, "bit_depth": 10},)
+
+    def __init__(self):
+        import numpy as np
+
+        rng = np.random.default_rng(3)
+        self.floor = np.clip(rng.normal(0.5, 0.2, (240, 320)), 0, 1)
+        self.next_ns = 0
+
+    def create_video_configuration(self, **kw):
+        return kw
+
+    def configure(self, cfg):
+        pass
+
+    def start(self):
+        import time
+
+        self.next_ns = time.monotonic_ns()
+
+    def captured_request(self):
+        import contextlib
+        import time
+
+        import numpy as np
+
+        cam = self
+        delay = (cam.next_ns - time.monotonic_ns()) / 1e9
+        if delay > 0:
+            time.sleep(delay)
+        t_ns, cam.next_ns = cam.next_ns, cam.next_ns + 33_333_333
+        duty = float(self.factory.pin(18).state)
+        y = np.clip(self.floor * 300.0 * (0.05 + duty), 0, 255).astype(np.uint8)
+
+        class Request:
+            def make_array(self, name):
+                return np.vstack([y, np.zeros((120, 320), np.uint8)])  # the Y plane, U and V below
+
+            def get_metadata(self):
+                return {"SensorTimestamp": t_ns}
+
+        return contextlib.nullcontext(Request())
+
+    def stop(self):
+        pass
+
+    def close(self):
+        pass
+
+
+PINS = [5, 6, 12, 13, 16, 19, 20, 26]
+
+
+@pytest.fixture
+def bench_robot(monkeypatch, tmp_path):
+    """A config for the robot's own drivers, with picamera2 and the pins faked; yields (config, factory)."""
+    import importlib.machinery
+    import types
+
+    from gpiozero import Device
+    from gpiozero.pins.mock import MockFactory, MockPWMPin
+
+    module = types.ModuleType("picamera2")
+    module.__spec__ = importlib.machinery.ModuleSpec("picamera2", None)
+    module.Picamera2 = BenchCamera
+    monkeypatch.setitem(sys.modules, "picamera2", module)
+    factory = MockFactory(pin_class=MockPWMPin)
+    monkeypatch.setattr(Device, "pin_factory", factory)
+    monkeypatch.setattr(BenchCamera, "factory", factory)
+    doc = {"camera": {"driver": "picamera2", "fps": 30, "sensor_size": [640, 480]},
+           "encoder": {"driver": "gpio", "pins": PINS, "poll_hz": 500},
+           "illuminator": {"pin": 18, "band": [100, 140], "max_duty": 0.8, "start_duty": 0.3},
+           "control": {"socket": None}, "zenoh": loopback_config()}  # fmt: skip
+    path = tmp_path / "config.yaml"
+    path.write_text(yaml.safe_dump(doc))
+    yield path, factory
+    Device.pin_factory = None
+
+
+def turning_wheel(factory, *, broken_contact: int | None = None):
+    """A hand turning the wheel on the ACE-128's mock pins (contacts close to ground: a closed one reads low), one
+    position every 5 ms, until the returned event is set."""
+    import threading
+
+    from robotd.hardware import ace128
+
+    stop = threading.Event()
+
+    def turn() -> None:
+        position = 0
+        while not stop.wait(0.005):
+            reading = ace128.encode(position)
+            if broken_contact is not None:
+                reading &= ~(1 << broken_contact)  # that wire is off: its contact never reads closed
+            for k, pin in enumerate(PINS):
+                (factory.pin(pin).drive_low if reading >> k & 1 else factory.pin(pin).drive_high)()
+            position += 1
+
+    threading.Thread(target=turn, daemon=True).start()
+    return stop
+
+
+def test_the_robots_own_drivers_pass_on_a_bench_with_the_wheel_turned(bench_robot):
+    config, factory = bench_robot
+    stop = turning_wheel(factory)
+    try:
+        out = io.StringIO()
+        code = doctor.run(config, SECONDS, out, unit=NO_UNIT, pin_factory=factory)
+    finally:
+        stop.set()
+    checks = checks_of(out.getvalue())
+    for name in ("LED opens", "camera opens", "frame rate", "frame timestamps increase", "LED follows its duty",
+                 "LED band reachable", "image sharpness", "encoder codes valid", "encoder turns",
+                 "zenoh opens"):  # fmt: skip
+        assert checks[name][0] == PASS, (name, out.getvalue())
+    assert "asked 30" in checks["frame rate"][1]
+    # Off the robot there is no robotd user: the one failure, naming the groups these drivers need.
+    assert checks["unit's groups"][0] == FAIL and code == EXIT_UNAVAILABLE
+    assert "--groups gpio,video" in out.getvalue()
+    assert factory.pin(18).state == 0.0  # the LED is left dark
+
+
+def test_a_wire_off_the_encoder_gives_invalid_codes(bench_robot):
+    config, factory = bench_robot
+    stop = turning_wheel(factory, broken_contact=2)
+    try:
+        code, checks = run_doctor(config)
+    finally:
+        stop.set()
+    mark, text = checks["encoder codes valid"]
+    assert mark == FAIL and "invalid of" in text and code == EXIT_UNAVAILABLE
