@@ -87,3 +87,22 @@ def test_an_imu_driver_needs_the_drivers_it_shares_a_clock_or_a_port_with(imu, e
     with pytest.raises(ConfigError, match=message):
         parse({"imu": imu, **extra})
     assert parse({"imu": {"driver": "none"}, **extra}).imu.driver == "none"
+
+
+def test_the_camera_defaults_are_what_the_stock_ov5647_driver_delivers():
+    # The 640×480 sensor mode at its maximum: picamera2 reports 58.92 fps for it with the stock kernel.
+    for camera in (parse({}).camera, load(REPO / "config.yaml").camera):
+        assert camera.fps == 58.92 and tuple(camera.sensor_size) == (640, 480)
+
+
+def test_the_gyro_calibration_is_the_fusions_starting_point_and_has_one_home():
+    cfg = parse({"imu": {"gyro_bias_rps": -0.004, "gyro_scale": 1.02}})
+    assert (cfg.estimator.fusion.gyro_bias_rps, cfg.estimator.fusion.gyro_scale) == (-0.004, 1.02)
+    assert (parse({}).estimator.fusion.gyro_bias_rps, parse({}).estimator.fusion.gyro_scale) == (0.0, 1.0)
+    dump = cfg.model_dump(mode="json")  # the effective config (check-config, status) names them under imu only
+    assert "gyro_scale" not in dump["estimator"]["fusion"] and dump["imu"]["gyro_scale"] == 1.02
+    assert parse(dump) == cfg
+    with pytest.raises(ConfigError, match=r"imu\.gyro_bias_rps and imu\.gyro_scale, not here"):
+        parse({"estimator": {"fusion": {"gyro_scale": 1.02}}})
+    with pytest.raises(ConfigError, match=r"'imu\.gyro_scale'"):
+        parse({"imu": {"gyro_scale": 3.0}})
