@@ -282,6 +282,9 @@ class Service:
                 self.notifier.send("STOPPING=1")
                 for t in tasks:
                     t.cancel()
+                if d.imu is not None:  # its last readings out, and counted, before the last health
+                    d.imu.close()
+                    self._publish_imu()
                 d.illuminator.off()
                 self.health.publish("stopped")
         finally:
