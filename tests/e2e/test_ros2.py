@@ -202,6 +202,7 @@ def test_humble_mode_publishes_type_hash_not_supported_keys_under_the_namespace(
                             "tf_topic": "tf"})  # fmt: skip
     assert done.returncode == 0, done.stderr
     sub.close()
+    assert "preview: 0 JPEGs sent" in done.stderr  # nobody subscribed to robotd/e2e/image: none made
     assert len(odom.items) == len(got["pose"].items) > 100
     publishers = {k for k in tokens.items if "/MP/" in k and k.split("/")[2] != sdk.session_id}
     assert len(publishers) == 2 and all(k.split("/")[11] == "TypeHashNotSupported" for k in publishers)
