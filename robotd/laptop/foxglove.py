@@ -40,6 +40,7 @@ import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import NamedTuple
 
 from pydantic import ValidationError
 
@@ -124,6 +125,30 @@ def _titled(model) -> dict:
     return schema
 
 
+class Arrival(NamedTuple):
+    """A Zenoh sample as it arrived (zenoh's thread → the main thread)."""
+
+    key_expr: str
+    payload: bytes
+    attachment: bytes | None
+    arrival_ns: int  # this laptop's wall clock
+
+
+class Subscription(NamedTuple):
+    """A Foxglove client subscribed to, or unsubscribed from, a topic (the server's thread → the main thread)."""
+
+    client_id: int
+    topic: str
+    subscribed: bool
+
+
+class StatusReply(NamedTuple):
+    """A daemon's answer to robotd/<id>/status (zenoh's thread → the main thread)."""
+
+    robot_id: str
+    payload: bytes
+
+
 @dataclass(eq=False)
 class RobotTopics:
     """One robot's channels, frames, clock, path and counts."""
@@ -182,7 +207,7 @@ class Bridge:
         self.ctx = ctx
         self.one_robot = is_one_robot(robot)
         self.robots: dict[str, RobotTopics] = {}
-        self.inbox: queue.SimpleQueue[tuple] = queue.SimpleQueue()
+        self.inbox: queue.SimpleQueue[Arrival | Subscription | StatusReply] = queue.SimpleQueue()
         self.malformed = 0
         self.clients: set[int] = set()
         self._session = None
@@ -193,20 +218,20 @@ class Bridge:
     # zenoh's threads
     def on_sample(self, sample) -> None:
         att = sample.attachment
-        self.inbox.put(("sample", str(sample.key_expr), sample.payload.to_bytes(),
-                        att.to_bytes() if att is not None else None, time.time_ns()))  # fmt: skip
+        self.inbox.put(Arrival(str(sample.key_expr), sample.payload.to_bytes(),
+                               att.to_bytes() if att is not None else None, time.time_ns()))  # fmt: skip
 
     # the server's threads (the SDK calls these as its ServerListener)
     def on_subscribe(self, client, channel) -> None:
-        self.inbox.put(("subscribe", client.id, channel.topic))
+        self.inbox.put(Subscription(client.id, channel.topic, True))
 
     def on_unsubscribe(self, client, channel) -> None:
-        self.inbox.put(("unsubscribe", client.id, channel.topic))
+        self.inbox.put(Subscription(client.id, channel.topic, False))
 
     def _on_status_reply(self, robot_id: str):
         def on_reply(reply) -> None:  # zenoh's thread
             if reply.ok is not None:
-                self.inbox.put(("status", robot_id, reply.ok.payload.to_bytes()))
+                self.inbox.put(StatusReply(robot_id, reply.ok.payload.to_bytes()))
 
         return on_reply
 
@@ -236,26 +261,23 @@ class Bridge:
         self._send_mounts(now)
         return n
 
-    def _handle(self, event: tuple) -> None:
-        if event[0] == "sample":
-            _, key_expr, payload, attachment, arrival_ns = event
-            parts = key_expr.split("/")
+    def _handle(self, event: Arrival | Subscription | StatusReply) -> None:
+        if isinstance(event, Arrival):
+            parts = event.key_expr.split("/")
             if len(parts) != 3 or parts[2] not in KINDS:
                 return
             r = self._robot(parts[1])
             try:
-                getattr(self, f"_on_{parts[2]}")(r, payload, attachment, arrival_ns)
+                getattr(self, f"_on_{parts[2]}")(r, event.payload, event.attachment, event.arrival_ns)
             except ValidationError:
                 self.malformed += 1
-            return
-        if event[0] == "status":
-            self._on_status(*event[1:])
-            return
-        kind, client_id, topic = event
-        self.clients.add(client_id)
-        parts = topic.split("/", 2)  # "", <id>, "camera/image"
-        if len(parts) == 3 and parts[2] == CAMERA_TOPIC and parts[1] in self.robots:
-            self._camera_subscription(parts[1], client_id, kind == "subscribe")
+        elif isinstance(event, StatusReply):
+            self._on_status(event.robot_id, event.payload)
+        else:
+            self.clients.add(event.client_id)
+            parts = event.topic.split("/", 2)  # "", <id>, "camera/image"
+            if len(parts) == 3 and parts[2] == CAMERA_TOPIC and parts[1] in self.robots:
+                self._camera_subscription(parts[1], event.client_id, event.subscribed)
 
     def _robot(self, robot_id: str) -> RobotTopics:
         r = self.robots.get(robot_id)
