@@ -385,3 +385,17 @@ def test_a_wire_off_the_encoder_gives_invalid_codes(bench_robot):
         stop.set()
     mark, text = checks["encoder codes valid"]
     assert mark == FAIL and "invalid of" in text and code == EXIT_UNAVAILABLE
+
+
+def test_without_picamera2_the_encoder_on_the_robots_wiring_is_still_checked(bench_robot, monkeypatch):
+    config, factory = bench_robot
+    monkeypatch.setitem(sys.modules, "picamera2", None)  # not installed: imports of it fail
+    stop = turning_wheel(factory)
+    try:
+        code, checks = run_doctor(config)
+    finally:
+        stop.set()
+    mark, text = checks["camera opens"]
+    assert mark == FAIL and "picamera2 is not installed" in text and code == EXIT_UNAVAILABLE
+    assert checks["frame rate"][0] == SKIP
+    assert checks["LED opens"][0] == PASS and checks["encoder turns"][0] == PASS

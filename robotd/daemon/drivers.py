@@ -148,6 +148,27 @@ def _serial_imu() -> Imu:
     return SerialImu()
 
 
+def open_live_imu(cfg: Config) -> Imu:
+    """The IMU on the robot's own wiring (imu.driver: i2c or serial), which needs no camera."""
+    return _open_i2c_imu(cfg) if cfg.imu.driver == "i2c" else _serial_imu()
+
+
+def open_live_encoder(cfg: Config, imu: Imu | None = None) -> Encoder:
+    """The encoder on the robot's own wiring (encoder.driver: gpio or serial), which needs no camera; a serial
+    encoder hands the $IMU lines on its port to `imu` (imu.driver: serial)."""
+    e = cfg.encoder
+    if e.driver == "gpio":
+        return _open_gpio(
+            "encoder.driver: gpio cannot read the ACE-128's pins",
+            "on a machine that is not a Raspberry Pi set encoder.driver to serial, sim or none",
+            lambda: GpioAce128(e.pins, poll_hz=e.poll_hz),
+        )
+    # Opened, and reopened, by its thread; the $IMU lines on the same port go to the IMU.
+    if cfg.imu.driver == "serial" and imu is not None:
+        return SerialAce128(e.port, baudrate=e.baudrate, imu=imu)  # type: ignore[call-arg]
+    return SerialAce128(e.port, baudrate=e.baudrate)
+
+
 def build_drivers(cfg: Config, *, replay: Path | Recording | None = None, pin_factory: Any = None) -> Drivers:
     """Builds the devices cfg names: the LED first (and off), then the camera, then the encoder and the IMU.
 
@@ -240,10 +261,8 @@ def build_drivers(cfg: Config, *, replay: Path | Recording | None = None, pin_fa
                 raise ConfigError("imu.driver: 'sim' needs camera.driver: 'sim' (they share one drive)")
             assert rig.spec.imu is not None
             imu, imu_info = rig.imu(), rig.spec.imu.info()
-        elif m.driver == "i2c":
-            imu, imu_info = _open_i2c_imu(cfg), _config_imu_info(cfg)
-        elif m.driver == "serial":
-            imu, imu_info = _serial_imu(), _config_imu_info(cfg)  # fed by the serial encoder, built below
+        elif m.driver in ("i2c", "serial"):  # serial: fed by the serial encoder, built below
+            imu, imu_info = open_live_imu(cfg), _config_imu_info(cfg)
         elif m.driver == "replay":
             raise ConfigError("imu.driver: 'replay' needs a recording (camera.driver: replay or --replay)")
         if imu is not None:
@@ -265,16 +284,8 @@ def build_drivers(cfg: Config, *, replay: Path | Recording | None = None, pin_fa
                 if rig is None:
                     raise ConfigError("encoder.driver: 'sim' needs camera.driver: 'sim' (they share one drive)")
                 encoder = rig.encoder(e.poll_hz)
-            elif e.driver == "gpio":
-                encoder = _open_gpio(
-                    "encoder.driver: gpio cannot read the ACE-128's pins",
-                    "on a machine that is not a Raspberry Pi set encoder.driver to serial, sim or none",
-                    lambda: GpioAce128(e.pins, poll_hz=e.poll_hz),
-                )
-            elif e.driver == "serial":
-                # Opened, and reopened, by its thread; the $IMU lines on the same port go to the IMU.
-                encoder = (SerialAce128(e.port, baudrate=e.baudrate, imu=imu) if m.driver == "serial"  # type: ignore[call-arg]
-                           else SerialAce128(e.port, baudrate=e.baudrate))  # fmt: skip
+            elif e.driver in ("gpio", "serial"):
+                encoder = open_live_encoder(cfg, imu)
             elif e.driver == "replay":
                 raise ConfigError("encoder.driver: 'replay' needs a recording (camera.driver: replay or --replay)")
         if encoder is not None:

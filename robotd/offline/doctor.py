@@ -495,6 +495,42 @@ def check_encoder(report: Report, cfg: Config, encoder: Any, seconds: float, fai
                    + "the encoder is stuck or its shaft coupling loose")  # fmt: skip
 
 
+def check_live_devices(report: Report, cfg: Config, seconds: float) -> None:
+    """The IMU and the encoder on the robot's own wiring, opened apart from a camera that did not build; the
+    simulated and replayed ones share the camera's drive or recording, and wait for it."""
+    from robotd.daemon.drivers import open_live_encoder, open_live_imu
+
+    imu = encoder = None
+    imu_failed = encoder_failed = False
+    if cfg.imu.driver in ("i2c", "serial"):
+        try:
+            imu = open_live_imu(cfg)
+        except Exception as e:
+            report.add("IMU answers WHO_AM_I", FAIL, _say(e))
+            imu_failed = True
+    if cfg.encoder.driver in ("gpio", "serial"):
+        try:
+            encoder = open_live_encoder(cfg, imu)
+        except Exception as e:
+            report.add("encoder opens", FAIL, _say(e))
+            encoder_failed = True
+    try:
+        if imu is not None or imu_failed or cfg.imu.driver == "none":
+            check_imu(report, cfg, imu, seconds, imu_failed)
+        else:
+            for name in ("IMU answers WHO_AM_I", "IMU readings", "IMU bias at rest"):
+                report.add(name, SKIP, f"skipped: imu.driver: {cfg.imu.driver} waits for the camera")
+        if encoder is not None or encoder_failed or cfg.encoder.driver == "none":
+            check_encoder(report, cfg, encoder, seconds, encoder_failed)
+        else:
+            for name in ("encoder codes valid", "encoder turns"):
+                report.add(name, SKIP, f"skipped: encoder.driver: {cfg.encoder.driver} waits for the camera")
+    finally:
+        for device in (encoder, imu):
+            if device is not None:
+                device.close()
+
+
 # -- zenoh, the control socket, the unit's user -------------------------------------------------------------------
 def check_zenoh(report: Report, cfg: Config) -> None:
     from robotd.zenoh_config import describe, from_section
@@ -648,15 +684,16 @@ def run(config: str | Path, seconds: float, out: TextIO, *, unit: Unit | None = 
     report.add("config valid", PASS, f"{config} (camera {cfg.camera.driver}, encoder {cfg.encoder.driver}, "
                f"imu {cfg.imu.driver}, LED {led})")  # fmt: skip
     drivers, failed = build_devices(cfg, report, pin_factory=pin_factory)
+    if "illuminator" not in failed:  # built first, so it opened even when the camera did not
+        mock = cfg.illuminator.mock
+        report.add("LED opens", SKIP if mock and cfg.camera.driver != "sim" else PASS,
+                   f"GPIO {cfg.illuminator.pin}" + (" on gpiozero's mock pins" if mock else ""))  # fmt: skip
     if drivers is None:
-        for name in CAMERA_CHECKS + ("IMU readings", "encoder codes valid"):
-            report.add(name, SKIP, "skipped: the camera's driver did not build (the others wait for it)")
+        for name in CAMERA_CHECKS:
+            report.add(name, SKIP, "skipped: the camera's driver did not build")
+        check_live_devices(report, cfg, seconds)
     else:
         with drivers:
-            if "illuminator" not in failed:
-                mock = cfg.illuminator.mock
-                report.add("LED opens", SKIP if mock and cfg.camera.driver != "sim" else PASS,
-                           f"GPIO {cfg.illuminator.pin}" + (" on gpiozero's mock pins" if mock else ""))  # fmt: skip
             check_camera(report, cfg, drivers, seconds, "illuminator" in failed)
             check_imu(report, cfg, drivers.imu, seconds, "imu" in failed)
             check_encoder(report, cfg, drivers.encoder, seconds, "encoder" in failed)
