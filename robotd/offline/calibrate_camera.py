@@ -399,7 +399,7 @@ def _calibrate(views: Views, board: BoardSpec, *, k3: bool, max_views: int, prog
     if bare:
         warnings.append(f"no corner reached the {', '.join(bare)} of the image: the distortion there is "
                         "extrapolated; hold the board so that it fills those corners too")  # fmt: skip
-    if spread > 1.0:
+    if spread > 2.0:
         warnings.append(f"the fits with and without k3 differ by up to {spread:.1f} px: parts of the image are not "
                         "pinned down by the views")  # fmt: skip
     if result.rms_px > 0.5:
@@ -499,23 +499,13 @@ def make_board(out: Path, board: BoardSpec) -> dict:
 
 
 def _write_pdf(out: Path, sheet: np.ndarray) -> None:
-    """One page of the sheet's physical size through matplotlib (the laptop extra); PNG needs nothing more."""
+    """One page of the sheet's physical size, the sheet as a lossless bilevel (CCITT G4) image, through Pillow
+    (matplotlib's dependency, in the laptop extra); a PNG needs nothing more."""
     try:
-        import matplotlib
-
-        matplotlib.use("Agg")
-        from matplotlib.figure import Figure
+        from PIL import Image
     except ImportError:
-        raise Unavailable("a PDF board needs matplotlib: pip install 'robotd[laptop]', or write a .png") from None
-    h, w = sheet.shape
-    fig = Figure(figsize=(w / PRINT_DPI, h / PRINT_DPI))
-    ax = fig.add_axes((0, 0, 1, 1))
-    ax.imshow(sheet, cmap="gray", vmin=0, vmax=255, interpolation="nearest")
-    ax.set_axis_off()
-    try:
-        fig.savefig(out, dpi=PRINT_DPI, format="pdf")
-    except OSError as e:
-        raise OutputError(f"cannot write {out}: {e.strerror or e}") from None
+        raise Unavailable("a PDF board needs Pillow: pip install 'robotd[laptop]', or write a .png") from None
+    Image.fromarray(sheet > 127).save(out, "PDF", resolution=float(PRINT_DPI))
 
 
 # ---------------------------------------------------------------------------------------------------------------

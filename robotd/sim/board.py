@@ -186,3 +186,50 @@ def calibration_views(
         views.append(View(tuple(float(a) for a in rvec.ravel()), tuple(float(a) for a in t), blur,
                           float(rng.uniform(0, math.pi))))  # fmt: skip
     return views
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Trials: views rendered through a known camera, calibrated, compared with the truth
+
+
+def true_lens() -> Lens:
+    """The camera the trials render through: 320×240, focal lengths 0.5 % apart, the principal point off the
+    centre, the simulator's barrel distortion (~10 % in the corners)."""
+    from robotd.sim.simulate import TYPICAL_DISTORTION
+
+    return Lens(320, 240, 318.6, 317.1, 162.3, 117.8, TYPICAL_DISTORTION)
+
+
+def write_views(folder, board: BoardSpec, lens: Lens, n: int, *, seed: int = 0, look: Look = Look()) -> list[View]:
+    """n rendered views as view000.png … in folder (created); returns their poses."""
+    from pathlib import Path
+
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    views = calibration_views(board, lens, n, seed=seed)
+    for i, v in enumerate(views):
+        cv2.imwrite(str(folder / f"view{i:03d}.png"), render_view(board, lens, v, look, seed=seed * 1000 + i))
+    return views
+
+
+def compare(result: dict, lens: Lens) -> dict:
+    """A calibration summary (calibrate_camera.summary) against the lens it was rendered through: the errors the
+    issue's targets are stated in (fx, fy in %, cx, cy in px, the whole model's mapping in px, RMS reprojection)."""
+    from robotd.offline.calibrate_camera import CameraIntrinsics, mapping_error_px
+
+    i = result["intrinsics"]
+    w, h = result["output_size"]
+    est = CameraIntrinsics(w, h, i["fx"], i["fy"], i["cx"], i["cy"], tuple(result["distortion"]))
+    truth = CameraIntrinsics(lens.width, lens.height, lens.fx, lens.fy, lens.cx, lens.cy, lens.distortion)
+    if (w, h) != (lens.width, lens.height):
+        truth = truth.scaled_to(w, h)
+    mapping = mapping_error_px(est, truth)
+    return {
+        "fx_err_pct": 100.0 * (est.fx / truth.fx - 1.0),
+        "fy_err_pct": 100.0 * (est.fy / truth.fy - 1.0),
+        "cx_err_px": est.cx - truth.cx,
+        "cy_err_px": est.cy - truth.cy,
+        "map_max_px": mapping["max_px"],
+        "map_rms_px": mapping["rms_px"],
+        "rms_px": result["rms_px"],
+    }
