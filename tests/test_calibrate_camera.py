@@ -325,3 +325,21 @@ def test_write_refuses_before_the_work_and_leaves_the_file(views_folder: Path, t
     good = _config(tmp_path / "second")
     before = good.read_text()
     assert _cli(few, "--write", good).returncode == EXIT_DATAERR and good.read_text() == before
+
+
+def test_write_refuses_views_that_saw_part_of_the_image_unless_forced(views_folder: Path, tmp_path: Path) -> None:
+    left = tmp_path / "left"
+    left.mkdir()
+    for p in sorted(views_folder.iterdir()):
+        img = cv2.imread(str(p), cv2.IMREAD_GRAYSCALE)
+        img[:, 120:] = 70  # the board only ever seen in the left 3/8 of the image
+        cv2.imwrite(str(left / p.name), img)
+    cfg = _config(tmp_path)
+    before = cfg.read_text()
+    done = _cli(left, "--write", cfg)
+    assert done.returncode == EXIT_DATAERR and cfg.read_text() == before
+    assert json.loads(done.stdout)["coverage"] < 0.5  # the numbers are shown, only not written
+    assert "not written" in done.stderr and "covered" in done.stderr and "warning" in done.stderr
+    forced = _cli(left, "--write", cfg, "--force")
+    assert forced.returncode == 0 and json.loads(forced.stdout)["written_to"] == str(cfg)
+    assert load(cfg).camera.calibration.intrinsics.fx != load(REPO_CONFIG).camera.calibration.intrinsics.fx

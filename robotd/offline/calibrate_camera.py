@@ -531,6 +531,24 @@ CALIBRATION_KEYS = ("camera.calibration.intrinsics.fx", "camera.calibration.intr
                     "camera.calibration.distortion")  # fmt: skip
 
 
+# --write refuses a calibration beyond these (a board misread, a wrong --board size, the views in one corner)
+WRITE_MAX_RMS_PX = 1.0
+WRITE_MIN_COVERAGE = 0.5
+WRITE_MAX_SPREAD_PX = 3.0
+
+
+def doubtful(result: dict) -> list[str]:
+    """Why a calibration should not go into a config unasked; empty if it may."""
+    why = []
+    if result["rms_px"] > WRITE_MAX_RMS_PX:
+        why.append(f"RMS reprojection error {result['rms_px']:.2f} px > {WRITE_MAX_RMS_PX} px")
+    if result["coverage"] < WRITE_MIN_COVERAGE:
+        why.append(f"the corners covered {result['coverage']:.0%} of the image < {WRITE_MIN_COVERAGE:.0%}")
+    if result["model_spread_px"] > WRITE_MAX_SPREAD_PX:
+        why.append(f"fits with and without k3 differ by {result['model_spread_px']:.1f} px > {WRITE_MAX_SPREAD_PX} px")
+    return why
+
+
 def main(args) -> int:
     board = BoardSpec.parse(args.board or DEFAULT_BOARD)
     if args.make_board:
@@ -567,18 +585,20 @@ def main(args) -> int:
                          "change_max_px": round(mapping_error_px(was, now, step=4)["max_px"], 3)}  # fmt: skip
     for w in result["warnings"]:
         print(f"robotd calibrate-camera: warning: {w}", file=sys.stderr)
+    refused = None
     if args.write:
-        bad = out["fit"].rms_px > 1.0 or result["coverage"] < 0.5 or result["model_spread_px"] > 3.0
-        if bad and not args.force:
-            why = (f"RMS {result['rms_px']:.2f} px, coverage {result['coverage']:.0%}, fits differing by "
-                   f"{result['model_spread_px']:.1f} px")  # fmt: skip
-            raise CalibrationError(f"not written to {args.write}: the calibration is doubtful ({why}); take better "
-                                   "views or give --force")  # fmt: skip
-        i = result["intrinsics"]
-        config_edit.set_values(Path(args.write), {
-            "camera.calibration.intrinsics.fx": i["fx"], "camera.calibration.intrinsics.fy": i["fy"],
-            "camera.calibration.intrinsics.cx": i["cx"], "camera.calibration.intrinsics.cy": i["cy"],
-            "camera.calibration.distortion": result["distortion"]})  # fmt: skip
-        result["written_to"] = args.write
-    print(json.dumps(result))
+        doubts = doubtful(result)
+        if doubts and not args.force:
+            refused = CalibrationError(f"not written to {args.write}: {'; '.join(doubts)}; take better views, or "
+                                       "give --force")  # fmt: skip
+        else:
+            i = result["intrinsics"]
+            config_edit.set_values(Path(args.write), {
+                "camera.calibration.intrinsics.fx": i["fx"], "camera.calibration.intrinsics.fy": i["fy"],
+                "camera.calibration.intrinsics.cx": i["cx"], "camera.calibration.intrinsics.cy": i["cy"],
+                "camera.calibration.distortion": result["distortion"]})  # fmt: skip
+            result["written_to"] = args.write
+    print(json.dumps(result))  # the numbers, written or not
+    if refused is not None:
+        raise refused
     return EXIT_OK
