@@ -14,8 +14,10 @@ import yaml
 from robotd.config import load, parse
 from robotd.errors import EXIT_CONFIG, EXIT_NOINPUT, EXIT_OK, EXIT_UNAVAILABLE
 from robotd.loopback import loopback_config
-from robotd.offline import doctor
-from robotd.offline.doctor import FAIL, PASS, SKIP, WARN, Report, Unit
+from robotd.offline import doctor, doctor_devices, doctor_system
+from robotd.offline.doctor_camera import SHARPNESS_MIN, sharpness
+from robotd.offline.doctor_report import FAIL, PASS, SKIP, WARN, Report
+from robotd.offline.doctor_system import Unit
 
 SECONDS = 0.6
 NO_UNIT = Unit(None, user="robotd-doctor-test-nobody")
@@ -147,8 +149,8 @@ def test_zenoh_that_cannot_connect_and_a_socket_directory_that_is_not_there_fail
                      control={"socket": str(tmp_path / "not-there" / "control.sock")})  # fmt: skip
     report = Report(io.StringIO())
     c = load(cfg)
-    doctor.check_zenoh(report, c)
-    doctor.check_control_socket(report, c, NO_UNIT)
+    doctor_system.check_zenoh(report, c)
+    doctor_system.check_control_socket(report, c, NO_UNIT)
     zenoh_check, socket_check = report.checks
     assert zenoh_check.mark == FAIL and "router" in zenoh_check.todo
     assert socket_check.mark == FAIL and "does not exist" in socket_check.detail
@@ -157,17 +159,17 @@ def test_zenoh_that_cannot_connect_and_a_socket_directory_that_is_not_there_fail
 def test_the_units_runtime_directory_is_made_by_systemd():
     report = Report(io.StringIO())
     cfg = parse({"control": {"socket": "/run/robotd/control.sock"}})
-    doctor.check_control_socket(report, cfg, Unit(Path("robotd.service"), runtime_directory="robotd"))
+    doctor_system.check_control_socket(report, cfg, Unit(Path("robotd.service"), runtime_directory="robotd"))
     assert report.checks[0].mark == PASS and "RuntimeDirectory" in report.checks[0].detail
 
 
 def test_groups_follow_the_configured_drivers_and_the_units_user():
     robot = parse({"camera": {"driver": "picamera2"}, "encoder": {"driver": "serial"}, "imu": {"driver": "i2c"}})
-    assert set(doctor.needed_groups(robot)) == {"video", "gpio", "dialout", "i2c"}
+    assert set(doctor_system.needed_groups(robot)) == {"video", "gpio", "dialout", "i2c"}
     sim = parse({"camera": {"driver": "sim"}, "encoder": {"driver": "sim"}, "illuminator": {"mock": True}})
-    assert doctor.needed_groups(sim) == {}
+    assert doctor_system.needed_groups(sim) == {}
     report = Report(io.StringIO())
-    doctor.check_groups(report, robot, NO_UNIT)
+    doctor_system.check_groups(report, robot, NO_UNIT)
     (c,) = report.checks
     assert c.mark == FAIL and "no user" in c.detail and "useradd" in c.todo
 
@@ -200,7 +202,7 @@ class StillImu:
 def test_the_gyro_bias_at_rest_warns_over_three_degrees_a_second(bias_dps, mark):
     report = Report(io.StringIO())
     imu = StillImu(bias_dps)
-    doctor.check_imu(report, parse({"imu": {"driver": "i2c"}}), imu, 0.01, failed=False)
+    doctor_devices.check_imu(report, parse({"imu": {"driver": "i2c"}}), imu, 0.01, failed=False)
     checks = {c.name: c for c in report.checks}
     assert checks["IMU answers WHO_AM_I"].mark == PASS and "MPU-6050 at 0x68" in checks["IMU answers WHO_AM_I"].detail
     assert checks["IMU readings"].mark == PASS
@@ -216,10 +218,10 @@ def test_sharpness_falls_with_defocus_under_the_threshold():
     from robotd.sim.simulate import SimSpec
 
     frame = SimRig(SimSpec("straight-1m", textures=("camera",))).renderer.render(0.5)
-    sharp = doctor.sharpness(frame)
-    blurred = doctor.sharpness(cv2.GaussianBlur(frame, (0, 0), 3.0))
-    assert sharp > doctor.SHARPNESS_MIN > blurred
-    assert doctor.sharpness(frame // 2) == pytest.approx(sharp, rel=0.1)  # detail, not light
+    sharp = sharpness(frame)
+    blurred = sharpness(cv2.GaussianBlur(frame, (0, 0), 3.0))
+    assert sharp > SHARPNESS_MIN > blurred
+    assert sharpness(frame // 2) == pytest.approx(sharp, rel=0.1)  # detail, not light
 
 
 def test_the_simulated_camera_follows_the_led_and_the_daemons_loop_brings_it_into_the_band():
