@@ -26,8 +26,9 @@ import numpy as np
 from robotd.errors import EXIT_DATAERR, EXIT_OK, InputMissing, OutputError, RobotdError, Unavailable, UsageError
 
 # Sized for a camera 0.1–0.3 m above the floor (320×240 sees about 0.2 m × 0.15 m of a board 0.2 m away):
-# 12 mm squares put ~150 corners into a full view, while a marker (9 mm, 6 cells with its border) keeps
-# ≥ 2.5 px a cell out to 0.25 m; 16×12 squares (192 × 144 mm) fill a view at 0.25 m and fit on A4.
+# 12 mm squares put up to 165 corners into a view, while a marker (8 mm, 6 cells with its border) keeps about
+# 2 px a cell at 0.2 m; 16×12 squares (192 × 144 mm) fill a view at 0.25 m and fit on A4. The 2 mm of white
+# around each marker keeps the marker's edges out of the corners' refinement windows (docs/calibration.md).
 DEFAULT_BOARD = "charuco:16x12:12mm:8mm:DICT_4X4_100"
 MIN_VIEWS = 8  # fewer views than this do not pin down 9 intrinsic parameters with their tilts
 MIN_CORNERS = 12  # a view with fewer corners is not used (and its pose is poorly determined)
@@ -129,7 +130,7 @@ class Detector:
         params = cv2.aruco.DetectorParameters()
         # Refine the markers' corners too, so that the chessboard corners interpolated from them start close to
         # their saddle points: on the rendered views the contour method gave 0.13-0.17 px RMS against 0.17-0.19
-        # px for cornerSubPix on the markers and 0.21-0.27 px for none (docs/calibration.md).
+        # px for cornerSubPix on the markers (docs/calibration.md).
         params.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_CONTOUR
         charuco = cv2.aruco.CharucoParameters()
         charuco.tryRefineMarkers = True
