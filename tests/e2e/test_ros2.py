@@ -111,7 +111,8 @@ def json_keys(session, robot_id: str) -> dict[str, Received]:
         if name in got:
             got[name](json.loads(sample.payload.to_bytes()))
 
-    session.declare_subscriber(f"robotd/{robot_id}/**", on)
+    for name in got:  # each key on its own: a robotd/<id>/** subscriber would also ask for the preview
+        session.declare_subscriber(f"robotd/{robot_id}/{name}", on)
     return got
 
 
