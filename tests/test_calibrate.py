@@ -229,3 +229,19 @@ def test_imu_alone_writes_the_gyro_keys_and_the_fusion_starts_from_them(turns_dr
     assert (gyro.bias, gyro.scale) == pytest.approx((r["gyro"]["gyro_bias_rps"], r["gyro"]["gyro_scale"]))
     plain = Fusion(load(REPO_CONFIG).estimator.fusion, gyro=True).gyro
     assert plain is not None and (plain.bias, plain.scale) == (0.0, 1.0)
+
+
+def test_replay_starts_from_the_configured_gyro_calibration_and_goes_on_learning(turns_drive, tmp_path):
+    from robotd import recording
+    from robotd.offline.replay import run_odometry
+
+    bias, scale = _true_gyro(turns_drive)
+    off = bias + math.radians(0.3)  # a bias from another day: the filter starts there and learns today's
+    cfg = tmp_path / "c.yaml"
+    cfg.write_text(f"imu: {{gyro_bias_rps: {off}, gyro_scale: {scale}}}\n")
+    rec = recording.load(turns_drive)
+    fused, odo, steps = run_odometry(rec, fusion_params=load(cfg).estimator.fusion)
+    assert fused and odo.gyro_bias_rps == pytest.approx(off)
+    for _ in steps:
+        pass
+    assert abs(odo.gyro_bias_rps - bias) < 0.2 * abs(off - bias)

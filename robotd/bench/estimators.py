@@ -44,18 +44,29 @@ class Case:
 
     @property
     def key(self) -> str:
-        return f"{self.scenario}_{self.texture}_{self.width}x{self.height}_s{self.seed}"
+        return f"{self.scenario}_{self.texture}_{self.width}x{self.height}_{self.fps:g}fps_s{self.seed}"
+
+    @property
+    def mode(self) -> str:
+        return f"{self.width}x{self.height} @ {self.fps:g} fps"
 
     def spec(self) -> SimSpec:
         base = SimSpec(self.scenario, self.width, self.height, self.fps, (self.texture,), self.seed)
         return base.with_all_effects()
 
 
+# The stock camera stack's rate (the OV5647's 640×480 mode, config.yaml's default), beside a patched kernel's 120.
+STOCK_FPS = 58.92
+
+
 def cases(quick: bool) -> list[Case]:
     if quick:
-        return [Case("straight-1m", "brick", 320, 240, 120.0, 1), Case("circle", "moon", 320, 240, 120.0, 2)]
+        return [Case("straight-1m", "brick", 320, 240, 120.0, 1), Case("circle", "moon", 320, 240, 120.0, 2),
+                Case("circle", "moon", 320, 240, STOCK_FPS, 2)]  # fmt: skip
     qvga_scenarios = ["straight-1m", "straight-3m", "straight-5m", "there-and-back", "circle", "s-curve", "square"]
     out = [Case(s, HELD_OUT[i % len(HELD_OUT)], 320, 240, 120.0, 10 + i) for i, s in enumerate(qvga_scenarios)]
+    # The same drives at the stock rate: the floor moves twice as far a frame.
+    out += [Case(s, HELD_OUT[i % len(HELD_OUT)], 320, 240, STOCK_FPS, 10 + i) for i, s in enumerate(qvga_scenarios)]
     vga_scenarios = ["straight-3m", "circle", "s-curve"]
     out += [Case(s, HELD_OUT[(i + 3) % len(HELD_OUT)], 640, 480, 90.0, 40 + i) for i, s in enumerate(vga_scenarios)]
     return out
@@ -92,7 +103,8 @@ def run(quick: bool, workdir: Path) -> dict:
         for name in ESTIMATORS:
             s = replay(workdir / case.key, workdir / f"{case.key}.{name}.tum", estimator=name, fusion=False)
             rows.append({"case": case.key, "scenario": case.scenario, "texture": case.texture,
-                         "resolution": f"{case.width}x{case.height}", "estimator": name, **s})  # fmt: skip
+                         "resolution": f"{case.width}x{case.height}", "fps": case.fps, "mode": case.mode,
+                         "estimator": name, **s})  # fmt: skip
             print(f"{case.key:42s} {name:9s} {s['ms_per_frame']:7.3f} ms/frame  end {s['end_err_pct']:8.3f} %"
                   f"  yaw {s['yaw_err_deg']:+8.3f}°", file=sys.stderr, flush=True)  # fmt: skip
     # Whole-process comparison: `robotd replay` against a plain script of the paper's method, same recording.
@@ -114,15 +126,19 @@ def run(quick: bool, workdir: Path) -> dict:
 def summarise(result: dict) -> list[dict]:
     out = []
     rows = result["rows"]
-    for res in sorted({r["resolution"] for r in rows}, key=lambda r: int(r.split("x")[0])):
-        base = [r for r in rows if r["resolution"] == res and r["estimator"] == "baseline"]
+    # One line per estimator and camera mode (size and frame rate: 58.92 fps is the stock camera stack's).
+    modes = sorted({(r["resolution"], r.get("fps", 0.0)) for r in rows}, key=lambda m: (int(m[0].split("x")[0]), m[1]))
+    for res, fps in modes:
+        here = [r for r in rows if r["resolution"] == res and r.get("fps", 0.0) == fps]
+        base = [r for r in here if r["estimator"] == "baseline"]
         base_ms = statistics.mean(r["ms_per_frame"] for r in base)
         for name in ESTIMATORS:
-            sel = [r for r in rows if r["resolution"] == res and r["estimator"] == name]
+            sel = [r for r in here if r["estimator"] == name]
             ms = statistics.mean(r["ms_per_frame"] for r in sel)
             errs = [r["end_err_pct"] for r in sel]
             out.append({
                 "resolution": res,
+                "fps": fps,
                 "estimator": name,
                 "drives": len(sel),
                 "ms_per_frame": round(ms, 3),
@@ -139,23 +155,23 @@ def markdown(result: dict) -> str:
         f"Measured {result['date']} on {result['machine']}, one core (cv2.setNumThreads(1)); every effect on;"
         f" textures not tuned on.",
         "",
-        "| resolution | estimator | drives | ms/frame | × faster than baseline | end error % (median) |"
+        "| resolution | fps | estimator | drives | ms/frame | × faster than baseline | end error % (median) |"
         " end error % (worst) | final yaw error ° (worst) |",
-        "|---|---|---|---|---|---|---|---|",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
     for s in summarise(result):
         lines.append(
-            f"| {s['resolution']} | {s['estimator']} | {s['drives']} | {s['ms_per_frame']} |"
+            f"| {s['resolution']} | {s['fps']:g} | {s['estimator']} | {s['drives']} | {s['ms_per_frame']} |"
             f" {s['speedup_vs_baseline']} | {s['end_err_pct_median']} | {s['end_err_pct_max']} |"
             f" {s['yaw_err_deg_max']} |"
         )
-    lines += ["", "| drive | texture | resolution | keyframe end error % | yaw error ° | ksigma end error % |"
+    lines += ["", "| drive | texture | mode | keyframe end error % | yaw error ° | ksigma end error % |"
               " baseline end error % |", "|---|---|---|---|---|---|---|"]  # fmt: skip
     by = {(r["case"], r["estimator"]): r for r in result["rows"]}
     for case in dict.fromkeys(r["case"] for r in result["rows"]):
         k, ks, b = by[(case, "keyframe")], by[(case, "ksigma")], by[(case, "baseline")]
         lines.append(
-            f"| {k['scenario']} ({k['path_m']:.2f} m) | {k['texture']} | {k['resolution']} | {k['end_err_pct']} |"
+            f"| {k['scenario']} ({k['path_m']:.2f} m) | {k['texture']} | {k['mode']} | {k['end_err_pct']} |"
             f" {k['yaw_err_deg']} | {ks['end_err_pct']} | {b['end_err_pct']} |"
         )
     w = result["wall"]

@@ -382,17 +382,17 @@ def calibrate(
     ref = Configured.from_config(against) if against is not None else Configured.from_recording(rec)
     verdict = Verdict()
     result: dict[str, Any] = {"recording": str(rec_path), "against": ref.source}
-    track = None
     if distance_m is not None or use_encoder:
-        mount, track = _mount(rec, distance_m, distance_std_m, use_encoder, params, ref, verdict)
+        mount, _ = _mount(rec, distance_m, distance_std_m, use_encoder, params, ref, verdict)
         result.update(mount)
         if distance_m is not None and rec.encoder is not None:
             result["wheel"] = _wheel(rec, distance_m, distance_std_m, ref, verdict)
     if imu:
-        if track is None:
-            track = _flow_track(rec, rec.camera, params)
-            n, with_flow = len(rec), int(track.valid.sum())
-            result.update(frames=n, frames_with_flow=with_flow)
+        # The flow with the recording's own calibration: the mount's track is scaled by a height that may be
+        # nonsense, and the standstill test measures metres.
+        track = _flow_track(rec, rec.camera, params)
+        result.setdefault("frames", len(rec))
+        result.setdefault("frames_with_flow", int(track.valid.sum()))
         result["gyro"] = _gyro(rec, track, ref, verdict)
     result["check"] = verdict.as_json()
     return result
