@@ -5,6 +5,11 @@ A drive is simulated, `robotd run --replay` plays it in real time with a Zenoh s
 Dropped frames and the daemon's own latency (frame read → pose published) come from its health messages, one
 1 s window each; the poses' lag at the subscriber is timed here.
 
+With ros2=True (`bench --daemon --ros2`) the first drive runs three times: ROS 2 publishing off, on (the bench
+subscribes to every ROS key, so that the daemon serialises and sends them all), and on with a subscriber to the
+camera preview at its highest rate; the rows say what ROS 2 adds to the daemon's latency and CPU and whether the
+preview costs the capture any frame.
+
 Beside the daemon runs a control: a jitter probe, a process of the daemon's scheduling class that sleeps 1 ms
 on CLOCK_MONOTONIC again and again and notes how late each wake-up is. A shared or loaded machine wakes its
 processes late; what the probe suffers in the same seconds is the machine's share of the daemon's latency.
@@ -206,16 +211,34 @@ def _stop(proc: subprocess.Popen) -> None:
             proc.wait()
 
 
-def measure(rec: Path, workdir: Path, loops: int = 1, slow_subscriber_ms: float = 0.0) -> dict:
+def measure(rec: Path, workdir: Path, loops: int = 1, slow_subscriber_ms: float = 0.0, *, ros2: bool = False,
+            preview_hz: float | None = None) -> dict:  # fmt: skip
+    """One real-time run of the daemon on rec. ros2: with ROS 2 publishing on and a subscriber to every ROS key;
+    preview_hz: with a subscriber to the camera preview at that rate (none otherwise)."""
     # The subscribers listen and the daemon connects to them: the link is up before the daemon's first frame.
     ports = [free_port()] + ([free_port()] if slow_subscriber_ms > 0 else [])
     cfg = workdir / "bench.yaml"
+    extra: dict = {"ros2": {"enabled": True}} if ros2 else {}
+    if preview_hz is not None:
+        extra["preview"] = {"hz": preview_hz}
     cfg.write_text(yaml.safe_dump({"robot_id": "bench", "encoder": {"driver": "replay"},
                                    "camera": {"replay_loops": loops}, "zenoh": loopback_config(connect=ports),
-                                   "control": {"socket": None}, "health": {"period_s": WINDOW_S}}))  # fmt: skip
+                                   "control": {"socket": None}, "health": {"period_s": WINDOW_S},
+                                   **extra}))  # fmt: skip
     health: list[Health] = []
     poses_recv, poses_t = [], []  # when each pose reached the subscriber (CLOCK_MONOTONIC) and its capture time
+    odom_recv: list[int] = []  # when each /odom sample did
+    ros_samples = [0]
+    previews = [0]
     done = threading.Event()
+
+    def on_ros(sample) -> None:
+        ros_samples[0] += 1
+        if "/nav_msgs::msg::dds_::Odometry_/" in str(sample.key_expr):
+            odom_recv.append(time.monotonic_ns())
+
+    def on_preview(sample) -> None:
+        previews[0] += 1
 
     def on_sample(sample) -> None:
         if str(sample.key_expr).endswith("/pose"):
@@ -237,7 +260,13 @@ def measure(rec: Path, workdir: Path, loops: int = 1, slow_subscriber_ms: float 
     probe_out = workdir / f"jitter-probe-{os.getpid()}.bin"
     with contextlib.ExitStack() as stack:
         session = stack.enter_context(open_session(loopback_config(listen=ports[0])))
-        session.declare_subscriber("robotd/bench/**", on_sample)
+        # Pose and health by name: a robotd/bench/** subscriber would ask for the camera preview as well.
+        for name in ("pose", "health"):
+            session.declare_subscriber(f"robotd/bench/{name}", on_sample)
+        if ros2:
+            session.declare_subscriber("0/**", on_ros)
+        if preview_hz is not None:
+            session.declare_subscriber("robotd/bench/image", on_preview)
         if slow_subscriber_ms > 0:
             # Its own session, which the daemon connects to as well: its back-pressure is on its own link.
             slow_session = stack.enter_context(open_session(loopback_config(listen=ports[1])))
@@ -269,6 +298,10 @@ def measure(rec: Path, workdir: Path, loops: int = 1, slow_subscriber_ms: float 
                 "error": "the daemon published no pose"}  # fmt: skip
     t1, cpu1, _ = samples[-1]
     rss = [r for _, _, r in samples]
+    ros2_figures = {}
+    if ros2:  # each /odom after its JSON pose, at the subscriber (the i-th of each belong to the same frame)
+        ros2_figures = {"ros2": True, "ros2_samples_received": ros_samples[0], "odom_received": len(odom_recv),
+                        "odom_after_pose_ms": _after(odom_recv, poses_recv)}  # fmt: skip
     return {
         "recording": rec.name,
         "frames_published": len(poses_recv),
@@ -295,7 +328,34 @@ def measure(rec: Path, workdir: Path, loops: int = 1, slow_subscriber_ms: float 
             else {}
         ),
         **(_soak(samples, steady) if loops > 1 else {}),
+        **ros2_figures,
+        **({"preview_hz": preview_hz, "previews_received": previews[0]} if preview_hz is not None else {}),
     }
+
+
+def _after(later_ns: list[int], earlier_ns: list[int]) -> dict:
+    n = min(len(later_ns), len(earlier_ns))
+    if n == 0:
+        return {}
+    ms = (np.asarray(later_ns[:n], dtype=np.int64) - np.asarray(earlier_ns[:n], dtype=np.int64)) / 1e6
+    return {"p50": round(float(np.percentile(ms, 50)), 3), "p99": round(float(np.percentile(ms, 99)), 3)}
+
+
+def ros2_comparison(rows: list[dict]) -> str:
+    """What ROS 2 publishing added to the daemon (its latency's median window p50 and its CPU), and the frames
+    dropped with the preview subscribed, from the rows of main(ros2=True)."""
+    off, on, pv = rows[0], rows[1], rows[2]
+    if any("error" in r for r in (off, on, pv)):
+        return "ros2 comparison: a run failed (see its row)"
+    dp50 = on["latency_ms_p50_median"] - off["latency_ms_p50_median"]
+    dcpu = on["cpu_share_of_one_core"] - off["cpu_share_of_one_core"]
+    return (f"ros2 on vs off: p50 {off['latency_ms_p50_median']:g} → {on['latency_ms_p50_median']:g} ms "
+            f"({dp50:+.3f} ms; target ≤ +0.2), CPU {off['cpu_share_of_one_core']:g} → "
+            f"{on['cpu_share_of_one_core']:g} cores ({dcpu * 100:+.1f} % of a core; target ≤ +5 %), "
+            f"{on['odom_received']} /odom received of {on['frames_published']} poses, /odom after its pose p50 "
+            f"{on['odom_after_pose_ms'].get('p50')} ms; with the preview at {pv['preview_hz']:g} Hz subscribed: "
+            f"{pv['previews_received']} previews, {pv['frames_dropped']} frames dropped "
+            f"(off: {off['frames_dropped']}, on: {on['frames_dropped']})")  # fmt: skip
 
 
 def _soak(samples: list[tuple[float, float, int]], steady: list[Health]) -> dict:
@@ -358,8 +418,14 @@ def table(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
+ROS2_RUNS = (("ros2 off", False, None), ("ros2 on", True, None), ("ros2 on, preview 30 Hz", True, 30.0))
+
+
 def main(workdir: str | None, specs: list[tuple[str, SimSpec]], loops: int = 1,
-         slow_subscriber_ms: float = 0.0) -> list[dict]:  # fmt: skip
+         slow_subscriber_ms: float = 0.0, ros2: bool = False) -> list[dict]:  # fmt: skip
+    """The daemon on each drive; ros2=True: the first drive three times (ROS2_RUNS), compared on stderr."""
+    if ros2:
+        specs = specs[:1]
     with tempfile.TemporaryDirectory(prefix="robotd-bench-daemon-") as tmp:
         root = Path(workdir or tmp)
         root.mkdir(parents=True, exist_ok=True)
@@ -369,9 +435,17 @@ def main(workdir: str | None, specs: list[tuple[str, SimSpec]], loops: int = 1,
             if not (rec / "truth.tum").exists():
                 print(f"simulating {name} ...", file=sys.stderr, flush=True)
                 simulate(rec, spec)
-            print(f"running the daemon on {name} in real time ...", file=sys.stderr, flush=True)
-            out.append(measure(rec, root, loops, slow_subscriber_ms))
-            print(json.dumps(out[-1]), file=sys.stderr, flush=True)
+            runs = ROS2_RUNS if ros2 else ((None, False, None),)
+            for label, with_ros2, preview_hz in runs:
+                print(f"running the daemon on {name} in real time{f' ({label})' if label else ''} ...",
+                      file=sys.stderr, flush=True)  # fmt: skip
+                row = measure(rec, root, loops, slow_subscriber_ms, ros2=with_ros2, preview_hz=preview_hz)
+                if label:
+                    row["recording"] = f"{name} ({label})"
+                out.append(row)
+                print(json.dumps(out[-1]), file=sys.stderr, flush=True)
+        if ros2:
+            print(ros2_comparison(out), file=sys.stderr, flush=True)
         return out
 
 

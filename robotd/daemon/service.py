@@ -72,6 +72,7 @@ class Service:
         self._publisher: Any = None
         self._ros: Ros2Publisher | None = None
         self.preview: Preview | None = None
+        self._after_pose_failed = False
         self._recorder: Recorder | None = None
         self._ring: FrameRing | None = None
         self._stop = asyncio.Event()
@@ -184,10 +185,15 @@ class Service:
             self._ros.publish_imu(samples)
 
     def _after_pose(self, pose: Pose, arrival_ns: int) -> None:
-        if self._ros is not None:
-            self._ros.publish_pose(pose, arrival_ns)
-        if self._imu_out:
-            self._publish_imu()
+        try:
+            if self._ros is not None:
+                self._ros.publish_pose(pose, arrival_ns)
+            if self._imu_out:
+                self._publish_imu()
+        except Exception:  # a bug here must not cost the poses behind this one in the worker's batch
+            if not self._after_pose_failed:
+                self._after_pose_failed = True
+                log.exception("publishing beside the pose failed (logged once)")
 
     async def _imu_loop(self) -> None:
         while True:  # when no pose comes (a camera down) the readings still go out
