@@ -401,3 +401,48 @@ def test_without_picamera2_the_encoder_on_the_robots_wiring_is_still_checked(ben
     assert mark == FAIL and "picamera2 is not installed" in text and code == EXIT_UNAVAILABLE
     assert checks["frame rate"][0] == SKIP
     assert checks["LED opens"][0] == PASS and checks["encoder turns"][0] == PASS
+
+
+def test_a_serial_encoder_and_the_imu_on_its_port_are_watched_together(tmp_path):
+    """The microcontroller's $ACE and $IMU lines on a pty: the IMU's window needs the encoder's thread running."""
+    import os
+    import pwd
+    import threading
+
+    from robotd.hardware.encoder import format_imu_line, format_line
+
+    master, slave = os.openpty()
+    stop = threading.Event()
+
+    def microcontroller() -> None:  # a wheel turned by hand, a gyro at rest with a 0.5 °/s bias on z
+        k = 0
+        while not stop.wait(0.004):
+            os.write(master, format_line(k % 65536, (k // 4) % 128))
+            os.write(master, format_imu_line(k % 65536, (0.0, 0.0, math.radians(0.5)), (0.0, 0.0, 9.81)))
+            k += 1
+
+    threading.Thread(target=microcontroller, daemon=True).start()
+    config = sim_config(tmp_path, encoder={"driver": "serial", "port": os.ttyname(slave)}, imu={"driver": "serial"})
+    import grp
+
+    try:
+        grp.getgrnam("dialout")
+    except KeyError:
+        pytest.skip("this system has no dialout group")
+    # The unit's user (this one) gets dialout for the serial port from the unit's SupplementaryGroups=.
+    unit = Unit(None, user=pwd.getpwuid(os.getuid()).pw_name, groups=("dialout",))
+    out = io.StringIO()
+    try:
+        code = doctor.run(config, SECONDS, out, unit=unit)
+    finally:
+        stop.set()
+        os.close(master)
+        os.close(slave)
+    checks = checks_of(out.getvalue())
+    assert code == EXIT_OK, out.getvalue()
+    assert checks["unit's groups"][0] == PASS and "dialout" in checks["unit's groups"][1]
+    assert checks["IMU answers WHO_AM_I"][0] == SKIP  # the microcontroller reads the chip
+    assert checks["IMU readings"][0] == PASS
+    mark, text = checks["IMU bias at rest"]
+    assert mark == PASS and "z +0.50 °/s" in text
+    assert checks["encoder codes valid"][0] == PASS and checks["encoder turns"][0] == PASS

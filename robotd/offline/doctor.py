@@ -21,7 +21,7 @@ from typing import Any, TextIO
 from robotd.config import Config
 from robotd.errors import EXIT_OK, EXIT_UNAVAILABLE, ConfigError, RecordingError
 from robotd.offline.doctor_camera import CAMERA_CHECKS, camera_todo, check_camera
-from robotd.offline.doctor_devices import check_encoder, check_imu, check_live_devices
+from robotd.offline.doctor_devices import Watch, check_encoder, check_imu, check_live_devices
 from robotd.offline.doctor_report import FAIL, PASS, SKIP, Report, say
 from robotd.offline.doctor_system import Unit, check_control_socket, check_groups, check_zenoh
 
@@ -105,8 +105,10 @@ def run(config: str | Path, seconds: float, out: TextIO, *, unit: Unit | None = 
     else:
         with drivers:
             check_camera(report, cfg, drivers, seconds, "illuminator" in failed)
-            check_imu(report, cfg, drivers.imu, seconds, "imu" in failed)
-            check_encoder(report, cfg, drivers.encoder, seconds, "encoder" in failed)
+            wheel = Watch(drivers.encoder) if drivers.encoder is not None else None
+            feeder = wheel if cfg.imu.driver == "serial" else None  # the IMU's lines come on the encoder's port
+            check_imu(report, cfg, drivers.imu, seconds, "imu" in failed, feeder)
+            check_encoder(report, cfg, wheel, seconds, "encoder" in failed)
     check_zenoh(report, cfg)
     unit = unit if unit is not None else Unit.read()
     check_control_socket(report, cfg, unit)

@@ -17,21 +17,40 @@ BIAS_MIN_SAMPLES = 100
 INVALID_SHARE_MAX = 0.01  # invalid encoder codes tolerated (a contact bouncing between two codes)
 
 
-def _collect(device: Any, seconds: float) -> list[Any]:
-    got: list[Any] = []
-    lock = threading.Lock()
+class Watch:
+    """A device's readings from start() on (once: a driver's thread starts only once), each kept with the time it
+    arrived, so that one window of a device that runs longer (a serial encoder feeding the IMU) can be taken."""
 
-    def keep(sample: Any) -> None:
-        with lock:
-            got.append(sample)
+    def __init__(self, device: Any) -> None:
+        self.device = device
+        self._got: list[tuple[float, Any]] = []
+        self._lock = threading.Lock()
+        self._started = False
 
-    device.start(keep)
-    time.sleep(seconds)
-    with lock:
-        return list(got)
+    def start(self) -> None:
+        if not self._started:
+            self._started = True
+            self.device.start(self._keep)
+
+    def _keep(self, sample: Any) -> None:
+        with self._lock:
+            self._got.append((time.monotonic(), sample))
+
+    def window(self, seconds: float) -> list[Any]:
+        """The readings that arrive over the next `seconds`."""
+        t0 = time.monotonic()
+        self.start()
+        time.sleep(seconds)
+        with self._lock:
+            return [s for t, s in self._got if t >= t0]
+
+    def close(self) -> None:
+        self.device.close()
 
 
-def check_imu(report: Report, cfg: Config, imu: Any, seconds: float, failed: bool) -> None:
+def check_imu(report: Report, cfg: Config, imu: Any, seconds: float, failed: bool,
+              feeder: Watch | None = None) -> None:  # fmt: skip
+    """`feeder`: the serial encoder whose port carries the IMU's lines, started with it."""
     driver = cfg.imu.driver
     names = ("IMU answers WHO_AM_I", "IMU readings", "IMU bias at rest")
     if failed or imu is None:
@@ -49,7 +68,9 @@ def check_imu(report: Report, cfg: Config, imu: Any, seconds: float, failed: boo
     if live:
         report.ask(f"keep the robot still for {seconds:g} s (the gyro's bias at rest)")
     try:
-        samples = _collect(imu, seconds)
+        if feeder is not None:
+            feeder.start()
+        samples = Watch(imu).window(seconds)
         problem = imu.problem
     except Exception as e:
         report.add(names[1], FAIL, say(e))
@@ -80,7 +101,7 @@ def check_imu(report: Report, cfg: Config, imu: Any, seconds: float, failed: boo
         report.add(names[2], PASS, axes)
 
 
-def check_encoder(report: Report, cfg: Config, encoder: Any, seconds: float, failed: bool) -> None:
+def check_encoder(report: Report, cfg: Config, encoder: Watch | None, seconds: float, failed: bool) -> None:
     e = cfg.encoder
     names = ("encoder codes valid", "encoder turns")
     if failed or encoder is None:
@@ -93,8 +114,10 @@ def check_encoder(report: Report, cfg: Config, encoder: Any, seconds: float, fai
     if live:
         report.ask(f"turn the wheel by hand now, for {seconds:g} s")
     try:
-        samples = _collect(encoder, seconds)
-        stats, problem = encoder.stats, encoder.problem
+        stats = encoder.device.stats
+        bad_before = stats.invalid + stats.bad_lines
+        samples = encoder.window(seconds)
+        bad, problem = stats.invalid + stats.bad_lines - bad_before, encoder.device.problem
     except Exception as ex:
         report.add(names[0], FAIL, say(ex))
         report.add(names[1], SKIP, "skipped: no readings")
@@ -103,7 +126,6 @@ def check_encoder(report: Report, cfg: Config, encoder: Any, seconds: float, fai
         encoder.close()
     where = {"gpio": f"the 8 wires on encoder.pins {e.pins}",
              "serial": f"the microcontroller on {e.port}"}.get(e.driver, "the recording")  # fmt: skip
-    bad = stats.invalid + stats.bad_lines
     if not samples:
         report.add(names[0], FAIL, f"no readings in {seconds:g} s" + (f": {problem}" if problem else ""),
                    f"check {where}")  # fmt: skip
@@ -149,14 +171,15 @@ def check_live_devices(report: Report, cfg: Config, seconds: float) -> None:
         except Exception as e:
             report.add("encoder opens", FAIL, say(e))
             encoder_failed = True
+    watch = Watch(encoder) if encoder is not None else None
     try:
         if imu is not None or imu_failed or cfg.imu.driver == "none":
-            check_imu(report, cfg, imu, seconds, imu_failed)
+            check_imu(report, cfg, imu, seconds, imu_failed, feeder=watch if cfg.imu.driver == "serial" else None)
         else:
             for name in ("IMU answers WHO_AM_I", "IMU readings", "IMU bias at rest"):
                 report.add(name, SKIP, f"skipped: imu.driver: {cfg.imu.driver} waits for the camera")
         if encoder is not None or encoder_failed or cfg.encoder.driver == "none":
-            check_encoder(report, cfg, encoder, seconds, encoder_failed)
+            check_encoder(report, cfg, watch, seconds, encoder_failed)
         else:
             for name in ("encoder codes valid", "encoder turns"):
                 report.add(name, SKIP, f"skipped: encoder.driver: {cfg.encoder.driver} waits for the camera")
