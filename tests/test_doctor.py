@@ -446,3 +446,32 @@ def test_a_serial_encoder_and_the_imu_on_its_port_are_watched_together(tmp_path)
     mark, text = checks["IMU bias at rest"]
     assert mark == PASS and "z +0.50 °/s" in text
     assert checks["encoder codes valid"][0] == PASS and checks["encoder turns"][0] == PASS
+
+
+def test_an_i2c_imu_answers_who_am_i_and_its_bias_at_rest_is_measured(tmp_path, monkeypatch):
+    """The I²C driver itself, through build_drivers, on the fake smbus2 bus of tests/test_imu_drivers.py: an
+    MPU-6050 at 0x68 whose gyro reads 131 counts on z at rest (2 °/s at ±500 °/s)."""
+    from robotd.hardware import imu_i2c
+    from tests.test_imu_drivers import FakeChip, FakeI2c
+
+    chip = FakeChip("mpu", 0x68)
+    chip.live = True  # its outputs move by a count, as a measuring chip's do: not frozen
+    chip.set_raw((0, 0, 131), (0, 0, 8192))
+    world = FakeI2c({0x68: chip})
+    monkeypatch.setattr(imu_i2c, "_smbus2", lambda: world.factory)
+    code, checks = run_doctor(sim_config(tmp_path, imu={"driver": "i2c", "bus": 1}))
+    mark, text = checks["IMU answers WHO_AM_I"]
+    assert mark == PASS and text == "MPU-6050 at 0x68 on /dev/i2c-1"
+    assert checks["IMU readings"][0] == PASS
+    mark, text = checks["IMU bias at rest"]
+    assert mark == PASS and "z +2.00 °/s" in text
+    assert checks["unit's groups"][0] == FAIL and "--groups i2c" in checks["unit's groups"][1]  # no robotd user here
+    assert code == EXIT_UNAVAILABLE
+
+
+def test_seconds_must_be_positive(tmp_path, capsys):
+    from robotd.cli import main
+    from robotd.errors import EXIT_USAGE
+
+    assert main(["doctor", "--config", str(sim_config(tmp_path)), "--seconds", "0"]) == EXIT_USAGE
+    assert capsys.readouterr().err.strip() == "robotd doctor: --seconds must be a positive number of seconds, not 0.0"
