@@ -26,15 +26,17 @@ IMU = "sensor_msgs/msg/Imu"
 UNOBSERVED_VARIANCE = 1e6
 # The filter reports no velocity covariance: the twist's diagonal says "not estimated" the same way.
 TWIST_COVARIANCE = np.diag([UNOBSERVED_VARIANCE] * 6).ravel()
-_POSE_AXES = (0, 1, 5)  # x, y and rotation about z in ROS's 6×6 (x, y, z, rot x, rot y, rot z)
+# Where the Pose's row-major 3×3 of (x, y, yaw) goes in ROS's row-major 6×6 of (x, y, z, rot x, rot y, rot z).
+_POSE_AXES = (0, 1, 5)
+_POSE_INDEX = np.array([6 * r + c for r in _POSE_AXES for c in _POSE_AXES])
+_POSE_TEMPLATE = np.diag([0.0, 0.0, UNOBSERVED_VARIANCE, UNOBSERVED_VARIANCE, UNOBSERVED_VARIANCE, 0.0]).ravel()
 
 
 def pose_covariance(cov3: Sequence[float]) -> np.ndarray:
     """The 6×6 row-major pose covariance from the Pose's 3×3 of (x, y, yaw), unobserved axes at a huge variance."""
-    out = np.diag([0.0, 0.0, UNOBSERVED_VARIANCE, UNOBSERVED_VARIANCE, UNOBSERVED_VARIANCE, 0.0])
-    c = np.asarray(cov3, dtype=np.float64).reshape(3, 3)
-    out[np.ix_(_POSE_AXES, _POSE_AXES)] = c
-    return out.ravel()
+    out = _POSE_TEMPLATE.copy()
+    out[_POSE_INDEX] = cov3
+    return out
 
 
 def yaw_quaternion(yaw: float) -> tuple[float, float, float, float]:
