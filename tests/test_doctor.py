@@ -475,3 +475,13 @@ def test_seconds_must_be_positive(tmp_path, capsys):
 
     assert main(["doctor", "--config", str(sim_config(tmp_path)), "--seconds", "0"]) == EXIT_USAGE
     assert capsys.readouterr().err.strip() == "robotd doctor: --seconds must be a positive number of seconds, not 0.0"
+
+
+def test_a_camera_that_stalls_fails_the_frame_rate_and_the_frame_checks_wait(tmp_path):
+    stall = [{"at_s": 0.2, "kind": "stall", "duration_s": 5.0}]  # the camera.faults drill
+    code, checks = run_doctor(sim_config(tmp_path, camera={"faults": stall}))
+    assert code == EXIT_UNAVAILABLE
+    mark, text = checks["frame rate"]
+    assert mark == FAIL and "no frame for 1 s" in text and "ribbon" not in text  # a sim camera: no cable to check
+    assert checks["LED follows its duty"][0] == SKIP and checks["image sharpness"][0] == SKIP
+    assert checks["encoder turns"][0] == PASS  # the drive goes on without the frames

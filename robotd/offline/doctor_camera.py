@@ -148,14 +148,18 @@ def check_camera(report: Report, cfg: Config, drivers: Any, seconds: float, led_
     try:
         led.on()  # lit while the frames flow, as in the daemon
         tap.start()
-        _frame_rate(report, cfg, tap, drivers.nominal_fps, seconds)
-        _led_and_focus(report, cfg, tap, led, led_failed)
+        if _frame_rate(report, cfg, tap, drivers.nominal_fps, seconds):
+            _led_and_focus(report, cfg, tap, led, led_failed)
+        else:
+            for name in CAMERA_CHECKS[2:]:
+                report.add(name, SKIP, "skipped: no frames")
     finally:
         led.off()
         tap.close()
 
 
-def _frame_rate(report: Report, cfg: Config, tap: FrameTap, asked_fps: float, seconds: float) -> None:
+def _frame_rate(report: Report, cfg: Config, tap: FrameTap, asked_fps: float, seconds: float) -> bool:
+    """The rate and the timestamps' order over `seconds` of frames; whether frames still flow."""
     t_ns: list[int] = []
     try:
         first = tap.next(FIRST_FRAME_TIMEOUT_S)
@@ -170,7 +174,7 @@ def _frame_rate(report: Report, cfg: Config, tap: FrameTap, asked_fps: float, se
     except Exception as e:
         report.add("frame rate", FAIL, f"{say(e)} after {len(t_ns)} frames", camera_todo(cfg))
         report.add("frame timestamps increase", SKIP, "skipped: no frames to judge")
-        return
+        return False
     span_s = (t_ns[-1] - t_ns[0]) / 1e9 if len(t_ns) >= 2 else 0.0
     steps = np.diff(np.array(t_ns, dtype=np.int64))
     if span_s <= 0 or np.any(steps <= 0):
@@ -193,6 +197,7 @@ def _frame_rate(report: Report, cfg: Config, tap: FrameTap, asked_fps: float, se
         report.add("frame timestamps increase", FAIL, f"frame {k + 1}'s time is not after frame {k}'s "
                    f"({int(steps[k])} ns)",
                    "the camera's clock is broken: update the OS (libcamera) or report it")  # fmt: skip
+    return not tap.ended
 
 
 def _led_and_focus(report: Report, cfg: Config, tap: FrameTap, led: Any, led_failed: bool) -> None:
@@ -204,15 +209,18 @@ def _led_and_focus(report: Report, cfg: Config, tap: FrameTap, led: Any, led_fai
     elif cfg.illuminator.mock and cfg.camera.driver != "sim":
         skip = "illuminator.mock: true drives no LED"
     last: np.ndarray | None = None
+    if skip is not None:
+        report.add("LED follows its duty", SKIP, f"skipped: {skip}")
+        report.add("LED band reachable", SKIP, f"skipped: {skip}")
     try:
-        if skip is not None:
-            report.add("LED follows its duty", SKIP, f"skipped: {skip}")
-            report.add("LED band reachable", SKIP, f"skipped: {skip}")
-            _, last = _mean_grey(tap, settle=0)
-        else:
-            last = _led_loop(report, cfg, tap, led)
+        last = _mean_grey(tap, settle=0)[1] if skip is not None else _led_loop(report, cfg, tap, led)
     except Exception as e:
-        report.add("LED follows its duty", FAIL, f"the camera stopped: {say(e)}", camera_todo(cfg))
+        report.add("image sharpness" if skip is not None else "LED follows its duty", FAIL,
+                   f"the camera stopped: {say(e)}", camera_todo(cfg))  # fmt: skip
+        if skip is None:
+            report.add("LED band reachable", SKIP, "skipped: no frames")
+            report.add("image sharpness", SKIP, "skipped: no frames")
+        return
     if last is None:
         report.add("image sharpness", SKIP, "skipped: no frame")
     elif float(last.mean()) < TOO_DARK:
@@ -237,11 +245,13 @@ def _led_loop(report: Report, cfg: Config, tap: FrameTap, led: Any) -> np.ndarra
     start_duty = led.duty
     tap.drain()
     in_band, grey = 0, grey_start
+    recent: list[float] = []  # the loop's last frames, to tell one that swings across the band
     for _ in range(LOOP_FRAMES_MAX):
         got = tap.next()
         if got is None:
             break
         last, grey = got[1], float(got[1].mean())
+        recent = [*recent[-9:], grey]
         in_band = in_band + 1 if lo <= grey <= hi else 0
         if in_band >= IN_BAND_FRAMES:
             break
@@ -258,6 +268,11 @@ def _led_loop(report: Report, cfg: Config, tap: FrameTap, led: Any) -> np.ndarra
     if in_band >= IN_BAND_FRAMES:
         report.add("LED band reachable", PASS, f"grey {grey:.1f} in [{lo:g}, {hi:g}] at duty {duty:.2f} "
                    f"(max_duty {i.max_duty:g})")  # fmt: skip
+    elif recent and min(recent) < lo and max(recent) > hi:
+        report.add("LED band reachable", FAIL, f"the loop did not settle: grey swung from {min(recent):.1f} to "
+                   f"{max(recent):.1f} across the band [{lo:g}, {hi:g}] (duty now {duty:.2f})",
+                   "the frames answer the duty too late for the loop's gain: report it with this line; a wider "
+                   "illuminator.band calms it")  # fmt: skip
     elif grey < lo:
         report.add("LED band reachable", FAIL, f"grey {grey:.1f} at duty {duty:.2f} (max_duty {i.max_duty:g}) stays "
                    f"under the band [{lo:g}, {hi:g}]", "raise illuminator.max_duty if the LEDs stay cool, lower "
