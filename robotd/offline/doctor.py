@@ -63,7 +63,9 @@ def build_devices(cfg: Config, report: Report, *, pin_factory: Any = None) -> tu
             return build_drivers(cfg, pin_factory=pin_factory), failed
         except Exception as e:
             device = _device_of(e) or "camera"
-            report.add(names[device], FAIL, say(e), camera_todo(cfg) if device == "camera" else "")
+            # The drivers' sentences say what to do; a replayed camera's names only the path.
+            todo = camera_todo(cfg) if device == "camera" and cfg.camera.driver == "replay" else ""
+            report.add(names[device], FAIL, say(e), todo)
             failed.add(device)
             if device not in STAND_INS:
                 return None, failed
