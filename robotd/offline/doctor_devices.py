@@ -85,7 +85,7 @@ def check_imu(report: Report, cfg: Config, imu: Any, seconds: float, failed: boo
         return
     span_s = (samples[-1].t_ns - samples[0].t_ns) / 1e9
     rate = (len(samples) - 1) / span_s if span_s > 0 else float("nan")
-    report.add(names[1], PASS if problem is None else FAIL, f"{len(samples)} in {seconds:g} s ({rate:.0f}/s)"
+    report.add(names[1], PASS if problem is None else FAIL, f"{len(samples)}, {rate:.0f}/s by their timestamps"
                + (f"; {problem}" if problem else ""), "" if problem is None else "docs/imu.md, faults")  # fmt: skip
     mean_dps = np.degrees(np.mean(np.array([s.gyro for s in samples], dtype=np.float64), axis=0))
     axes = f"x {mean_dps[0]:+.2f}, y {mean_dps[1]:+.2f}, z {mean_dps[2]:+.2f} °/s over {len(samples)} readings"
