@@ -16,6 +16,7 @@ import argparse
 import base64
 import json
 import os
+import re
 import signal
 import struct
 import subprocess
@@ -45,6 +46,7 @@ class FoxgloveClient:
         self.channels: dict[str, dict] = {}
         self.data: dict[str, list[tuple[int, int, bytes]]] = defaultdict(list)
         self.unexpected: list[str] = []
+        self.resubscribed = 0
         self._subs: dict[int, str] = {}
         self._next_sub = 1
         self._classes: dict[str, type] = {}
@@ -84,8 +86,22 @@ class FoxgloveClient:
         elif op == "unadvertise":
             gone = set(msg["channelIds"])
             self.channels = {t: c for t, c in self.channels.items() if c["id"] not in gone}
+        elif op == "status" and (m := re.fullmatch(r"Unknown channel ID: (\d+)", msg.get("message", ""))):
+            self._resubscribe(int(m[1]))
         else:
-            self.unexpected.append(op)
+            self.unexpected.append(json.dumps(msg))
+
+    def _resubscribe(self, channel_id: int) -> None:
+        """foxglove-sdk sends a channel's advertise before it adds the channel to the client's map
+        (ConnectedClient::advertise_channels), so a subscription that comes back at once can be refused as an
+        unknown channel: ask again, as often as that happens, with the refused (thus unused) subscription id."""
+        topic = next((t for t, c in self.channels.items() if c["id"] == channel_id), None)
+        sub_ids = [sid for sid, t in self._subs.items() if t == topic]
+        if topic is None or not sub_ids:
+            self.unexpected.append(f"unknown channel {channel_id}")
+            return
+        self.resubscribed += 1
+        self.ws.send(json.dumps({"op": "subscribe", "subscriptions": [{"id": sub_ids[0], "channelId": channel_id}]}))
 
     def wait_for(self, predicate, timeout_s: float) -> bool:
         """Waits until predicate(self) holds (checked under the reader's lock); whether it did."""
