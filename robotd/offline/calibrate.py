@@ -59,6 +59,9 @@ STILL_MARGIN_S = 0.1  # trimmed off each end of a standstill (the chassis settli
 MIN_STILL_RUN_S = 0.3
 MIN_STANDSTILL_S = 1.0
 MIN_TURN_RAD = 2 * math.pi  # one full turn at least for the scale
+# The flow's heading over full turns is good to this share beyond its own covariance: on the simulator's drives
+# with every effect and the chassis' bounce (--rough) it was 0.01-0.31 % off over two turns.
+FLOW_TURN_REL_SIGMA = 0.002
 
 
 class CalibrationRejected(RobotdError):
@@ -351,9 +354,10 @@ def _gyro(rec: recording.Recording, track: FlowTrack, ref: Configured, verdict: 
     g = np.array([gyro_at[j] - gyro_at[i] for i, j in itertools.pairwise(cut)])
     f = np.array([track.yaw[j] - track.yaw[i] for i, j in itertools.pairwise(cut)])
     resid = g - scale * f
-    # Uncertainty: the scatter of the segments about the one scale, the flow's own heading error over the turns
-    # and the bias' over their time.
-    flow_sd = math.sqrt(max(float(track.yaw_var[b] - track.yaw_var[a]), 0.0))
+    # Uncertainty: the scatter of the segments about the one scale, the flow's heading error over the turns (its
+    # own covariance and the share it is off beyond it) and the bias' over their time.
+    flow_sd = math.hypot(math.sqrt(max(float(track.yaw_var[b] - track.yaw_var[a]), 0.0)),
+                         FLOW_TURN_REL_SIGMA * abs(flow_turn))  # fmt: skip
     scatter = math.sqrt(len(g) * float(resid @ resid) / (len(g) - 1))
     scale_std = math.sqrt(scatter**2 + (scale * flow_sd) ** 2 + (bias_std * (t[b] - t[a])) ** 2) / abs(flow_turn)
     off = scale / ref.gyro_scale - 1.0
