@@ -18,7 +18,7 @@ import cv2
 import numpy as np
 
 from robotd.offline.calibrate_camera import BoardSpec
-from robotd.sim.render import Lens, _distort
+from robotd.sim.render import Lens, _distort, illumination
 
 # Board image resolution for sampling: 0.05 mm a texel, finer than a sub-pixel's footprint at 0.1 m.
 TEXELS_PER_M = 20_000
@@ -44,6 +44,7 @@ class Look:
     white: float = 200.0
     black: float = 30.0
     lens_blur_sigma_px: float = 0.6
+    vignetting: float = 0.5  # 0 … 1: the simulator's corner falloff and LED hot spot (sim/render.py), as --all-effects
     noise_sigma: float = 2.0  # grey levels of read noise; shot noise grows with the level, as in sim/render.py
     supersample: int = 4
 
@@ -123,6 +124,8 @@ def render_view(board: BoardSpec, lens: Lens, view: View, look: Look = Look(), *
     ss = look.supersample
     img = sub.reshape(lens.height, ss, lens.width, ss).mean(axis=(1, 3))  # the pixel integrates its area
     img = look.black + (look.white - look.black) * img
+    if look.vignetting:
+        img = img * illumination(lens, look.vignetting)
     if view.blur_px > 0:
         img = _motion_blur(img, view.blur_px, view.blur_angle_rad)
     if look.lens_blur_sigma_px > 0:
