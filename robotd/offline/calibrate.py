@@ -156,7 +156,7 @@ def _pct(x: float) -> str:
 
 # -- mount ------------------------------------------------------------------------------------------------------
 def _mount(rec: recording.Recording, distance_m: float | None, distance_std_m: float, use_encoder: bool,
-           params: KeyframeParams | None, ref: Configured, verdict: Verdict) -> tuple[dict, FlowTrack]:  # fmt: skip
+           params: KeyframeParams | None, ref: Configured, verdict: Verdict) -> dict:  # fmt: skip
     cam0 = rec.camera
     height, yaw = cam0.mount.height_m, cam0.mount.yaw_rad
     wheel = _encoder_distance_at(rec) if use_encoder else None
@@ -236,7 +236,7 @@ def _mount(rec: recording.Recording, distance_m: float | None, distance_std_m: f
         "segment_scale_spread": None if spread_scale is None or math.isinf(spread_scale) else round(spread_scale, 5),
         "was": {"height_m": cam0.mount.height_m, "mount_yaw_rad": cam0.mount.yaw_rad},
     }
-    return result, track
+    return result
 
 
 # -- wheel ------------------------------------------------------------------------------------------------------
@@ -387,8 +387,7 @@ def calibrate(
     verdict = Verdict()
     result: dict[str, Any] = {"recording": str(rec_path), "against": ref.source}
     if distance_m is not None or use_encoder:
-        mount, _ = _mount(rec, distance_m, distance_std_m, use_encoder, params, ref, verdict)
-        result.update(mount)
+        result.update(_mount(rec, distance_m, distance_std_m, use_encoder, params, ref, verdict))
         if distance_m is not None and rec.encoder is not None:
             result["wheel"] = _wheel(rec, distance_m, distance_std_m, ref, verdict)
     if imu:
