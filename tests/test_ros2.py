@@ -244,8 +244,8 @@ def test_the_bench_compares_ros2_on_against_off():
     from robotd.bench.daemon import _after, ros2_comparison
 
     assert _after([10_000_000, 22_000_000, 31_000_000], [9_000_000, 20_000_000]) == {"p50": 1.5, "p99": 1.99}
-    row = {"latency_ms_p50_median": 1.2, "cpu_share_of_one_core": 0.5, "frames_dropped": 0, "frames_published": 10}
-    on = {**row, "latency_ms_p50_median": 1.35, "cpu_share_of_one_core": 0.53, "odom_received": 10,
+    row = {"latency_ms_p50_median": 1.2, "cpu_share_daemon_process": 0.5, "frames_dropped": 0, "frames_published": 10}
+    on = {**row, "latency_ms_p50_median": 1.35, "cpu_share_daemon_process": 0.53, "odom_received": 10,
           "odom_after_pose_ms": {"p50": 0.2}}  # fmt: skip
     text = ros2_comparison([row, on, {**on, "preview_hz": 30.0, "previews_received": 40, "frames_dropped": 0}])
     assert "(+0.150 ms; target ≤ +0.2)" in text and "(+3.0 % of a core; target ≤ +5 %)" in text

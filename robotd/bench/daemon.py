@@ -282,8 +282,10 @@ def measure(rec: Path, workdir: Path, loops: int = 1, slow_subscriber_ms: float 
             if t_start is None and poses_recv:
                 t_start = time.monotonic()
                 cpu0, _ = _cpu_rss(_tree(proc.pid))
+                parent0, _ = _cpu_rss([proc.pid])
             if t_start is not None:
                 cpu, rss = _cpu_rss(_tree(proc.pid))
+                parent, _ = _cpu_rss([proc.pid])
                 samples.append((time.monotonic(), cpu, rss))
             time.sleep(0.5)
         done.wait(5)
@@ -318,6 +320,8 @@ def measure(rec: Path, workdir: Path, loops: int = 1, slow_subscriber_ms: float 
         # The control: the machine's own wake-up lateness while the poses flowed.
         "jitter_probe": {**jitter_stats(probe_t, probe_late, *span), "sched": sched},
         "cpu_share_of_one_core": round((cpu1 - cpu0) / (t1 - t_start), 3),
+        # the daemon's own process (capture, event loop, Zenoh, ROS 2, preview), without the flow worker
+        "cpu_share_daemon_process": round((parent - parent0) / (t1 - t_start), 3),
         "rss_mb_peak": round(max(rss) / 2**20, 1),
         "rss_mb_first": round(rss[0] / 2**20, 1),
         "rss_mb_last": round(rss[-1] / 2**20, 1),
@@ -348,10 +352,10 @@ def ros2_comparison(rows: list[dict]) -> str:
     if any("error" in r for r in (off, on, pv)):
         return "ros2 comparison: a run failed (see its row)"
     dp50 = on["latency_ms_p50_median"] - off["latency_ms_p50_median"]
-    dcpu = on["cpu_share_of_one_core"] - off["cpu_share_of_one_core"]
+    dcpu = on["cpu_share_daemon_process"] - off["cpu_share_daemon_process"]
     return (f"ros2 on vs off: p50 {off['latency_ms_p50_median']:g} → {on['latency_ms_p50_median']:g} ms "
-            f"({dp50:+.3f} ms; target ≤ +0.2), CPU {off['cpu_share_of_one_core']:g} → "
-            f"{on['cpu_share_of_one_core']:g} cores ({dcpu * 100:+.1f} % of a core; target ≤ +5 %), "
+            f"({dp50:+.3f} ms; target ≤ +0.2), the daemon process's CPU {off['cpu_share_daemon_process']:g} → "
+            f"{on['cpu_share_daemon_process']:g} cores ({dcpu * 100:+.1f} % of a core; target ≤ +5 %), "
             f"{on['odom_received']} /odom received of {on['frames_published']} poses, /odom after its pose p50 "
             f"{on['odom_after_pose_ms'].get('p50')} ms; with the preview at {pv['preview_hz']:g} Hz subscribed: "
             f"{pv['previews_received']} previews, {pv['frames_dropped']} frames dropped "
