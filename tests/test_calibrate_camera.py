@@ -170,14 +170,22 @@ def test_recording_source(views_folder: Path, tmp_path: Path) -> None:
             for f in (frame, frame, frame, blank):
                 w.add_frame(f, t)
                 t += 16_666_667
-    done = _cli(rec_path, "--k3")
+    done = _cli(rec_path)
     assert done.returncode == 0, done.stderr
     result = json.loads(done.stdout)
     assert result["views_searched"] == 4 * N_VIEWS and 3 * 15 <= result["views_with_board"] <= 3 * N_VIEWS
     assert result["views_used"] <= MAX_VIEWS
-    assert result["model"] == "k1 k2 p1 p2 k3"
     err = compare(result, lens)
     assert abs(err["fx_err_pct"]) < 0.5 and abs(err["cy_err_px"]) < 2.0 and err["map_max_px"] < 1.0, err
+
+
+def test_k3_is_fitted_when_asked(views_folder: Path) -> None:
+    views = open_views(views_folder)
+    result = summary(views_folder, BOARD, calibrate(views, BOARD, k3=True), views.size, k3=True)
+    assert result["model"] == "k1 k2 p1 p2 k3" and result["distortion"][4] != 0.0
+    assert result["distortion_std"]["k3"] > 0
+    err = compare(result, true_lens())
+    assert abs(err["fx_err_pct"]) < 0.5 and abs(err["cx_err_px"]) < 2.0 and err["map_rms_px"] < 0.3, err
 
 
 def test_too_few_views_are_refused(views_folder: Path, tmp_path: Path) -> None:
