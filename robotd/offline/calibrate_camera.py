@@ -17,6 +17,7 @@ import json
 import math
 import re
 import sys
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -217,10 +218,9 @@ class Views:
     """The images a calibration may look at: lazily read, so a long recording never sits in memory."""
 
     source: Path
-    kind: str  # "recording" or "images"
     size: tuple[int, int]  # width, height
     names: list[str]
-    _read: object  # index -> grey uint8 image
+    _read: Callable[[int], np.ndarray]  # index -> grey uint8 image
 
     def __len__(self) -> int:
         return len(self.names)
@@ -240,7 +240,7 @@ def open_views(source: Path) -> Views:
 
         rec = recording.load(source, with_truth=False)
         cam = rec.camera
-        return Views(source, "recording", (cam.width, cam.height), [f"frame {i}" for i in range(len(rec))],
+        return Views(source, (cam.width, cam.height), [f"frame {i}" for i in range(len(rec))],
                      lambda i: np.asarray(rec.frames[i]))  # fmt: skip
     files = sorted(p for p in source.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES and p.is_file())
     if not files:
@@ -259,7 +259,7 @@ def open_views(source: Path) -> Views:
     if first is None:
         raise CalibrationError(f"{files[0]}: cannot be read as an image")
     size = (first.shape[1], first.shape[0])
-    return Views(source, "images", size, [p.name for p in files], read)
+    return Views(source, size, [p.name for p in files], read)
 
 
 def find_boards(views: Views, detector: Detector, progress=None) -> tuple[list[Detection], int]:
