@@ -2,8 +2,8 @@
 
 Each pose also feeds the latency window, the counters health reports, every ILLUMINATOR_EVERY-th frame's
 grey level the LED's loop, and the first one tells systemd the daemon is ready. after_publish(pose, arrival_ns),
-when set, runs once the pose is out on robotd/<id>/pose and its latency taken (the ROS 2 topics): what it costs
-delays the poses that follow, not this one.
+when set, runs once the pose is out on robotd/<id>/pose and its latency taken (the service defers the ROS 2
+topics from there until the worker's batch of results is out).
 """
 
 from __future__ import annotations

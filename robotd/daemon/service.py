@@ -185,8 +185,16 @@ class Service:
             self._ros.publish_imu(samples)
 
     def _after_pose(self, pose: Pose, arrival_ns: int) -> None:
+        # After the worker's whole batch of results: a pose waiting behind this one goes out on its JSON key first.
+        assert self.loop is not None
+        self.loop.call_soon(self._publish_beside, pose, arrival_ns)
+
+    def _publish_beside(self, pose: Pose, arrival_ns: int) -> None:
+        """The ROS 2 topics of a pose published on robotd/<id>/pose, and the IMU readings that came meanwhile."""
+        if getattr(self._publisher, "closed", True):
+            return  # came in while the daemon shut down
         try:
-            if self._ros is not None:
+            if self._ros is not None and not self._ros.closed:
                 self._ros.publish_pose(pose, arrival_ns)
             if self._imu_out:
                 self._publish_imu()
