@@ -177,18 +177,34 @@ def cmd_check_config(args: argparse.Namespace) -> int:
 
 
 def cmd_calibrate(args: argparse.Namespace) -> int:
-    from robotd.offline.calibrate import calibrate, check_config_to_write, write_into_config
+    from robotd.offline.calibrate import CalibrationRejected, calibrate, check_config_to_write, write_results
 
-    if (args.distance is None) == (not args.encoder):
-        print("robotd calibrate: give exactly one of --distance M and --encoder", file=sys.stderr)
+    if args.distance is not None and args.encoder:
+        print("robotd calibrate: give at most one of --distance M and --encoder", file=sys.stderr)
         return EXIT_USAGE
-    if args.write:
-        check_config_to_write(Path(args.write))  # before the calibration, not after it
-    result = calibrate(Path(args.recording), distance_m=args.distance, use_encoder=args.encoder)
-    if args.write:
-        write_into_config(Path(args.write), result["height_m"], result["mount_yaw_rad"])
-        result["written_to"] = args.write
+    if args.distance is None and not args.encoder and not args.imu:
+        print("robotd calibrate: give --distance M or --encoder (the mount, the wheel), --imu (the gyro), or both",
+              file=sys.stderr)  # fmt: skip
+        return EXIT_USAGE
+    write = Path(args.write) if args.write else None
+    if write is not None:
+        check_config_to_write(write)  # before the calibration, not after it
+    result = calibrate(Path(args.recording), distance_m=args.distance, distance_std_m=args.distance_std,
+                       use_encoder=args.encoder, imu=args.imu, against=write)  # fmt: skip
+    check = result["check"]
+    refused = None
+    if write is not None:
+        try:
+            result["written"] = write_results(write, result, force=args.force)
+            result["written_to"] = str(write)
+        except CalibrationRejected as e:
+            result["written"], refused = [], e
     print(json.dumps(result))
+    if refused is not None:
+        raise refused
+    if not check["passed"]:
+        print(f"robotd calibrate: the result fails its check: {'; '.join(check['reasons'])}"
+              + (" (written anyway: --force)" if write is not None else ""), file=sys.stderr)  # fmt: skip
     return EXIT_OK
 
 
@@ -344,20 +360,36 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("config", metavar="FILE")
     c.set_defaults(func=cmd_check_config)
 
-    k = sub.add_parser("calibrate", help="camera height and mount yaw from a straight drive")
-    k.add_argument("recording", metavar="REC", help="a recording of a straight drive")
-    k.add_argument("--distance", type=float, metavar="M", help="the drive's true length in metres")
-    k.add_argument("--encoder", action="store_true", help="take the length from the wheel encoder")
-    k.add_argument("--write", metavar="CONFIG", help="write height and mount yaw into this config, keeping comments")
+    k = sub.add_parser("calibrate", help="camera height and mount yaw, the wheel's diameter (a straight drive), "
+                       "the gyro's bias and scale (standstills and turns)")  # fmt: skip
+    k.add_argument("recording", metavar="REC", help="a recording of a straight drive (or, for --imu, of turns)")
+    k.add_argument("--distance", type=float, metavar="M", help="the drive's true length in metres: the mount, "
+                   "and the wheel's diameter when the recording has encoder.csv")  # fmt: skip
+    k.add_argument("--distance-std", type=float, default=0.002, metavar="M",
+                   help="how accurately --distance is known (default 0.002 m)")  # fmt: skip
+    k.add_argument("--encoder", action="store_true", help="take the length from the wheel encoder (the mount only)")
+    k.add_argument("--imu", action="store_true", help="the gyro's bias from standstills and scale from turns "
+                   "against the flow (the recording's imu.csv)")  # fmt: skip
+    k.add_argument("--write", metavar="CONFIG", help="write the results into this config, keeping comments; "
+                   "refused (exit 65) if they fail their check")  # fmt: skip
+    k.add_argument("--force", action="store_true", help="with --write: write results that fail their check")
     k.set_defaults(func=cmd_calibrate)
 
     cc = sub.add_parser("calibrate-camera", help="camera intrinsics and distortion from views of a ChArUco board")
     cc.add_argument("source", metavar="SOURCE", nargs="?",
                     help="a robotd recording of the board moved under the camera, or a folder of images")  # fmt: skip
-    cc.add_argument("--board", metavar="SPEC", help="the board (default: the one --make-board draws)")
+    cc.add_argument("--board", metavar="SPEC", help="the board as charuco:COLSxROWS:SQUARE:MARKER:DICT[:legacy] "
+                    "(default: charuco:16x12:12mm:8mm:DICT_4X4_100, the one --make-board draws)")  # fmt: skip
     cc.add_argument("--write", metavar="CONFIG", help="put the result into this config's camera.calibration, "
-                    "keeping its comments")  # fmt: skip
-    cc.add_argument("--make-board", metavar="OUT.png|OUT.pdf", help="write a printable board and exit")
+                    "keeping its comments; at its camera.width × height")  # fmt: skip
+    cc.add_argument("--config", metavar="CONFIG", help="without --write: report at this config's output size "
+                    "and against its calibration")  # fmt: skip
+    cc.add_argument("--size", metavar="WxH", help="the daemon's output size to report at (default: the config's, "
+                    "else the views' own); intrinsics are scaled, same aspect ratio only")  # fmt: skip
+    cc.add_argument("--k3", action="store_true", help="fit the sixth-order radial term k3 too (default: k1 k2 p1 "
+                    "p2, which extrapolate more safely into image corners the board did not reach)")  # fmt: skip
+    cc.add_argument("--force", action="store_true", help="--write even a doubtful calibration")
+    cc.add_argument("--make-board", metavar="OUT.png|OUT.pdf", help="write a printable board (A4, 600 dpi) and exit")
     cc.set_defaults(func=cmd_calibrate_camera)
 
     rc = sub.add_parser("record", help="on the robot: have the running daemon record camera, encoder and IMU into OUT")
