@@ -221,22 +221,23 @@ def test_calibrate_write_to_a_missing_config_is_66_before_the_calibration(tmp_pa
     assert code == EXIT_NOINPUT and "c.yaml" in one_line(err, "calibrate") and "no-rec" not in err
 
 
-def test_calibrate_write_to_a_config_without_the_mount_keys_is_78_before_the_calibration(tmp_path):
-    cfg = _config(tmp_path, {"robot_id": "r"})
+def test_calibrate_write_to_an_invalid_config_is_78_before_the_calibration(tmp_path):
+    cfg = _config(tmp_path, {"camera": {"fps": -1}})
     code, _, err = run_cli(["calibrate", str(tmp_path / "no-rec"), "--distance", "1", "--write", str(cfg)])
-    assert code == EXIT_CONFIG and "no camera section" in one_line(err, "calibrate")
+    assert code == EXIT_CONFIG and "camera.fps" in one_line(err, "calibrate") and "no-rec" not in err
 
 
 def test_calibrate_write_checks_keep_the_file_as_it_was(tmp_path):
-    from robotd.offline.calibrate import check_config_to_write, write_into_config
+    from robotd.offline.calibrate import check_config_to_write, write_results
 
     cfg = tmp_path / "c.yaml"
     text = "# mine\ncamera:\n  calibration:\n    mount: {height_m: 0.2, yaw_rad: 0.0}  # measured\n"
     cfg.write_text(text)
     check_config_to_write(cfg)
     assert cfg.read_text() == text
-    write_into_config(cfg, 0.21, 0.03)
-    assert cfg.read_text() == text.replace("0.2,", "0.21000,").replace("0.0}", "0.03000}")
+    passed = {"passed": True, "reasons": []}
+    write_results(cfg, {"height_m": 0.21, "mount_yaw_rad": 0.03, "check": passed})
+    assert cfg.read_text() == text.replace("0.2,", "0.21,").replace("0.0}", "0.03}")
 
 
 # ---------------------------------------------------------------------------------------------------------------
