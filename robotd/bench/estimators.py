@@ -268,7 +268,7 @@ def main(args: argparse.Namespace) -> int:
         from robotd.bench import daemon as bench_daemon
 
         specs = bench_daemon.DEFAULT_SPECS[:1] if args.slow_subscriber else bench_daemon.DEFAULT_SPECS
-        rows = bench_daemon.main(args.workdir, specs, slow_subscriber_ms=args.slow_subscriber or 0.0)
+        rows = bench_daemon.main(args.workdir, specs, slow_subscriber_ms=args.slow_subscriber or 0.0, ros2=args.ros2)
         _print_daemon_rows(bench_daemon, rows, args.markdown)
         return 0
     if args.table4:
