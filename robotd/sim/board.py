@@ -18,7 +18,7 @@ import cv2
 import numpy as np
 
 from robotd.offline.calibrate_camera import BoardSpec
-from robotd.sim.render import Lens, _distort, illumination
+from robotd.sim.render import Lens, illumination, undistort_points
 
 # Board image resolution for sampling: 0.05 mm a texel, finer than a sub-pixel's footprint at 0.1 m.
 TEXELS_PER_M = 20_000
@@ -50,28 +50,9 @@ class Look:
 
 
 def _undistort(lens: Lens, u: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Ideal normalised coordinates of distorted pixel positions (u, v), by Newton's method."""
-    xd = (u - lens.cx) / lens.fx
-    yd = (v - lens.cy) / lens.fy
-    x, y = xd.copy(), yd.copy()
-    if not any(lens.distortion):
-        return x, y
-    eps = 1e-7
-    for _ in range(40):
-        fx, fy = _distort(x, y, lens.distortion)
-        ex, ey = fx - xd, fy - yd
-        ax, ay = _distort(x + eps, y, lens.distortion)
-        bx, by = _distort(x, y + eps, lens.distortion)
-        j11, j21 = (ax - fx) / eps, (ay - fy) / eps
-        j12, j22 = (bx - fx) / eps, (by - fy) / eps
-        det = j11 * j22 - j12 * j21
-        x -= (j22 * ex - j12 * ey) / det
-        y -= (-j21 * ex + j11 * ey) / det
-    fx, fy = _distort(x, y, lens.distortion)
-    worst = max(np.abs(fx - xd).max() * lens.fx, np.abs(fy - yd).max() * lens.fy)
-    if worst > 1e-6:
-        raise ValueError(f"lens distortion cannot be inverted across the sensor (residual {worst:.3g} px)")
-    return x, y
+    """Ideal normalised coordinates of distorted pixel positions (u, v), converged far below the corners'
+    sub-pixel accuracy that the calibration is judged by."""
+    return undistort_points(lens, u, v, tol_px=1e-6)
 
 
 @lru_cache(maxsize=4)

@@ -59,16 +59,17 @@ def _distort(xn: np.ndarray, yn: np.ndarray, d: tuple[float, ...]) -> tuple[np.n
     return xd, yd
 
 
-def undistort_grid(lens: Lens) -> tuple[np.ndarray, np.ndarray]:
-    """Ideal normalised coordinates of every sensor pixel centre, by Newton's method on the distortion model."""
-    v, u = np.mgrid[0 : lens.height, 0 : lens.width].astype(np.float64)
+def undistort_points(lens: Lens, u: np.ndarray, v: np.ndarray, *,
+                     tol_px: float = 1e-3) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+    """Ideal normalised coordinates of distorted pixel positions (u, v), by Newton's method on the distortion
+    model; ValueError if it does not converge to within tol_px everywhere."""
     xd = (u - lens.cx) / lens.fx
     yd = (v - lens.cy) / lens.fy
     x, y = xd.copy(), yd.copy()
     if not any(lens.distortion):
         return x, y
-    eps = 1e-6
-    for _ in range(30):
+    eps = 1e-7
+    for _ in range(40):
         fx, fy = _distort(x, y, lens.distortion)
         ex, ey = fx - xd, fy - yd
         # Numerical 2×2 Jacobian of the distortion map.
@@ -81,9 +82,15 @@ def undistort_grid(lens: Lens) -> tuple[np.ndarray, np.ndarray]:
         y -= (-j21 * ex + j11 * ey) / det
     fx, fy = _distort(x, y, lens.distortion)
     worst = max(np.abs(fx - xd).max() * lens.fx, np.abs(fy - yd).max() * lens.fy)
-    if worst > 1e-3:
+    if worst > tol_px:
         raise ValueError(f"lens distortion cannot be inverted across the sensor (residual {worst:.3g} px)")
     return x, y
+
+
+def undistort_grid(lens: Lens) -> tuple[np.ndarray, np.ndarray]:
+    """Ideal normalised coordinates of every sensor pixel centre."""
+    v, u = np.mgrid[0 : lens.height, 0 : lens.width].astype(np.float64)
+    return undistort_points(lens, u, v)
 
 
 def camera_axes(p: Placement) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
