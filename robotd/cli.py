@@ -182,6 +182,10 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     if args.distance is not None and args.encoder:
         print("robotd calibrate: give at most one of --distance M and --encoder", file=sys.stderr)
         return EXIT_USAGE
+    if args.distance is not None and not args.distance > 0:
+        print(f"robotd calibrate: --distance must be the drive's length in metres, not {args.distance}",
+              file=sys.stderr)  # fmt: skip
+        return EXIT_USAGE
     if args.distance is None and not args.encoder and not args.imu:
         print("robotd calibrate: give --distance M or --encoder (the mount, the wheel), --imu (the gyro), or both",
               file=sys.stderr)  # fmt: skip
@@ -204,7 +208,7 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
         raise refused
     if not check["passed"]:
         print(f"robotd calibrate: the result fails its check: {'; '.join(check['reasons'])}"
-              + (" (written anyway: --force)" if write is not None else ""), file=sys.stderr)  # fmt: skip
+              + (" (written anyway: --force)" if result.get("written") else ""), file=sys.stderr)  # fmt: skip
     return EXIT_OK
 
 

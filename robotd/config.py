@@ -91,8 +91,9 @@ class CameraSection(_Strict):
     # line (robotd/hardware/camera.py), and health judges the frame rate against what was asked.
     fps: float = Field(58.92, gt=0, le=240)
     # The sensor mode to scale from (the OV5647's: 640×480 at 58.92 fps, 1296×972 at 43–46, 1920×1080 at
-    # 31–33, 2592×1944 at 15.6, as libcamera's versions report them); null: libcamera picks one for the output.
-    sensor_size: tuple[int, int] | None = (640, 480)
+    # 31–33, 2592×1944 at 15.6, as libcamera's versions report them); null: libcamera picks one for the output
+    # (and the rate is clamped to the fastest mode's). The shipped config.yaml names 640×480.
+    sensor_size: tuple[int, int] | None = None
     exposure_us: int = Field(2000, ge=10, le=1_000_000)
     analogue_gain: float = Field(2.0, ge=1.0, le=16.0)
     recording: str | None = Field(None, description="for the replay driver")
@@ -175,6 +176,11 @@ class ControlSection(_Strict):
     socket: str | None = "/run/robotd/control.sock"
 
 
+# A ROS 2 topic name as rcl accepts it: absolute or relative, tokens of letters, digits and underscores not
+# starting with a digit, no empty token (`a//b` and `odom/` are not names, and zenoh refuses their keys).
+ROS_NAME = r"^/?[A-Za-z][A-Za-z0-9_]*(/[A-Za-z][A-Za-z0-9_]*)*$"
+
+
 class Ros2Frames(_Strict):
     odom: str = "odom"
     base_link: str = "base_link"
@@ -191,9 +197,9 @@ class Ros2Section(_Strict):
     node_name: str = Field("robotd", pattern=r"^[A-Za-z][A-Za-z0-9_]*$")
     # jazzy: RIHS01 type hashes in the keys (Jazzy and later); humble: TypeHashNotSupported
     distro: Literal["jazzy", "humble"] = "jazzy"
-    odom_topic: str = Field("/odom", pattern=r"^/?[A-Za-z][A-Za-z0-9_/]*$")
-    tf_topic: str = Field("/tf", pattern=r"^/?[A-Za-z][A-Za-z0-9_/]*$")
-    imu_topic: str = Field("/imu", pattern=r"^/?[A-Za-z][A-Za-z0-9_/]*$")
+    odom_topic: str = Field("/odom", pattern=ROS_NAME)
+    tf_topic: str = Field("/tf", pattern=ROS_NAME)
+    imu_topic: str = Field("/imu", pattern=ROS_NAME)
     frames: Ros2Frames = Ros2Frames()
 
 
@@ -236,6 +242,12 @@ class Config(_Strict):
                   else {k: getattr(imu, k) for k in GYRO_CALIBRATION_KEYS} if isinstance(imu, ImuSection)
                   else {})  # fmt: skip
         if not values:
+            return data
+        # Anything but a mapping (or a section already built) is left for the field validation to refuse, with
+        # the key named: `estimator: ksigma` must be an error, not the defaults.
+        if "estimator" in data and not isinstance(est, (dict, EstimatorSection)):
+            return data
+        if isinstance(est, dict) and "fusion" in est and not isinstance(fusion, (dict, FusionParams)):
             return data
         if isinstance(est, EstimatorSection):
             est = est.model_dump()

@@ -92,8 +92,35 @@ class ImageInfo(_Message):
     led_duty: float = Field(ge=0.0, le=1.0, description="the illuminator's PWM duty when it was taken")
 
 
+class CameraMount(_Message):
+    """Where the camera sits on the base (REP-103), as config camera.calibration.mount."""
+
+    x_m: float
+    y_m: float
+    height_m: float
+    pitch_rad: float
+    yaw_rad: float
+
+
+class ImuMount(_Message):
+    """The IMU's axes in the base frame (ZYX Euler angles), as config imu.mount."""
+
+    roll_rad: float
+    pitch_rad: float
+    yaw_rad: float
+
+
+class Mounts(_Message):
+    """The mounts the daemon works with — a replay's or a simulated drive's own calibration, not always the
+    config file's: what base_link → camera (and → imu) are."""
+
+    camera: CameraMount
+    imu: ImuMount | None = Field(None, description="null without an IMU")
+
+
 class Status(_Message):
     robot_id: str
     version: str
     health: Health | None
     config: dict[str, Any]
+    mounts: Mounts | None = Field(None, description="null from daemons older than the field")

@@ -333,6 +333,9 @@ def test_write_refuses_before_the_work_and_leaves_the_file(views_folder: Path, t
     good = _config(tmp_path / "second")
     before = good.read_text()
     assert _cli(few, "--write", good).returncode == EXIT_DATAERR and good.read_text() == before
+    # --write writes at the config's own size: another --size would write intrinsics for another image
+    done = _cli(views_folder, "--write", good, "--size", "640x480")
+    assert done.returncode == EXIT_USAGE and "320x240" in done.stderr and good.read_text() == before
 
 
 def test_write_refuses_views_that_saw_part_of_the_image_unless_forced(views_folder: Path, tmp_path: Path) -> None:

@@ -91,8 +91,10 @@ def test_an_imu_driver_needs_the_drivers_it_shares_a_clock_or_a_port_with(imu, e
 
 def test_the_camera_defaults_are_what_the_stock_ov5647_driver_delivers():
     # The 640×480 sensor mode at its maximum: picamera2 reports 58.92 fps for it with the stock kernel.
-    for camera in (parse({}).camera, load(REPO / "config.yaml").camera):
-        assert camera.fps == 58.92 and tuple(camera.sensor_size) == (640, 480)
+    assert parse({}).camera.fps == load(REPO / "config.yaml").camera.fps == 58.92
+    assert tuple(load(REPO / "config.yaml").camera.sensor_size) == (640, 480)  # the shipped config names the mode
+    # ...but a config that does not leaves it to libcamera: an output larger than 640×480 must not be upscaled
+    assert parse({}).camera.sensor_size is None
 
 
 def test_the_gyro_calibration_is_the_fusions_starting_point_and_has_one_home():
@@ -106,3 +108,24 @@ def test_the_gyro_calibration_is_the_fusions_starting_point_and_has_one_home():
         parse({"estimator": {"fusion": {"gyro_scale": 1.02}}})
     with pytest.raises(ConfigError, match=r"'imu\.gyro_scale'"):
         parse({"imu": {"gyro_scale": 3.0}})
+
+
+ROS_TOPICS = [("/odom", True), ("odom", True), ("/robot1/odom", True), ("a//b", False), ("odom/", False),
+              ("/odom/", False), ("1odom", False), ("", False)]  # fmt: skip
+
+
+@pytest.mark.parametrize(("topic", "ok"), ROS_TOPICS)
+def test_ros2_topics_are_names_rcl_accepts(topic, ok):
+    # zenoh refuses a key with an empty chunk at start, so `a//b` would stop the daemon instead of exiting 78
+    if ok:
+        parse({"ros2": {"odom_topic": topic, "tf_topic": topic, "imu_topic": topic}})
+    else:
+        with pytest.raises(ConfigError, match=r"ros2\.odom_topic"):
+            parse({"ros2": {"odom_topic": topic}})
+
+
+@pytest.mark.parametrize("estimator", ["ksigma", None, [1], {"fusion": 3}])
+def test_a_broken_estimator_section_is_refused_beside_a_gyro_calibration(estimator):
+    # imu.gyro_* are copied into estimator.fusion before validation: that must not paper over a bad section
+    with pytest.raises(ConfigError, match="estimator"):
+        parse({"imu": {"gyro_scale": 1.0}, "estimator": estimator})

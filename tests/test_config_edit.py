@@ -96,3 +96,13 @@ def test_any_positive_float_reads_back_as_written_to_seven_digits(v, flow):
     out = updated_text(text, {"camera.calibration.mount.height_m": v})
     got = yaml.safe_load(out)["camera"]["calibration"]["mount"]["height_m"]
     assert got == pytest.approx(v, rel=1e-6)
+
+
+def test_block_sequences_empty_values_and_trailing_comments():
+    text = ("camera:\n  calibration:\n    distortion:\n      - 0.1\n      - 0.0\n      - 0.0\n      - 0.0\n"
+            "    # the readout, measured\n    readout_s: 0.0\nimu:\n  gyro_scale:\n")  # fmt: skip
+    out = updated_text(text, {"camera.calibration.distortion": [0.2, 0.1, 0.0, 0.0, 0.0], "imu.gyro_scale": 1.01})
+    assert "    # the readout, measured\n    readout_s: 0.0\n" in out  # the comment after the list stays, on its line
+    doc = yaml.safe_load(out)
+    assert doc["camera"]["calibration"]["distortion"] == [0.2, 0.1, 0.0, 0.0, 0.0]
+    assert doc["imu"]["gyro_scale"] == 1.01

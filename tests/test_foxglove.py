@@ -27,7 +27,7 @@ from robotd.laptop.foxglove import Bridge, PathTrace, WallClock, _robot_topics, 
 from robotd.laptop.listen import open_session, zenoh_config
 from robotd.loopback import free_port, loopback_config
 from robotd.loopback import open_session as open_loopback
-from robotd.messages import Health, ImageInfo, Imu, Pose, Status, key
+from robotd.messages import CameraMount, Health, ImageInfo, Imu, ImuMount, Mounts, Pose, Status, key
 
 ROBOTD = [sys.executable, "-m", "robotd.cli"]
 TOPICS = ["pose", "tf", "path", "robotd/pose", "health", "imu", "camera/image", "camera/info"]
@@ -251,6 +251,19 @@ def test_mounts_come_from_the_daemons_effective_configuration():
     assert _rotation(*q) == pytest.approx(want, abs=1e-9)
     with pytest.raises(KeyError):  # a configuration without them: the bridge then shows none
         mounts_from_status(Status(robot_id="x", version="v", health=None, config={"robot_id": "x"}))
+
+
+def test_the_mounts_the_daemon_works_with_win_over_its_configuration():
+    # A replay is processed with the recording's calibration, which its /tf carries: so must Foxglove's.
+    cfg = Config(robot_id="x").model_dump(mode="json")
+    worked = Mounts(camera=CameraMount(x_m=0.05, y_m=0.01, height_m=0.333, pitch_rad=0.2, yaw_rad=0.0),
+                    imu=ImuMount(roll_rad=0.0, pitch_rad=0.0, yaw_rad=1.0))  # fmt: skip
+    (cam, xyz, q), (imu, imu_xyz, imu_q) = mounts_from_status(
+        Status(robot_id="x", version="v", health=None, config=cfg, mounts=worked)
+    )
+    assert (cam, imu) == ("camera", "imu") and xyz == (0.05, 0.01, 0.333) and imu_xyz == (0.0, 0.0, 0.0)
+    assert _rotation(*q) == pytest.approx(mount_rotation(Mount(0.05, 0.01, 0.333, 0.2, 0.0)), abs=1e-9)
+    assert _rotation(*imu_q)[:2, :2] == pytest.approx([[0.5403, -0.8415], [0.8415, 0.5403]], abs=1e-4)  # 1 rad yaw
 
 
 def test_the_path_stays_bounded_and_spans_the_whole_drive():

@@ -22,7 +22,7 @@ from robotd import __version__
 from robotd.hardware.encoder import Encoder
 from robotd.hardware.illuminator import Illuminator
 from robotd.hardware.imu import Imu
-from robotd.messages import Health, Status
+from robotd.messages import Health, Mounts, Status
 
 Problem = tuple[str, str]  # (health state, reason)
 ProblemSource = Callable[[], Problem | None]
@@ -84,14 +84,16 @@ class HealthReporter:
     """Builds Health from the counters and the parts' problems; publish() sends it and refreshes the Status."""
 
     def __init__(self, *, robot_id: str, config: dict[str, Any], counters: Counters, window: LatencyWindow,
-                 nominal_fps: float, illuminator: Illuminator, encoder: Encoder | None,
+                 nominal_fps: float | Callable[[], float], illuminator: Illuminator, encoder: Encoder | None,
                  imu: Imu | None = None, problems: Sequence[ProblemSource] = (),
-                 finished: Callable[[], bool] = lambda: False) -> None:  # fmt: skip
+                 finished: Callable[[], bool] = lambda: False, mounts: Mounts | None = None) -> None:  # fmt: skip
         self.robot_id = robot_id
         self._config = config  # the effective configuration, as the status query shows it
+        self._mounts = mounts
         self.counters = counters
         self.window = window
-        self.nominal_fps = nominal_fps
+        # A callable is asked at every judgement: the rate a camera asks may be learnt only once it opens.
+        self._nominal_fps = nominal_fps if callable(nominal_fps) else (lambda: nominal_fps)
         self._illuminator = illuminator
         self._encoder = encoder
         self._imu = imu
@@ -99,6 +101,10 @@ class HealthReporter:
         self._finished = finished  # a replay that has ended is not "degraded" for its lack of frames
         self.sink: HealthSink | None = None
         self.last: Health | None = None
+
+    @property
+    def nominal_fps(self) -> float:
+        return self._nominal_fps()
 
     def health(self, state: str | None = None) -> Health:
         now = time.monotonic_ns()
@@ -112,9 +118,9 @@ class HealthReporter:
             problem = next((p for p in (source() for source in self._problems) if p is not None), None)
             if problem is not None:
                 state, reason = problem
-            elif fps < 0.5 * self.nominal_fps and not self._finished():
+            elif fps < 0.5 * (nominal := self.nominal_fps) and not self._finished():
                 state, reason = "degraded", (f"{fps:.0f} frames a second, under half of the "
-                                             f"{self.nominal_fps:.1f} asked of the camera")  # fmt: skip
+                                             f"{nominal:.1f} asked of the camera")  # fmt: skip
         enc = self._encoder.stats if self._encoder is not None else None
         if state == "ok" and self._encoder is not None and self._encoder.problem is not None:
             state, reason = "degraded", f"encoder: {self._encoder.problem}"
@@ -160,5 +166,6 @@ class HealthReporter:
 
     def set_status(self, health: Health | None) -> None:
         if self.sink is not None:
-            status = Status(robot_id=self.robot_id, version=__version__, health=health, config=self._config)
+            status = Status(robot_id=self.robot_id, version=__version__, health=health, config=self._config,
+                            mounts=self._mounts)  # fmt: skip
             self.sink.set_status(status.model_dump_json())

@@ -87,9 +87,15 @@ class Preview:
         return True
 
     async def run(self) -> None:
+        failed = False
         while True:
             await asyncio.sleep(self.period_s)
-            await self.tick()
+            try:
+                await self.tick()
+            except Exception:  # one bad frame or put must not end the previews for the rest of the run
+                if not failed:
+                    failed = True
+                    log.exception("preview failed (logged once; previews go on)")
 
     def close(self) -> None:
         """Waits for a JPEG being made (the ring must outlive it); idempotent."""

@@ -39,7 +39,7 @@ from robotd.daemon.worker import MAX_PENDING, NO_SAMPLES, WorkerProcess, WorkerS
 from robotd.estimator.imu import ImuSample
 from robotd.estimator.wheel import WheelOdometer
 from robotd.hardware.encoder import EncoderSample
-from robotd.messages import Imu, Pose
+from robotd.messages import CameraMount, Imu, ImuMount, Mounts, Pose
 from robotd.recording import Recording
 
 log = logging.getLogger(__name__)
@@ -49,6 +49,21 @@ IMU_PUBLISH_S = 0.05  # the loop publishes the IMU's readings at least this ofte
 IMU_WAITING = 1024  # readings kept for the loop to publish (5 s at 200 Hz); beyond, the oldest go
 
 OpenPublisher = Callable[..., Any]  # (robot_id, zenoh section, config=...) -> a Publisher-like context manager
+
+
+def _asked_fps(d: Drivers) -> Callable[[], float]:
+    """The rate asked of the camera, as health judges the frames: picamera2's after its clamp, which it may learn
+    only when it opens (the probe at start could not open it), anything else's nominal rate."""
+    return lambda: getattr(d.camera, "asked_fps", None) or d.nominal_fps
+
+
+def _mounts(d: Drivers) -> Mounts:
+    """The mounts the daemon works with, for the status query (the Foxglove bridge's base_link → camera, imu)."""
+    m, imu = d.camera_model.mount, d.imu_info
+    camera = CameraMount(x_m=m.x_m, y_m=m.y_m, height_m=m.height_m, pitch_rad=m.pitch_rad, yaw_rad=m.yaw_rad)
+    if imu is None:
+        return Mounts(camera=camera)
+    return Mounts(camera=camera, imu=ImuMount(roll_rad=imu.roll_rad, pitch_rad=imu.pitch_rad, yaw_rad=imu.yaw_rad))
 
 
 class Service:
@@ -72,7 +87,7 @@ class Service:
         self._publisher: Any = None
         self._ros: Ros2Publisher | None = None
         self.preview: Preview | None = None
-        self._after_pose_failed = False
+        self._failed: set[str] = set()  # side outputs that have failed once (logged once each)
         self._recorder: Recorder | None = None
         self._ring: FrameRing | None = None
         self._stop = asyncio.Event()
@@ -88,10 +103,10 @@ class Service:
                                        on_frame=self._hand_over, on_change=self._publish_health_now,
                                        on_end=self._maybe_finish)  # fmt: skip
         self.health = HealthReporter(robot_id=cfg.robot_id, config=cfg.model_dump(mode="json"),
-                                     counters=self.counters, window=window, nominal_fps=drivers.nominal_fps,
+                                     counters=self.counters, window=window, nominal_fps=_asked_fps(drivers),
                                      illuminator=drivers.illuminator, encoder=drivers.encoder, imu=drivers.imu,
                                      problems=(self.worker.problem, self.camera.problem),
-                                     finished=lambda: self.camera.ended)  # fmt: skip
+                                     finished=lambda: self.camera.ended, mounts=_mounts(drivers))  # fmt: skip
 
     # -- called from other threads ---------------------------------------------------------------------------
     def _hand_over(self, seq: int) -> None:
@@ -189,29 +204,34 @@ class Service:
         assert self.loop is not None
         self.loop.call_soon(self._publish_beside, pose, arrival_ns)
 
+    def _survive(self, what: str, publish: Callable[[], None]) -> None:
+        """publish(); a failure is logged (once for each what) and the daemon goes on: a side output — ROS 2,
+        the IMU key — must never cost a pose, nor stop for the rest of the run after one bad sample."""
+        try:
+            publish()
+        except Exception:
+            if what not in self._failed:
+                self._failed.add(what)
+                log.exception("%s failed (logged once; the daemon goes on)", what)
+
     def _publish_beside(self, pose: Pose, arrival_ns: int) -> None:
         """The ROS 2 topics of a pose published on robotd/<id>/pose, and the IMU readings that came meanwhile."""
         if getattr(self._publisher, "closed", True):
             return  # came in while the daemon shut down
-        try:
-            if self._ros is not None and not self._ros.closed:
-                self._ros.publish_pose(pose, arrival_ns)
-            if self._imu_out:
-                self._publish_imu()
-        except Exception:  # a bug here must not cost the poses behind this one in the worker's batch
-            if not self._after_pose_failed:
-                self._after_pose_failed = True
-                log.exception("publishing beside the pose failed (logged once)")
+        if self._ros is not None and not self._ros.closed:
+            self._survive("publishing the pose on ROS 2", lambda: self._ros.publish_pose(pose, arrival_ns))
+        if self._imu_out:
+            self._survive("publishing IMU readings", self._publish_imu)
 
     async def _imu_loop(self) -> None:
         while True:  # when no pose comes (a camera down) the readings still go out
             await asyncio.sleep(IMU_PUBLISH_S)
-            self._publish_imu()
+            self._survive("publishing IMU readings", self._publish_imu)
 
     async def _mounts_loop(self) -> None:
         assert self._ros is not None
         while True:
-            self._ros.publish_mounts()
+            self._survive("re-sending the ROS 2 mounts", self._ros.publish_mounts)
             await asyncio.sleep(MOUNTS_PERIOD_S)
 
     def _publish_health_now(self) -> None:

@@ -58,6 +58,10 @@ STATUS_RETRY_S = 5.0
 STATIC_EVERY_S = 1.0
 KINDS = ("pose", "health", "imu", "image")
 CAMERA_TOPIC = "camera/image"
+# Samples waiting for the main thread: 4 robots' poses and IMU for ~25 s. Past it new samples are dropped
+# (counted), so a main thread that cannot keep up costs samples, never the laptop's memory.
+INBOX_MAX = 100_000
+MAX_EVENTS_PER_PUMP = 5000
 
 
 class WallClock:
@@ -207,8 +211,9 @@ class Bridge:
         self.ctx = ctx
         self.one_robot = is_one_robot(robot)
         self.robots: dict[str, RobotTopics] = {}
-        self.inbox: queue.SimpleQueue[Arrival | Subscription | StatusReply] = queue.SimpleQueue()
+        self.inbox: queue.Queue[Arrival | Subscription | StatusReply] = queue.Queue(INBOX_MAX)
         self.malformed = 0
+        self.dropped = 0  # samples that found the inbox full
         self.clients: set[int] = set()
         self._session = None
         self._subs: list = []
@@ -218,8 +223,11 @@ class Bridge:
     # zenoh's threads
     def on_sample(self, sample) -> None:
         att = sample.attachment
-        self.inbox.put(Arrival(str(sample.key_expr), sample.payload.to_bytes(),
-                               att.to_bytes() if att is not None else None, time.time_ns()))  # fmt: skip
+        try:
+            self.inbox.put_nowait(Arrival(str(sample.key_expr), sample.payload.to_bytes(),
+                                          att.to_bytes() if att is not None else None, time.time_ns()))  # fmt: skip
+        except queue.Full:  # zenoh's thread must not wait: the sample is lost, and counted
+            self.dropped += 1
 
     # the server's threads (the SDK calls these as its ServerListener)
     def on_subscribe(self, client, channel) -> None:
@@ -244,6 +252,7 @@ class Bridge:
         for s in [*self._subs, *self._image_subs.values()]:
             s.undeclare()
         self._subs, self._image_subs = [], {}
+        self._session = None  # about to close: a last pump() must not ask it for anything
 
     def pump(self, timeout_s: float) -> int:
         """Handles what arrived, waiting at most timeout_s for the first; the number of events handled."""
@@ -253,6 +262,8 @@ class Bridge:
             while True:
                 self._handle(event)
                 n += 1
+                if n >= MAX_EVENTS_PER_PUMP:  # paths and mounts go out even while events pour in
+                    break
                 event = self.inbox.get_nowait()
         except queue.Empty:
             pass
@@ -400,6 +411,7 @@ class Bridge:
                   for rid, r in sorted(self.robots.items())}  # fmt: skip
         bridged = {k: sum(r.counts[k] for r in self.robots.values()) for k in KINDS}
         return {"duration_s": round(elapsed_s, 3), "robots": robots, "bridged": bridged, "malformed": self.malformed,
+                "dropped": self.dropped,
                 "clients": len(self.clients)}  # fmt: skip
 
     def close(self) -> None:
@@ -409,19 +421,24 @@ class Bridge:
 
 
 def mounts_from_status(status: Status) -> list[tuple[str, tuple, tuple]]:
-    """base_link → camera and, with an IMU, base_link → imu, from the daemon's effective configuration: [(child
-    frame name, translation xyz, rotation quaternion xyzw)]. The IMU's place is not configured, only its axes:
-    at base_link's origin, as export-mcap puts it."""
+    """base_link → camera and, with an IMU, base_link → imu: [(child frame name, translation xyz, rotation
+    quaternion xyzw)]. From the mounts the daemon works with (a replay's or a simulated drive's own calibration,
+    as its /tf has them); from its configuration when it is older than Status.mounts. The IMU's place is not
+    configured, only its axes: at base_link's origin, as export-mcap puts it."""
     from robotd.config import ImuMount, Mount
     from robotd.estimator import camera_model, imu
     from robotd.laptop.export_mcap import _quaternion
 
-    cfg = status.config
-    m = Mount.model_validate(cfg["camera"]["calibration"]["mount"])
+    if status.mounts is not None:
+        m, im = status.mounts.camera, status.mounts.imu
+    else:
+        cfg = status.config
+        m = Mount.model_validate(cfg["camera"]["calibration"]["mount"])
+        has_imu = cfg.get("imu", {}).get("driver", "none") != "none"
+        im = ImuMount.model_validate(cfg["imu"]["mount"]) if has_imu else None
     r_cam = camera_model.mount_rotation(camera_model.Mount(m.x_m, m.y_m, m.height_m, m.pitch_rad, m.yaw_rad))
     out = [("camera", (m.x_m, m.y_m, m.height_m), _quaternion(r_cam))]
-    if cfg.get("imu", {}).get("driver", "none") != "none":
-        im = ImuMount.model_validate(cfg["imu"]["mount"])
+    if im is not None:
         out.append(("imu", (0.0, 0.0, 0.0), _quaternion(imu.mount_rotation(im.roll_rad, im.pitch_rad, im.yaw_rad))))
     return out
 

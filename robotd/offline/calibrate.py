@@ -201,7 +201,7 @@ def _mount(rec: recording.Recording, distance_m: float | None, distance_std_m: f
                  f"{_pct(MIN_FLOW_FRACTION)} needed): drive over a floor the camera sees, lit")  # fmt: skip
     spread_angle = float(np.std(angles, ddof=1)) if len(angles) > 2 else float("inf")
     verdict.test("segments_straight", spread_angle <= MAX_SEGMENT_ANGLE_SPREAD_RAD,
-                 f"the drive's segments head {math.degrees(spread_angle):.2f}° apart (at most "
+                 f"the drive's segments' headings scatter by {math.degrees(spread_angle):.2f}° (s.d.; at most "
                  f"{math.degrees(MAX_SEGMENT_ANGLE_SPREAD_RAD):.0f}°): drive straight, over floor seen all the "
                  "way")  # fmt: skip
     spread_scale = None

@@ -1,13 +1,13 @@
 """`robotd calibrate-camera`: the camera's intrinsics and OpenCV distortion from views of a ChArUco board.
 
 OpenCV does the work: cv2.aruco.CharucoDetector finds the markers and the chessboard corners between them (with
-its sub-pixel refinement), cv2.calibrateCameraExtended fits the pinhole model with k1, k2, p1, p2, k3 and gives
-each parameter's standard deviation. What is robotd's own is which views go in (a recording at 60–120 fps holds
+its sub-pixel refinement), cv2.calibrateCameraExtended fits the pinhole model with k1, k2, p1, p2 (and k3 with --k3) and
+gives each parameter's standard deviation. What is robotd's own is which views go in (a recording at 60–120 fps holds
 hundreds of nearly identical frames; the fit wants a spread of positions, distances and tilts), how much of the
 image the corners covered, the refusal of too few views, and scaling the result to the daemon's output size.
 
-A board is named by a SPEC string, `charuco:COLSxROWS:SQUARE:MARKER:DICT[:legacy]`, e.g.
-`charuco:16x12:12mm:9mm:DICT_4X4_100`: squares across and down, the square's and the marker's side (mm or m),
+A board is named by a SPEC string, `charuco:COLSxROWS:SQUARE:MARKER:DICT[:legacy]`, e.g. the default
+`charuco:16x12:12mm:8mm:DICT_4X4_100`: squares across and down, the square's and the marker's side (mm or m),
 the ArUco dictionary, and `legacy` for boards drawn by OpenCV before 4.6 (or calib.io) with an even number of rows.
 """
 
@@ -568,6 +568,9 @@ def main(args) -> int:
     if args.write:
         config_edit.check_can_set(Path(args.write), CALIBRATION_KEYS)  # before the work, not after it
     cfg = load(config_path) if config_path else None
+    if args.write and args.size and _size(args.size) != (cfg.camera.width, cfg.camera.height):
+        raise UsageError(f"--size {args.size} is not {args.write}'s camera size {cfg.camera.width}x"
+                         f"{cfg.camera.height}: --write writes at the size the daemon uses")  # fmt: skip
     views = open_views(Path(args.source))
     if args.size:
         output_size = _size(args.size)

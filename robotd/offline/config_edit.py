@@ -34,6 +34,15 @@ def _flow(value: Any) -> str:
     return text.removesuffix("\n").removesuffix("\n...").strip()
 
 
+def _end(node: yaml.Node) -> int:
+    """Where node's text ends. A block collection's end mark is the next token's start — past the newline and any
+    comment after its last item — so it ends where its last item does."""
+    if isinstance(node, (yaml.SequenceNode, yaml.MappingNode)) and not node.flow_style and node.value:
+        last = node.value[-1]
+        return _end(last[1] if isinstance(node, yaml.MappingNode) else last)
+    return node.end_mark.index
+
+
 def _child(mapping: yaml.MappingNode, key: str) -> yaml.Node | None:
     for k, v in mapping.value:
         if isinstance(k, yaml.ScalarNode) and k.value == key:
@@ -63,7 +72,7 @@ def _insert(text: str, mapping: yaml.MappingNode | None, keys: list[str], value:
         entry = f"{keys[0]}: {_flow(_as_tree(keys[1:], value))}"
         return text[:end].rstrip() + ", " + entry + text[end:]
     indent = mapping.value[0][0].start_mark.column
-    last = mapping.value[-1][1].end_mark.index
+    last = _end(mapping.value[-1][1])
     # After the line the mapping's last value ends on, so that a comment on that line stays with it.
     line_end = text.find("\n", max(last - 1, 0))
     if line_end == -1:
@@ -93,10 +102,12 @@ def _set_one(text: str, dotted: str, value: Any, source: str) -> str:
         if child is None:
             return _insert(text, node, keys[i:], value)
         node = child
-    start, end = node.start_mark.index, node.end_mark.index
+    start, end = node.start_mark.index, _end(node)
     if isinstance(node, yaml.ScalarNode) and node.style is None:
         end = start + len(text[start:end].rstrip())  # a plain scalar's span may run into the line's spaces
     new = _flow(value)
+    if start == end and text[start - 1 : start] == ":":  # `key:` with no value (null): `key: value`
+        new = " " + new
     rest = text[end:]
     gap = len(rest) - len(rest.lstrip(" "))
     if gap and rest[gap:].startswith("#"):  # keep a trailing comment in its column where there is room

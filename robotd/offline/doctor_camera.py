@@ -154,8 +154,8 @@ def check_camera(report: Report, cfg: Config, drivers: Any, seconds: float, led_
             for name in CAMERA_CHECKS[2:]:
                 report.add(name, SKIP, "skipped: no frames")
     finally:
-        led.off()
-        tap.close()
+        report.release("LED", led.off)
+        report.release("camera", tap.close)
 
 
 def _frame_rate(report: Report, cfg: Config, tap: FrameTap, asked_fps: float, seconds: float) -> bool:

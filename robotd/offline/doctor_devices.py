@@ -77,7 +77,7 @@ def check_imu(report: Report, cfg: Config, imu: Any, seconds: float, failed: boo
         report.add(names[2], SKIP, "skipped: no readings")
         return
     finally:
-        imu.close()
+        report.release("IMU", imu.close)
     if not samples:
         report.add(names[1], FAIL, f"no readings in {seconds:g} s" + (f": {problem}" if problem else ""),
                    "check the IMU's wiring and power (docs/imu.md)")  # fmt: skip
@@ -123,7 +123,7 @@ def check_encoder(report: Report, cfg: Config, encoder: Watch | None, seconds: f
         report.add(names[1], SKIP, "skipped: no readings")
         return
     finally:
-        encoder.close()
+        report.release("encoder", encoder.close)
     where = {"gpio": f"the 8 wires on encoder.pins {e.pins}",
              "serial": f"the microcontroller on {e.port}"}.get(e.driver, "the recording")  # fmt: skip
     if not samples:
@@ -184,6 +184,6 @@ def check_live_devices(report: Report, cfg: Config, seconds: float) -> None:
             for name in ("encoder codes valid", "encoder turns"):
                 report.add(name, SKIP, f"skipped: encoder.driver: {cfg.encoder.driver} waits for the camera")
     finally:
-        for device in (encoder, imu):
+        for what, device in (("encoder", encoder), ("IMU", imu)):
             if device is not None:
-                device.close()
+                report.release(what, device.close)

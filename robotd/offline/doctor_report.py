@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import TextIO
 
@@ -35,6 +36,13 @@ class Report:
     def ask(self, text: str) -> None:
         """A request to the person at the robot (turn the wheel, keep still): no mark, so it reads apart."""
         print(f"  … {text}", file=self.out, flush=True)
+
+    def release(self, what: str, close: Callable[[], None]) -> None:
+        """close(): a device that will not close is a warning line, never a traceback that hides the report."""
+        try:
+            close()
+        except Exception as e:
+            self.add(f"{what} closes", WARN, say(e), "if it misbehaves next time, power the robot off and on")
 
     @property
     def failed(self) -> list[Check]:

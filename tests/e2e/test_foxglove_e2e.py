@@ -36,7 +36,9 @@ def test_foxglove_shows_a_daemons_poses_imu_mounts_and_preview(imu_drive, tmp_pa
     zport, wport = free_port(), free_port()
     cfg = tmp_path / "robotd.yaml"
     cfg.write_text(yaml.safe_dump({"robot_id": "fgbot", "encoder": {"driver": "replay"}, "imu": {"driver": "replay"},
-                                   "camera": {"driver": "replay", "recording": str(imu_drive), "replay_loops": LOOPS},
+                                   "camera": {"driver": "replay", "recording": str(imu_drive), "replay_loops": LOOPS,
+                                              # not the recording's: the replay is processed with its own
+                                              "calibration": {"mount": {"height_m": 0.333, "x_m": 0.05}}},
                                    "illuminator": {"mock": True}, "control": {"socket": None},
                                    "zenoh": loopback_config(mode="client", connect=zport)}))  # fmt: skip
     topics = [f"/fgbot/{t}" for t in ("pose", "tf", "health", "imu", "camera/image", "camera/info")]
@@ -49,14 +51,16 @@ def test_foxglove_shows_a_daemons_poses_imu_mounts_and_preview(imu_drive, tmp_pa
                                       text=True)  # fmt: skip
             _wait_line(bridge.stderr, "serving", 30)
             client = FoxgloveClient(f"ws://127.0.0.1:{wport}")
-            daemon = subprocess.Popen(ROBOTD + ["run", "--config", str(cfg)], stdout=subprocess.PIPE,
-                                      stderr=subprocess.PIPE, text=True)  # fmt: skip
+            daemon_log = tmp_path / "daemon.log"  # a file, not a pipe nobody reads while it runs
+            with open(daemon_log, "w") as log:
+                daemon = subprocess.Popen(ROBOTD + ["run", "--config", str(cfg)], stdout=log, stderr=log)
             assert client.wait_for(lambda c: all(t in c.channels for t in topics), 60), client.channels.keys()
             client.subscribe(topics)
-            assert daemon.wait(timeout=120) == 0, daemon.stderr.read()[-3000:]
-            # Everything the daemon put has reached the router; give the bridge its last ones, then stop it.
-            n = len(col.samples["robotd/fgbot/pose"])
-            client.wait_for(lambda c: c.count("/fgbot/pose") >= n, 5)  # a lower bound is all we know of it
+            assert daemon.wait(timeout=120) == 0, daemon_log.read_text()[-3000:]
+            # Everything the daemon put has reached the router; wait for the last pose to reach Foxglove too.
+            last = Pose.model_validate(col.samples["robotd/fgbot/pose"][-1])
+            client.wait_for(lambda c: any((m.pose.position.x, m.pose.position.y) == (last.x_m, last.y_m)
+                                          for m in c.messages("/fgbot/pose")), 30)  # fmt: skip
             bridge.send_signal(signal.SIGINT)
             out, err = bridge.communicate(timeout=30)
         finally:
@@ -83,11 +87,14 @@ def test_foxglove_shows_a_daemons_poses_imu_mounts_and_preview(imu_drive, tmp_pa
         assert m.frame_id == "odom" and quaternion_to_yaw(o.x, o.y, o.z, o.w) == pytest.approx(published[i].yaw_rad)
 
     # The mounts from the daemon's status, the IMU in its frame, the preview as the recording's frames.
-    children = {t.child_frame_id for m in client.messages("/fgbot/tf") for t in m.transforms}
-    assert children == {"base_link", "camera", "imu"}
+    children = {t.child_frame_id: t for m in client.messages("/fgbot/tf") for t in m.transforms}
+    assert set(children) == {"base_link", "camera", "imu"}
+    rec = recording.load(imu_drive)
+    at = children["camera"].translation  # the recording's mount, which the daemon works with, not the config's
+    assert (at.x, at.y, at.z) == pytest.approx((rec.camera.mount.x_m, rec.camera.mount.y_m, rec.camera.mount.height_m))
+    assert rec.camera.mount.height_m != 0.333
     imu = client.messages("/fgbot/imu")
     assert imu and imu[0]["frame_id"] == "imu" and len(imu[0]["angular_velocity"]) == 3
-    rec = recording.load(imu_drive)
     images = client.messages("/fgbot/camera/image")
     assert images and all(m.format == "jpeg" and m.frame_id == "camera" for m in images)
     frame = cv2.imdecode(np.frombuffer(images[-1].data, np.uint8), cv2.IMREAD_GRAYSCALE)

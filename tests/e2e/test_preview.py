@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 import yaml
 
+from robotd import recording
 from robotd.daemon.preview import Preview
 from robotd.daemon.publisher import Publisher
 from robotd.daemon.ring import FrameRing
@@ -105,14 +106,17 @@ def test_a_daemon_sends_previews_of_its_frames_to_a_subscriber(short_drive, tmp_
         images = Images(session, "pv")
         done = subprocess.run([sys.executable, "-m", "robotd.cli", "run", "--config", str(cfg), "--replay",
                                str(short_drive)], capture_output=True, text=True, timeout=180)  # fmt: skip
-    assert done.returncode == 0, done.stderr
-    sent = int(re.search(r"preview: (\d+) JPEGs sent", done.stderr).group(1))
-    assert len(images.got) == sent > 3
+        assert done.returncode == 0, done.stderr
+        sent = int(re.search(r"preview: (\d+) JPEGs sent", done.stderr).group(1))
+        assert images.wait(sent, 10) and len(images.got) == sent > 3  # the last may still be on its way: wait
     by_seq = {p.seq: p for p in (Pose.model_validate(p) for p in poses.samples["robotd/pv/pose"])}
+    frame_times = set(recording.load(short_drive).t_ns.tolist())  # replayed frames keep the recording's clock
     seqs = [info.seq for _, info, _ in images.got]
     assert seqs == sorted(set(seqs))  # each a newer frame
     for picture, info, _ in images.got:
         assert picture.shape == (240, 320) == (info.height, info.width)
-        assert info.t_ns == by_seq[info.seq].t_ns  # the frame of that pose
+        assert info.t_ns in frame_times  # a frame of the drive...
+        if info.seq in by_seq:  # ...and of its pose (unless the worker, busy, dropped that frame)
+            assert info.t_ns == by_seq[info.seq].t_ns
         assert abs(float(picture.mean()) - info.grey_level) < 3  # JPEG at quality 80 keeps the mean
         assert 0.0 < info.led_duty <= 1.0
