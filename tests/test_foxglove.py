@@ -263,7 +263,7 @@ def test_the_mounts_the_daemon_works_with_win_over_its_configuration():
     )
     assert (cam, imu) == ("camera", "imu") and xyz == (0.05, 0.01, 0.333) and imu_xyz == (0.0, 0.0, 0.0)
     assert _rotation(*q) == pytest.approx(mount_rotation(Mount(0.05, 0.01, 0.333, 0.2, 0.0)), abs=1e-9)
-    assert _rotation(*imu_q)[:2, :2] == pytest.approx([[0.5403, -0.8415], [0.8415, 0.5403]], abs=1e-4)  # 1 rad yaw
+    assert _rotation(*imu_q)[:2, :2] == pytest.approx(np.array([[0.5403, -0.8415], [0.8415, 0.5403]]), abs=1e-4)
 
 
 def test_the_path_stays_bounded_and_spans_the_whole_drive():
