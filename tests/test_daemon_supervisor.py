@@ -53,6 +53,38 @@ def test_a_worker_that_keeps_dying_is_restarted_with_growing_delays_then_left_fa
     assert any(r.levelno == logging.ERROR and "flow worker failed" in r.getMessage() for r in caplog.records)
 
 
+def hang_before_ready(spec, frames, results) -> None:
+    """A worker's entry point that never gets ready nor exits (an import stuck on a failing SD card)."""
+    import time
+
+    time.sleep(600)
+
+
+def test_a_restarted_worker_that_never_gets_ready_is_killed_and_counted(caplog):
+    spec = WorkerSpec("unused", 4, camera_model_from_config(parse({})), "keyframe", None)
+    counters = Counters()
+    started: list[WorkerProcess] = []
+
+    def start(s: WorkerSpec) -> WorkerProcess:  # the first dies at once, every restart hangs
+        started.append(WorkerProcess(s, target=crash_at_once if not started else hang_before_ready))
+        return started[-1]
+
+    async def main() -> WorkerSupervisor:
+        sup = WorkerSupervisor(lambda: spec, counters, on_pose=lambda r: None, start_worker=start,
+                               max_failures=3, failure_window_s=600.0, backoff_s=0.01, ready_timeout_s=0.5)  # fmt: skip
+        sup.start()
+        assert not await sup.wait_ready(120.0)
+        sup.close()
+        return sup
+
+    with caplog.at_level(logging.INFO, logger="robotd"):
+        sup = asyncio.run(main())
+    assert sup.failed is not None and "died 3 times" in sup.failed and "SIGKILL" in sup.failed
+    assert len(started) == 3 and all(not w.process.is_alive() for w in started)  # none left hanging
+    killed = [r for r in caplog.records if "not ready" in r.getMessage() and "killing it" in r.getMessage()]
+    assert len(killed) == 2  # each restart, not the first start (the service waits for that one)
+
+
 def test_a_daemon_whose_worker_fails_keeps_serving_health_and_status(short_drive):
     port = free_port()
     cfg = parse({"robot_id": "wf", "encoder": {"driver": "none"}, "illuminator": {"mock": True},

@@ -98,7 +98,8 @@ class Service:
         self.worker = WorkerSupervisor(self._worker_spec, self.counters, on_pose=self.poses.on_result,
                                        on_lost=self.poses.worker_lost, on_progress=self._maybe_finish,
                                        start_worker=start_worker, max_failures=cfg.worker.max_failures,
-                                       failure_window_s=cfg.worker.failure_window_s)  # fmt: skip
+                                       failure_window_s=cfg.worker.failure_window_s,
+                                       ready_timeout_s=WORKER_START_TIMEOUT_S)  # fmt: skip
         self.camera = CameraSupervisor(drivers.camera, self.counters, stall_timeout_s=cfg.camera.stall_timeout_s,
                                        on_frame=self._hand_over, on_change=self._publish_health_now,
                                        on_end=self._maybe_finish)  # fmt: skip

@@ -47,7 +47,7 @@ class WorkerSupervisor:
                  on_pose: Callable[[PoseResult], None], on_lost: Callable[[], None] = lambda: None,
                  on_progress: Callable[[], None] = lambda: None, start_worker: StartWorker = WorkerProcess,
                  max_failures: int = 5, failure_window_s: float = 60.0, backoff_s: float = 0.1,
-                 backoff_max_s: float = 5.0) -> None:  # fmt: skip
+                 backoff_max_s: float = 5.0, ready_timeout_s: float = 60.0) -> None:  # fmt: skip
         self._make_spec = make_spec
         self.counters = counters
         self._on_pose = on_pose
@@ -58,6 +58,11 @@ class WorkerSupervisor:
         self.failure_window_s = failure_window_s
         self.backoff_s = backoff_s
         self.backoff_max_s = backoff_max_s
+        # A restarted worker that is not ready this long after starting (hung importing, a stuck file system) is
+        # killed, which counts as a death: restarted with back-off, or left failed at the cap. The first worker's
+        # wait is the service's (wait_ready).
+        self.ready_timeout_s = ready_timeout_s
+        self._ready_check: asyncio.TimerHandle | None = None
         self._loop: asyncio.AbstractEventLoop | None = None
         self._lock = threading.Lock()  # the capture thread sends while the loop swaps workers
         self._worker: WorkerProcess | None = None
@@ -135,6 +140,9 @@ class WorkerSupervisor:
                 elif isinstance(msg, WorkerReady):
                     log.info("flow worker ready (pid %s)", msg.pid)
                     self.settled.set()
+                    if self._ready_check is not None:
+                        self._ready_check.cancel()
+                        self._ready_check = None
         except (EOFError, OSError):
             return
         self._on_progress()
@@ -169,6 +177,19 @@ class WorkerSupervisor:
     def _respawn(self) -> None:
         self.counters.worker_restarts += 1
         self._spawn()
+        with self._lock:
+            worker = self._worker
+        if worker is not None and self._loop is not None:
+            self._ready_check = self._loop.call_later(self.ready_timeout_s, self._not_ready, worker)
+
+    def _not_ready(self, worker: WorkerProcess) -> None:
+        self._ready_check = None
+        with self._lock:
+            current = self._worker is worker
+        if current and not self.closed:
+            log.warning("flow worker (pid %s) not ready %.0f s after its restart; killing it",
+                        worker.process.pid, self.ready_timeout_s)  # fmt: skip
+            worker.process.kill()  # its exit comes through the sentinel, as any death's
 
     def _give_up(self, reason: str) -> None:
         if self.failed is not None:
@@ -186,9 +207,10 @@ class WorkerSupervisor:
         if self.closed:
             return
         self.closed = True
-        if self._restart is not None:
-            self._restart.cancel()
-            self._restart = None
+        for timer in (self._restart, self._ready_check):
+            if timer is not None:
+                timer.cancel()
+        self._restart = self._ready_check = None
         with self._lock:
             worker = self._worker
         if worker is not None:
