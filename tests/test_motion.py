@@ -1,5 +1,6 @@
 """Known shifts and rotations are recovered: the SE(2) solver alone, then the whole estimator on synthetic images."""
 
+import cmath
 import math
 
 import cv2
@@ -9,7 +10,7 @@ import pytest
 from robotd.estimator.camera_model import CameraModel, Intrinsics, Mount
 from robotd.estimator.flow import KeyframeFlow
 from robotd.estimator.flow.meanflow import ksigma_filter
-from robotd.estimator.flow.motion import RigidRansac
+from robotd.estimator.flow.motion import RigidRansac, _inverse3, as_complex, rigid_fit
 
 
 def test_rigid_ransac_recovers_motion_despite_outliers():
@@ -62,6 +63,72 @@ def test_weights_and_the_robust_step_discount_imprecise_points():
     assert err(robust) < 0.7 * err(plain)
     for fit in (weighted, robust):
         assert np.all(np.linalg.eigvalsh(fit.cov) > 0)
+
+
+def _fit_refitting_always(a, b, threshold_m, sigma_floor_m, guess, weights=None, robust_m=0.0):
+    """RigidRansac.fit (accept_share 0.5, a fresh seed-0 instance) as it was before it skipped the second fit when
+    the consensus stays: the slow reference. Returns (motion, cov, inliers, rms, whether the refit's consensus
+    was the first one)."""
+    za, zb = as_complex(a), as_complex(b)
+    t2 = threshold_m * threshold_m
+    e = za - (cmath.exp(1j * guess[2]) * zb + complex(guess[0], guess[1]))
+    first = (e.real * e.real + e.imag * e.imag) < t2
+    if np.count_nonzero(first) < max(3, 0.5 * len(za)):
+        first = RigidRansac(seed=0)._search(za, zb, t2)  # the guess refused: the same random search
+    r, t = rigid_fit(za[first], zb[first])
+    e = za - (r * zb + t)
+    inliers = (e.real * e.real + e.imag * e.imag) < t2
+    k = int(np.count_nonzero(inliers))
+    zi, ai = zb[inliers], za[inliers]
+    wi = None
+    if weights is not None:
+        wi = np.asarray(weights, dtype=np.float64)[inliers]
+        wi = wi * (k / wi.sum())
+    r, t = rigid_fit(ai, zi, None if wi is None else wi / k)
+    if robust_m > 0.0:
+        e = ai - (r * zi + t)
+        wr = 1.0 / (1.0 + (e.real * e.real + e.imag * e.imag) / (robust_m * robust_m))
+        wi = wr if wi is None else wi * wr
+        wi = wi * (k / wi.sum())
+        r, t = rigid_fit(ai, zi, wi / k)
+    rb = r * zi
+    e = ai - (rb + t)
+    e2 = e.real * e.real + e.imag * e.imag
+    ssr = float(e2.sum()) if wi is None else float(np.dot(wi, e2))
+    if wi is None:
+        sw, sx, sy, s2 = float(k), float(rb.real.sum()), float(rb.imag.sum()), float(np.vdot(rb, rb).real)
+    else:
+        sw, sx, sy = float(wi.sum()), float(np.dot(wi, rb.real)), float(np.dot(wi, rb.imag))
+        s2 = float(np.dot(wi, rb.real * rb.real + rb.imag * rb.imag))
+    jtj = np.array([[sw, 0.0, -sy], [0.0, sw, sx], [-sy, sx, s2]])
+    cov = max(ssr / max(2 * k - 3, 1), sigma_floor_m * sigma_floor_m) * _inverse3(jtj)
+    motion = (t.real, t.imag, math.atan2(r.imag, r.real))
+    return motion, cov, inliers, math.sqrt(ssr / k), bool(np.array_equal(first, inliers))
+
+
+@pytest.mark.parametrize("weighted", [False, True])
+def test_fit_skipping_the_repeated_refit_is_bit_for_bit_the_full_one(weighted):
+    """The fit reuses its first refit when that refit keeps the guess's consensus (the common case between
+    keyframes): the motion, covariance, inliers and RMS must be the very bits of fitting again, on drives where
+    the consensus stays and where it moves (a guess a little off loses points near the threshold, the refit
+    wins them back)."""
+    kept = moved = 0
+    for seed in range(40):
+        a, b, truth = _noisy_motion(seed, sigma=4e-5)
+        rng = np.random.default_rng(100 + seed)
+        a[:6] += rng.uniform(-0.01, 0.01, (6, 2))  # gross outliers
+        off = 0.0 if seed % 2 == 0 else 6e-5  # every other guess is off by more than the noise
+        guess = (truth[0] + off, truth[1] - off, truth[2])
+        w = rng.uniform(0.2, 3.0, len(a)) if weighted else None
+        robust = 5e-5 if weighted else 0.0
+        fit = RigidRansac(seed=0).fit(a, b, 1e-4, 2e-6, guess=guess, accept_share=0.5, weights=w, robust_m=robust)
+        motion, cov, inliers, rms, same = _fit_refitting_always(a, b, 1e-4, 2e-6, guess, w, robust)
+        assert fit.motion == motion  # exact: the same floating-point operations on the same numbers
+        assert np.array_equal(fit.cov, cov)
+        assert np.array_equal(fit.inliers, inliers) and fit.count == int(np.count_nonzero(inliers))
+        assert fit.rms_m == rms
+        kept, moved = kept + same, moved + (not same)
+    assert kept > 0 and moved > 0  # both branches were compared
 
 
 def test_rigid_ransac_gives_up_on_noise():

@@ -71,6 +71,8 @@ class Odometry:
         # v_base = imu_rotation @ v_imu; None: no IMU (imu samples given to step() are then ignored).
         self.imu_rotation = None if imu_rotation is None else np.asarray(imu_rotation, dtype=np.float64)
         self._yaw_axis = None if self.imu_rotation is None else self.imu_rotation[2].copy()  # ω_z = row 2 · ω_imu
+        # The same row as Python floats: the per-sample dot product on numpy scalars costs several times more.
+        self._yaw_row = None if self._yaw_axis is None else tuple(float(v) for v in self._yaw_axis)
         self.reset()
 
     def reset(self) -> None:
@@ -165,7 +167,10 @@ class Odometry:
         # path about its start.
         cov = fu.pose_cov + fu.view_cov
         if self.online_scale:
-            cov[:2, :2] += self._scale.applied_var * np.outer((x, y), (x, y))
+            # var·(x, y)ᵀ(x, y) from floats (the same products np.outer forms, without its array round trip).
+            v = self._scale.applied_var
+            xy = x * y
+            cov[:2, :2] += ((v * (x * x), v * xy), (v * xy, v * (y * y)))
         quality = f.quality if trusted else 0.0
         return OdometryPose(t_ns, x, y, yaw, vx, fu.yaw_rate, cov, quality, source, f, slipping)
 
@@ -174,9 +179,9 @@ class Odometry:
         """The base frame's yaw rate integrated over the samples given (trapezoids between sample times); None
         without an IMU, or when its latest sample is older than GYRO_GAP_NS (a bus gone, a port down): the
         dead reckoning then holds the steering instead, and the calibration waits."""
-        if self._yaw_axis is None:
+        if self._yaw_row is None:
             return None
-        a = self._yaw_axis
+        a = self._yaw_row
         turn = 0.0
         last = self._gyro_last
         for smp in samples:
@@ -196,15 +201,15 @@ class Odometry:
         """Feeds the samples old enough to be certain to have arrived; the wheel's distance since the last frame."""
         horizon = t_ns - int(LAG_S * 1e9)
         last_t = None
-        track = self._wheel_track
-        while self._pending and self._pending[0][0] <= horizon:
-            t, pos = self._pending.popleft()
-            before = self._odometer.distance_m
-            self._odometer.update(pos)
-            if self._odometer.distance_m != before:
+        track, pending, odometer = self._wheel_track, self._pending, self._odometer
+        while pending and pending[0][0] <= horizon:
+            t, pos = pending.popleft()
+            before = odometer.count  # the distance changes exactly when the count does
+            odometer.update(pos)
+            if odometer.count != before:
                 self._wheel_moved_t = t
             last_t = t
-            track.append((t, self._odometer.distance_m))
+            track.append((t, odometer.distance_m))
         if not track:
             return 0.0
         if last_t is not None:

@@ -234,7 +234,7 @@ class KeyframeFlow:
             cur, kf, p1, p0.copy(), winSize=self._win, maxLevel=levels, criteria=self._crit, flags=flags
         )
         fb = np.abs(back - p0).max(axis=1)
-        good = (st1 & st2).ravel().astype(bool) & (fb < self.p.fb_threshold_px)
+        good = (st1 & st2).ravel().view(bool) & (fb < self.p.fb_threshold_px)  # status is 0/1 uint8: a view, no copy
         if levels == 0:
             p1 += off
         return p1, good & self._inside(p1), fb
@@ -267,7 +267,7 @@ class KeyframeFlow:
         )
         fit, tracked, full = self._measure(frame, dt, predicted, full)
         if fit is not None:
-            inliers = int(np.count_nonzero(fit.inliers))
+            inliers = fit.count
             # Neighbouring tracks share much of their error (the same deformation, blur and light): the fit's
             # σ²(JᵀJ)⁻¹ would shrink as 1/n for any n, so at most INDEPENDENT_TRACKS are counted as independent.
             self._rel, self._rel_cov = fit.motion, fit.cov * max(1.0, inliers / INDEPENDENT_TRACKS)
@@ -356,7 +356,7 @@ class KeyframeFlow:
             idx = np.flatnonzero(live)
             sub_fit, ig, p1g, tracked = self._track_and_fit(frame, idx, guess, predicted, False)
             if sub_fit is not None and (
-                np.count_nonzero(sub_fit.inliers) >= max(p.renew_min, p.renew_below * self._sub_total)
+                sub_fit.count >= max(p.renew_min, p.renew_below * self._sub_total)
                 or self._sub_total == len(self._kf_pts)
             ):
                 self._keep(sub_fit, ig, p1g, live, dt)
@@ -422,7 +422,7 @@ class KeyframeFlow:
             weights=weights,
             robust_m=robust_m,
         )
-        if fit is None or np.count_nonzero(fit.inliers) < p.min_inliers:
+        if fit is None or fit.count < p.min_inliers:
             return None, ig, p1g, tracked
         return fit, ig, p1g, tracked
 

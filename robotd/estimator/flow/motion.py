@@ -22,6 +22,7 @@ class MotionFit:
     cov: np.ndarray  # 3×3 covariance of (tx, ty, yaw)
     inliers: np.ndarray  # boolean mask over the input points
     rms_m: float  # residual RMS of the inliers (weighted as the fit was, the weights' mean being 1)
+    count: int  # how many inliers (counted once here, read several times a frame)
 
 
 def as_complex(points: np.ndarray) -> np.ndarray:
@@ -47,6 +48,12 @@ def rigid_fit(a: np.ndarray, b: np.ndarray, w: np.ndarray | None = None) -> tupl
 def _inverse3(m: np.ndarray) -> np.ndarray:
     """Inverse of a symmetric positive-definite 3×3 matrix by cofactors (cheaper than LAPACK at this size)."""
     (a, b, c), (_, d, e), (_, _, f) = m.tolist()
+    return _inverse3_sym(a, b, c, d, e, f)
+
+
+def _inverse3_sym(a: float, b: float, c: float, d: float, e: float, f: float) -> np.ndarray:
+    """_inverse3 of [[a, b, c], [b, d, e], [c, e, f]] from its six entries: the per-frame fit has them as floats,
+    and building the matrix only to read it back costs more than the cofactors."""
     c00, c01, c02 = d * f - e * e, c * e - b * f, b * e - c * d
     c11, c12, c22 = a * f - c * c, b * c - a * e, a * d - b * b
     det = a * c00 + b * c01 + c * c02
@@ -69,10 +76,10 @@ def rigid_covariance(
     else:
         sw, sx, sy = float(w.sum()), float(np.dot(w, rb.real)), float(np.dot(w, rb.imag))
         s2 = float(np.dot(w, rb.real * rb.real + rb.imag * rb.imag))
-    jtj = np.array([[sw, 0.0, -sy], [0.0, sw, sx], [-sy, sx, s2]])
+    # JᵀWJ = [[sw, 0, -sy], [0, sw, sx], [-sy, sx, s2]], inverted from its entries.
     sigma2 = max(ssr / max(2 * k - 3, 1), sigma_floor_m * sigma_floor_m)
     try:
-        return sigma2 * _inverse3(jtj)
+        return sigma2 * _inverse3_sym(sw, 0.0, -sy, sw, sx, s2)
     except np.linalg.LinAlgError:
         return np.eye(3)
 
@@ -121,18 +128,26 @@ class RigidRansac:
             if inliers is None:
                 return None
         # Refit on the consensus, take the refit's own consensus, and fit once more on that.
-        r, t = rigid_fit(za[inliers], zb[inliers])
+        ai, zi = za[inliers], zb[inliers]
+        r, t = rigid_fit(ai, zi)
         e = za - (r * zb + t)
-        inliers = (e.real * e.real + e.imag * e.imag) < t2
-        k = int(np.count_nonzero(inliers))
+        consensus = (e.real * e.real + e.imag * e.imag) < t2
+        k = int(np.count_nonzero(consensus))
         if k < 3:
             return None
-        zi, ai = zb[inliers], za[inliers]
+        # Mostly the refit keeps its consensus: the unweighted fit on it is then the one just made (the same
+        # function of the same points), so it is not made again.
+        same = np.array_equal(consensus, inliers)
+        inliers = consensus
+        if not same:
+            ai, zi = za[inliers], zb[inliers]
         wi = None
         if weights is not None:
             wi = np.asarray(weights, dtype=np.float64)[inliers]
             wi = wi * (k / wi.sum())  # mean 1: the unweighted fit is the case of equal weights
-        r, t = rigid_fit(ai, zi, None if wi is None else wi / k)
+            r, t = rigid_fit(ai, zi, wi / k)
+        elif not same:
+            r, t = rigid_fit(ai, zi)
         if robust_m > 0.0:
             # One reweighting step (Cauchy): inliers well off the fit count less than the consensus.
             e = ai - (r * zi + t)
@@ -145,7 +160,7 @@ class RigidRansac:
         e2 = e.real * e.real + e.imag * e.imag
         ssr = float(e2.sum()) if wi is None else float(np.dot(wi, e2))
         cov = rigid_covariance(rb, ssr, k, sigma_floor_m, wi)
-        return MotionFit((t.real, t.imag, math.atan2(r.imag, r.real)), cov, inliers, math.sqrt(ssr / k))
+        return MotionFit((t.real, t.imag, math.atan2(r.imag, r.real)), cov, inliers, math.sqrt(ssr / k), k)
 
     def _search(self, za: np.ndarray, zb: np.ndarray, t2: float) -> np.ndarray | None:
         n = len(za)
