@@ -42,6 +42,7 @@ LAG_S = 0.02  # encoder samples are used once they are this old, so that daemon 
 # A single frame without a fit on a floor seen steadily for this many frames returns at once: it is a hiccup, not
 # the edge of a blank patch, where fits and dropouts alternate and the fits are the weakest.
 STEADY_FRAMES = 10
+WEAK_QUALITY_MIN = 0.05  # a weak fit's covariance grows at most (flow_weak_quality / this)²
 
 
 class SteeringMemory:
@@ -131,10 +132,13 @@ class GyroCalibration:
         """The change of heading that a measured gyro turn over dt means."""
         return (gyro_turn - self.x[0] * dt) / (1.0 + self.x[1])
 
-    def turn_variance(self, dt: float, turn: float) -> float:
-        """Variance of true_turn over one frame: white noise, and what b and g are not sure of."""
+    def turn_variance(self, dt: float, turn: float, elapsed_s: float = 0.0) -> float:
+        """Variance that true_turn over one frame adds to a heading integrated since elapsed_s before it: white
+        noise, and what b and g are not sure of. The bias's error is the same in every frame, so over a dropout of
+        T seconds it grows the heading's variance as P_b·T², not P_b·T·dt: this frame adds P_b·((T + dt)² − T²)."""
         p = self.p
-        return p.gyro_noise_rps_rthz**2 * dt + self.P[0, 0] * dt * dt + self.P[1, 1] * turn * turn
+        coherent = (elapsed_s + dt) ** 2 - elapsed_s**2
+        return p.gyro_noise_rps_rthz**2 * dt + self.P[0, 0] * coherent + self.P[1, 1] * turn * turn
 
     def update(self, gyro_turn: float, true_turn: float, duration_s: float, true_turn_var: float) -> None:
         p = self.p
@@ -242,6 +246,10 @@ class Fusion:
         self._seg = [0.0, 0.0, 0.0, 0.0, 0.0]
         self._still = [0.0, 0.0]  # gyro turn, seconds of a standstill segment
         self._chain_step = 0.0
+        self._kf_frames = 0  # frames chained since the keyframe
+        self._quality = 1.0  # of the fit trusts() was last asked about: the one floor_seen chains
+        self._kf_quality = 1.0  # of the fit that made the keyframe (0: taken on unseen floor)
+        self._dropout_s = 0.0  # seconds carried by the gyro in this dropout
 
     # -- the floor seen: the chain -----------------------------------------------------------------------------
     def floor_seen(self, rel: tuple[float, float, float], rel_cov: np.ndarray, keyframe: bool,
@@ -249,16 +257,32 @@ class Fusion:
         """Chains a fit; returns the chain's change of heading since the last frame and the fit's yaw variance."""
         p = self.p
         travel = math.hypot(rel[0], rel[1])
+        self._kf_frames += 1
+        # The floor's motion a frame, averaged since the keyframe: the more the floor moves between frames (and
+        # smears within one), the worse the tracks' sub-pixel agreement, and the heading's error per keyframe grows
+        # beyond what the fit's own residuals show (docs/estimator.md, "Fusion").
+        motion = max(0.0, travel / self._kf_frames - p.flow_motion_free_m)
         xy = p.flow_cov_floor_m**2 + p.flow_walk_m**2 * travel
-        yaw = (p.flow_cov_floor_m / 0.05) ** 2 + p.flow_yaw_walk_rad**2 * travel
+        yaw = (p.flow_cov_floor_m / 0.05) ** 2 + (p.flow_yaw_walk_rad**2 + p.flow_yaw_motion_rad**2 * motion) * travel
+        # A weak fit (few tracks, many outliers: the edge of a blank patch) is worse than its residuals say: the
+        # outliers that were kept bias it. So is every fit against a keyframe taken on such a view (its features
+        # crowd into the textured edge). The fit's covariance grows as (weak / quality)², quality the lower of the
+        # fit's and its keyframe's (at least WEAK_QUALITY_MIN).
+        # What the gyro's calibration takes the fit's heading to be worth: its own, wider model (gyro_chain_*).
+        r22 = float(rel_cov[2, 2]) + (p.flow_cov_floor_m / 0.05) ** 2 + p.gyro_chain_walk_rad**2 * travel
+        quality = min(self._quality, self._kf_quality)
+        if quality < p.flow_weak_quality:
+            rel_cov = rel_cov * (p.flow_weak_quality / max(quality, WEAK_QUALITY_MIN)) ** 2
         scaled = (lam * rel[0], lam * rel[1], rel[2])
         before = self.pose
         self.pose = compose(self.kf, scaled)
         self._chain_step = math.hypot(self.pose[0] - before[0], self.pose[1] - before[1])
         self.pose_cov = _chain_cov(self.kf, self.kf_cov, scaled, rel_cov, lam, xy, yaw)
-        r22 = float(rel_cov[2, 2]) + yaw
         if keyframe:
             self.kf, self.kf_cov = self.pose, self.pose_cov
+            self._kf_frames = 0
+            self._kf_quality = self._quality
+        self._quality = 0.0  # consumed: a frame trusts() was not asked about has no fit
         self._started = True
         self.in_dropout = False
         self._dropout_frames = 0
@@ -268,6 +292,7 @@ class Fusion:
     def trusts(self, valid: bool, quality: float) -> bool:
         """Whether this frame's fit is chained: always, except just after a real dropout, until the floor has
         given `return_frames` strong fits in a row."""
+        self._quality = quality  # floor_seen's fit, when it is chained
         if not valid:
             return False
         if not self._started or not self.in_dropout:
@@ -292,9 +317,10 @@ class Fusion:
             turn = 0.0  # an automobile-type chassis cannot turn on the spot
         elif gyro_turn is not None and self.gyro is not None:
             turn = self.gyro.true_turn(gyro_turn, dt)
-            # The calibration's own uncertainty is taken as white here: a dropout is short against the time
-            # the bias takes to wander.
-            q[2, 2] = self.gyro.turn_variance(dt, turn)
+            # The calibration's bias error is coherent over the dropout (it is short against the time the bias
+            # takes to wander); the heading's cross-covariance with the position it bends is left out.
+            q[2, 2] = self.gyro.turn_variance(dt, turn, self._dropout_s)
+            self._dropout_s += dt
         else:
             turn = x[3] * ds
             f[2, 3] = ds
@@ -317,12 +343,16 @@ class Fusion:
         self.yaw_rate = turn / dt if dt > 0 else 0.0
         if keyframe:  # the flow's new keyframe is this (bridged) frame
             self.kf, self.kf_cov = self.pose, self.pose_cov.copy()
+            self._kf_frames = 0
+            self._kf_quality = self._quality
+        self._quality = 0.0
 
     def _begin_dropout(self) -> None:
         p = self.p
         self.in_dropout = True
         self._strong = 0
         self._dropout_frames = 0
+        self._dropout_s = 0.0
         self._run_before, self._seen_run = self._seen_run, 0
         self._bridge = np.array([*self.pose, 0.0])
         self._bridge_cov = np.zeros((4, 4))
@@ -354,10 +384,10 @@ class Fusion:
             seg[2] += dt
             # The chain's heading error over the segment: a fit's and the view's at each end (not each frame),
             # and its walk over the distance between.
-            seg[3] += chain_var + p.view_sigma_rad**2 if seg[3] == 0.0 else 0.0
+            seg[3] += chain_var + p.gyro_chain_view_rad**2 if seg[3] == 0.0 else 0.0
             seg[4] += self._chain_step
             if seg[2] >= p.gyro_segment_s:
-                g.update(seg[0], seg[1], seg[2], 2.0 * seg[3] + p.flow_yaw_walk_rad**2 * seg[4])
+                g.update(seg[0], seg[1], seg[2], 2.0 * seg[3] + p.gyro_chain_walk_rad**2 * seg[4])
                 self._seg = [0.0, 0.0, 0.0, 0.0, 0.0]
         else:
             self._seg = [0.0, 0.0, 0.0, 0.0, 0.0]

@@ -61,10 +61,15 @@ class FusionParams(_Params):
     # √m of travel, and what does not (the chassis' pitch and bounce shift the floor seen by millimetres and give
     # it back), published but never chained.
     flow_cov_floor_m: float = Field(2e-6, gt=0, description="the smallest per-axis flow standard deviation believed")
-    flow_walk_m: float = Field(0.0007, ge=0, description="m per √m of travel")
-    flow_yaw_walk_rad: float = Field(0.002, ge=0, description="rad per √m of travel")
-    view_sigma_m: float = Field(0.0007, ge=0, description="m: the view's offset by the chassis' pitch and bounce")
-    view_sigma_rad: float = Field(0.001, ge=0, description="rad: the same for the heading")
+    flow_walk_m: float = Field(0.0001, ge=0, description="m per √m of travel")
+    flow_yaw_walk_rad: float = Field(0.0003, ge=0, description="rad per √m of travel")
+    # …and a heading walk that grows with the floor's motion a frame beyond flow_motion_free_m (blur, the tracks'
+    # longer search): its variance per metre of travel is flow_yaw_motion_rad² per metre of that excess motion.
+    flow_yaw_motion_rad: float = Field(0.02, ge=0, description="rad per √m of travel per √m of motion a frame")
+    flow_motion_free_m: float = Field(0.003, ge=0, description="m a frame of motion that adds no heading walk")
+    flow_weak_quality: float = Field(0.2, ge=0, le=1, description="a fit below this quality: covariance × (this/q)²")
+    view_sigma_m: float = Field(0.0001, ge=0, description="m: the view's offset by the chassis' pitch and bounce")
+    view_sigma_rad: float = Field(0.0001, ge=0, description="rad: the same for the heading")
     # The chassis pitches with acceleration and shifts the floor the camera sees by about its height × the pitch
     # (1° per m/s² and a few tenths of bounce on a small robot's tyres): what the wheel's scale check allows for.
     pitch_per_accel_rad: float = Field(0.0175, ge=0, description="rad per m/s² of forward acceleration")
@@ -93,6 +98,11 @@ class FusionParams(_Params):
     gyro_bias_rps: float = Field(0.0, ge=-0.5, le=0.5, exclude=True)
     gyro_scale: float = Field(1.0, ge=0.5, le=1.5, exclude=True)
     gyro_segment_s: float = Field(0.25, gt=0, description="the flow's heading calibrates the gyro over this long")
+    # The chain's change of heading over a segment, as the calibration weighs it: the fit's own variance, a walk
+    # and a view term wider than the published covariance's (flow_yaw_walk_rad, view_sigma_rad), so that a
+    # stretch of fits worse than their model does not teach the gyro a wrong bias.
+    gyro_chain_walk_rad: float = Field(0.002, ge=0, description="rad per √m of travel")
+    gyro_chain_view_rad: float = Field(0.001, ge=0, description="rad at each end of a segment")
     # Slip: wheel and floor distances are compared over slip_window_s and may differ by slip_tol_m plus
     # slip_tol_frac of the distance; the wheel stays distrusted slip_hold_s after a disagreement.
     slip_window_s: float = Field(0.15, gt=0)
