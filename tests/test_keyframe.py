@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import itertools
 import math
+import pickle
 
 import cv2
 import numpy as np
@@ -16,7 +17,7 @@ import pytest
 
 from robotd.estimator.camera_model import CameraModel, Intrinsics, Mount
 from robotd.estimator.flow import KeyframeFlow, KeyframeParams
-from robotd.estimator.se2 import wrap_angle
+from robotd.estimator.se2 import compose_jacobians, wrap_angle
 from robotd.sim.render import Lens, Placement, floor_under_pixels, illumination
 from robotd.sim.simulate import TYPICAL_DISTORTION
 
@@ -297,6 +298,28 @@ def test_covariances_are_positive_definite_and_grow_with_keyframes(tilted):
     # …and it is not absurd: the true error lies within a few sigma of it.
     err = np.subtract(steps[-1].pose, arc(0.15, 0.0, 0.2, 1.0))
     assert np.all(np.abs(err[:2]) <= 10 * np.sqrt(np.diag(steps[-1].cov))[:2] + POS_TOL_M)
+
+
+def test_covariances_multiplied_when_read_are_the_eager_products(tilted):
+    """cov and delta_cov are multiplied out only when read (the fused odometry never reads them): read long after
+    the steps, they must be the very bits of the propagation written out here, frame by frame."""
+    cam, scene = tilted
+    steps = run(KeyframeFlow(cam), scene, [arc(0.15, 0.0, 0.2, i / 60) for i in range(61)])
+    assert sum(s.keyframe for s in steps) >= 4 and all(s.valid for s in steps[1:])
+    kf_pose, kf_cov = (0.0, 0.0, 0.0), np.zeros((3, 3))
+    prev_rel, prev_rel_cov = (0.0, 0.0, 0.0), np.zeros((3, 3))
+    for s in steps[1:]:  # read only now, after every step was made
+        ja, jb = compose_jacobians(kf_pose, s.rel)
+        assert np.array_equal(s.cov, ja @ kf_cov @ ja.T + jb @ s.rel_cov @ jb.T)
+        c, sn = math.cos(prev_rel[2]), math.sin(prev_rel[2])
+        rot = np.array([[c, sn, 0.0], [-sn, c, 0.0], [0.0, 0.0, 1.0]])
+        assert np.array_equal(s.delta_cov, rot @ (s.rel_cov + prev_rel_cov) @ rot.T)
+        prev_rel, prev_rel_cov = s.rel, s.rel_cov
+        if s.keyframe:
+            kf_pose, kf_cov = s.pose, s.cov
+            prev_rel, prev_rel_cov = (0.0, 0.0, 0.0), np.zeros((3, 3))
+    again = pickle.loads(pickle.dumps(steps[-1]))  # a step travels as plain arrays
+    assert np.array_equal(again.cov, steps[-1].cov) and np.array_equal(again.delta_cov, steps[-1].delta_cov)
 
 
 def test_the_covariance_grows_while_blind(flat):

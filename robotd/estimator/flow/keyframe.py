@@ -35,6 +35,45 @@ INDEPENDENT_TRACKS = 64  # tracks a fit's covariance counts as independent at mo
 QUALITY_INLIERS = 24  # inliers for a full inlier-count share of the quality (fewer on frames tracking the subset)
 
 
+class _Later:
+    """A covariance multiplied out when first needed, once (see _KeyframeStep)."""
+
+    __slots__ = ("_make", "_value")
+
+    def __init__(self, make) -> None:
+        self._make, self._value = make, None
+
+    def __call__(self) -> np.ndarray:
+        if self._value is None:
+            self._value, self._make = self._make(), None
+        return self._value
+
+
+def _maybe_later(name: str) -> property:
+    key = "_later_" + name
+
+    def get(self) -> np.ndarray:
+        v = self.__dict__[key]
+        return v() if isinstance(v, _Later) else v
+
+    def put(self, v) -> None:
+        self.__dict__[key] = v
+
+    return property(get, put)
+
+
+class _KeyframeStep(FlowStep):
+    """A FlowStep whose cov and delta_cov may be given as _Later. The fused odometry reads neither, and their 3×3
+    products cost about a fortieth of a frame: they are multiplied only when read, from the same arrays (which
+    nothing changes in place), so they are the very bits the eager products were."""
+
+    cov = _maybe_later("cov")
+    delta_cov = _maybe_later("delta_cov")
+
+    def __getstate__(self) -> dict:
+        return {k: (v() if isinstance(v, _Later) else v) for k, v in self.__dict__.items()}
+
+
 def floor_sight_mask(camera: CameraModel, scale: int, border_px: int, footprint_ratio: float) -> np.ndarray:
     """uint8 mask (at 1/scale resolution) of pixels that see the floor finely and sit away from the border."""
     h, w = camera.height // scale, camera.width // scale
@@ -165,6 +204,9 @@ class KeyframeFlow:
         # Below ~2 px/s the direction means little (standing, or turning on the spot).
         return v / n if n > 2.0 else None
 
+    def _pose_cov(self) -> np.ndarray:
+        return self._cov() if isinstance(self._cov, _Later) else self._cov
+
     def _to_mid_row_time(self, pixels: np.ndarray, floor: np.ndarray, vel: Pose2) -> np.ndarray:
         """Moves floor points seen by rolling-shutter rows to where they were at the frame's (middle-row) time."""
         if self.camera.readout_s == 0.0:
@@ -179,7 +221,7 @@ class KeyframeFlow:
     def _new_keyframe(self, frame: np.ndarray) -> None:
         """Makes frame the keyframe, with fresh features: live tracks carried over would chain their error
         through keyframes."""
-        self._kf_pose, self._kf_cov = self._pose, self._cov
+        self._kf_pose, self._kf_cov = self._pose, self._pose_cov()
         self._rel, self._rel_cov = (0.0, 0.0, 0.0), ZERO3.copy()
         p = self.p
         pts = self._detect(frame)
@@ -281,14 +323,21 @@ class KeyframeFlow:
             self._rel_cov = prev_rel_cov + np.diag([lin, lin, (0.01 + 0.2 * abs(wz)) ** 2 * dt])
             valid, inliers, quality = False, 0, 0.0
 
-        ja, jb = compose_jacobians(self._kf_pose, self._rel)
+        kf_pose, kf_cov, rel, rel_cov = self._kf_pose, self._kf_cov, self._rel, self._rel_cov
+
+        def pose_cov() -> np.ndarray:
+            ja, jb = compose_jacobians(kf_pose, rel)
+            return ja @ kf_cov @ ja.T + jb @ rel_cov @ jb.T
+
+        def increment_cov() -> np.ndarray:
+            c, s = math.cos(prev_rel[2]), math.sin(prev_rel[2])
+            rot = np.array([[c, s, 0.0], [-s, c, 0.0], [0.0, 0.0, 1.0]])
+            # Both ends of the increment carry keyframe noise; adding them is the conservative bound.
+            return rot @ (rel_cov + (prev_rel_cov if valid else ZERO3)) @ rot.T
+
         self._pose = compose(self._kf_pose, self._rel)
-        self._cov = ja @ self._kf_cov @ ja.T + jb @ self._rel_cov @ jb.T
+        self._cov = _Later(pose_cov)  # multiplied out if read, or when this frame becomes the keyframe
         delta = between(prev_rel, self._rel)
-        c, s = math.cos(prev_rel[2]), math.sin(prev_rel[2])
-        rot = np.array([[c, s, 0.0], [-s, c, 0.0], [0.0, 0.0, 1.0]])
-        # Both ends of the increment carry keyframe noise; adding them is the conservative bound.
-        delta_cov = rot @ (self._rel_cov + (prev_rel_cov if valid else ZERO3)) @ rot.T
         if valid and dt > 0:
             a = p.velocity_smoothing
             self._vel = (
@@ -323,12 +372,12 @@ class KeyframeFlow:
             # Only a measured motion counts: a predicted one may be a robot that stopped on a blank floor.
             moved = math.hypot(delta[0] - delta[2] * cy, delta[1] + delta[2] * cx) / self._mpp if valid else 0.0
             self._flat.observe(raw, moved)
-        return FlowStep(
+        return _KeyframeStep(
             t_ns,
             self._pose,
             self._cov,
             delta,
-            delta_cov,
+            _Later(increment_cov),
             self._vel,
             quality,
             valid,
