@@ -114,3 +114,28 @@ def test_the_published_noise_model_does_not_move_the_pose_nor_the_gyro_calibrati
     assert np.array_equal(a, b)
     assert bias_a == bias_b and bias_a != FusionParams().gyro_bias_rps
     assert var_b > 2 * var_a  # the covariance did change
+
+
+def test_a_scale_applies_to_the_camera_s_motion_not_to_the_lever_arm_s_swing():
+    """A camera 0.12 m ahead of the axle, its height 3 % off: the flow's base motion is the camera's (3 % short)
+    less the lever arm's swing (exact). λ = 1.03 on the base's motion is off sideways by 0.03 × 0.12 m per radian
+    turned; with the lever arm known it is exact."""
+    lever, lam = (0.12, 0.0), 1.03
+    arc_r, turn = 0.5, 0.1  # one keyframe: 0.1 rad along a 0.5 m arc
+    base = (arc_r * math.sin(turn), arc_r * (1 - math.cos(turn)), turn)
+    swing = ((math.cos(turn) - 1) * lever[0], math.sin(turn) * lever[0])
+    camera = (base[0] + swing[0], base[1] + swing[1])
+    measured = (camera[0] / lam - swing[0], camera[1] / lam - swing[1], turn)  # what the flow reports
+    plain, known = Fusion(), Fusion(lever_m=lever)
+    for fu in (plain, known):
+        assert fu.trusts(True, 1.0)
+        fu.floor_seen(measured, Z3, True, lam)
+    assert known.pose == pytest.approx(base, abs=1e-12)
+    sideways = plain.pose[1] - base[1]
+    assert sideways == pytest.approx(-(lam - 1) * lever[0] * math.sin(turn), rel=1e-9)
+    # λ = 1: the lever arm changes nothing, bit for bit.
+    a, b = Fusion(), Fusion(lever_m=lever)
+    for fu in (a, b):
+        assert fu.trusts(True, 1.0)
+        fu.floor_seen(measured, Z3, True, 1.0)
+    assert a.pose == b.pose

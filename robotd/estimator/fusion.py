@@ -222,8 +222,11 @@ class Fusion:
     """The fused pose, one frame at a time: see the module docstring. Pure; Odometry drives it."""
 
     def __init__(self, params: FusionParams | None = None, count_m: float = ROBOT_WHEEL.metres_per_count, *,
-                 gyro: bool = False) -> None:  # fmt: skip
+                 gyro: bool = False, lever_m: tuple[float, float] = (0.0, 0.0)) -> None:  # fmt: skip
         self.p = params or FusionParams()
+        # The camera's optical centre on the base (x ahead, y left, m): λ scales the camera's motion, not the
+        # lever arm's swing in a turn. (0, 0): λ scales the base's motion, as before this was known.
+        self.lever_m = (float(lever_m[0]), float(lever_m[1]))
         self.count_m = count_m
         self.gyro = GyroCalibration(self.p) if gyro else None
         self.slip = Slip(self.p)
@@ -274,6 +277,14 @@ class Fusion:
         if quality < p.flow_weak_quality:
             rel_cov = rel_cov * (p.flow_weak_quality / max(quality, WEAK_QUALITY_MIN)) ** 2
         scaled = (lam * rel[0], lam * rel[1], rel[2])
+        if lam != 1.0 and self.lever_m != (0.0, 0.0):
+            # λ scales the camera's motion, not the base's: the base's is the camera's less the lever arm's swing
+            # in the turn, (R(θ) − I)·m, which the flow got right whatever the height. So the base moved
+            # λ·rel + (λ − 1)·(R(θ) − I)·m.
+            c, s = math.cos(rel[2]), math.sin(rel[2])
+            mx, my = self.lever_m
+            k = lam - 1.0
+            scaled = (scaled[0] + k * ((c - 1.0) * mx - s * my), scaled[1] + k * (s * mx + (c - 1.0) * my), rel[2])
         before = self.pose
         self.pose = compose(self.kf, scaled)
         self._chain_step = math.hypot(self.pose[0] - before[0], self.pose[1] - before[1])
