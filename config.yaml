@@ -72,7 +72,10 @@ estimator:
     max_keyframe_yaw_rad: 0.15  # ...or this much rotation
     footprint_ratio: 1.3      # detect where a pixel's floor footprint is at most this x the finest
     flat_field: true          # divide out the LED hot spot and vignetting
-  fusion:                     # the fusion's noise model (docs/estimator.md); every key optional, defaults shown
+  fusion:                     # the fusion's noise model (docs/estimator.md); every key optional, some defaults shown
+    flow_yaw_walk_rad: 0.0003 # the chain's heading walk per √m beyond its fits' own (slow, sharp floor)...
+    flow_yaw_motion_rad: 0.02 # ...and more as the floor moves more than flow_motion_free_m (0.003 m) a frame
+    flow_weak_quality: 0.2    # fits below this quality (and fits against their keyframe) count for less
     return_quality: 0.6       # after a dropout the floor's fits are chained again after this quality...
     return_frames: 3          # ...this many times in a row
     wheel_scale_sigma: 0.005  # the wheel's circumference known to this share (dead reckoning)
