@@ -77,7 +77,11 @@ class Odometry:
 
     def reset(self) -> None:
         self.estimator.reset()
-        self._fusion = Fusion(self._fusion_params, self.wheel.metres_per_count, gyro=self._yaw_axis is not None)
+        # The camera's place ahead of the axle: the wheel's scale applies to the camera's motion, not to the
+        # swing of that lever in a turn (fusion.py, lever_m).
+        lever = (self.camera.mount.x_m, self.camera.mount.y_m)
+        self._fusion = Fusion(self._fusion_params, self.wheel.metres_per_count, gyro=self._yaw_axis is not None,
+                              lever_m=lever)  # fmt: skip
         self._odometer = WheelOdometer(self.wheel)
         self._pending: deque[tuple[int, int]] = deque()
         self._wheel_track: deque[tuple[int, float]] = deque()  # (t_ns, distance) over WHEEL_SPEED_WINDOW_S
