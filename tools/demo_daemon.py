@@ -42,7 +42,8 @@ def on_sample(sample) -> None:  # zenoh's thread: parse and append only
 
 
 with open_session(loopback_config(listen=port)) as session:
-    sub = session.declare_subscriber("robotd/demo/**", on_sample)
+    # By name: a wildcard would also take the IMU readings and ask for the camera preview (robotd/demo/image).
+    subs = [session.declare_subscriber(f"robotd/demo/{topic}", on_sample) for topic in ("pose", "health")]
     t0 = time.monotonic()
     daemon = subprocess.Popen([sys.executable, "-m", "robotd.cli", "run", "--config", str(cfg), "--replay", str(rec)])
     stopped.wait(timeout=300)
