@@ -16,6 +16,7 @@ import yaml
 from robotd.messages import Health, Pose
 from robotd.offline.replay import replay
 from robotd.recording import load as read_recording
+from tests.e2e.daemons import run_until_stopped
 from tests.e2e.zenoh_helpers import Collector, free_port, loopback_config, open_session
 
 pytestmark = pytest.mark.e2e
@@ -62,12 +63,7 @@ def test_daemon_publishes_the_replay_trajectory_and_stops_cleanly(short_drive, t
     with open_session(loopback_config(listen=port)) as session:
         col = Collector(session, "robotd/e2e/**")
         daemon = start_daemon(cfg, short_drive)
-        try:
-            finished = col.wait_for(lambda s: any(h["state"] == "stopped" for h in s["robotd/e2e/health"]), 120)
-            daemon.wait(timeout=30)
-        finally:
-            if daemon.poll() is None:
-                daemon.kill()
+        finished = run_until_stopped(daemon, col, "e2e")
     assert finished, daemon.stderr.read()
     assert daemon.returncode == 0
     assert col.encodings == {"application/json"}

@@ -7,7 +7,6 @@ import json
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
@@ -18,6 +17,7 @@ from robotd.hardware.camera import replay_period_ns
 from robotd.messages import Health, Pose
 from robotd.offline.replay import replay
 from robotd.tum import read_tum
+from tests.e2e.daemons import run_until_stopped, wait_for_control_socket
 from tests.e2e.imu_drive import imu_drive_path
 from tests.e2e.zenoh_helpers import Collector, free_port, loopback_config, open_session
 
@@ -45,12 +45,7 @@ def test_the_daemon_replays_the_imu_into_its_filter_and_reports_it_in_health(imu
         col = Collector(session, "robotd/imu/**")
         daemon = subprocess.Popen(ROBOTD + ["run", "--config", str(cfg)], stdout=subprocess.PIPE,
                                   stderr=subprocess.PIPE, text=True)  # fmt: skip
-        try:
-            finished = col.wait_for(lambda s: any(h["state"] == "stopped" for h in s["robotd/imu/health"]), 120)
-            daemon.wait(timeout=30)
-        finally:
-            if daemon.poll() is None:
-                daemon.kill()
+        finished = run_until_stopped(daemon, col, "imu")
     err = daemon.stderr.read()
     assert finished, err
     assert daemon.returncode == 0, err
@@ -88,10 +83,7 @@ def test_record_writes_the_imu_the_daemon_gets_and_the_recording_replays_with_it
     daemon = subprocess.Popen(ROBOTD + ["run", "--config", str(cfg)], stdout=subprocess.PIPE,
                               stderr=subprocess.PIPE, text=True)  # fmt: skip
     try:
-        deadline = time.monotonic() + 60
-        while not sock.exists() and time.monotonic() < deadline and daemon.poll() is None:
-            time.sleep(0.05)
-        assert sock.exists(), daemon.stderr.read() if daemon.poll() is not None else "no control socket"
+        wait_for_control_socket(daemon, sock)
         out_dir = tmp_path / "drive"
         got = subprocess.run(ROBOTD + ["record", str(out_dir), "--socket", str(sock), "--duration", "1.0"],
                              capture_output=True, text=True, timeout=60)  # fmt: skip

@@ -21,6 +21,7 @@ from robotd import recording
 from robotd.daemon.publisher import Publisher
 from robotd.messages import Pose
 from robotd.tum import read_tum
+from tests.e2e.daemons import wait_for_control_socket
 from tests.e2e.zenoh_helpers import free_port, loopback_config, open_session
 
 pytestmark = pytest.mark.e2e
@@ -178,10 +179,7 @@ def _daemon_with_control(tmp_path: Path, rec: Path) -> tuple[subprocess.Popen, P
     cfg.write_text(yaml.safe_dump({"robot_id": "rec", "encoder": {"driver": "replay"}, "camera": {"replay_loops": 20},
                                    "control": {"socket": str(sock)}, "zenoh": loopback_config()}))  # fmt: skip
     daemon = start(["run", "--config", str(cfg), "--replay", str(rec)])
-    deadline = time.monotonic() + 60
-    while not sock.exists() and time.monotonic() < deadline and daemon.poll() is None:
-        time.sleep(0.05)
-    assert sock.exists(), daemon.stderr.read() if daemon.poll() is not None else "no control socket"
+    wait_for_control_socket(daemon, sock)
     return daemon, sock
 
 
