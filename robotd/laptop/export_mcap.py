@@ -24,7 +24,6 @@ Times are the recording's own clock (CLOCK_MONOTONIC on the robot), the same as 
 
 from __future__ import annotations
 
-import math
 from collections.abc import Callable
 from pathlib import Path
 
@@ -33,7 +32,7 @@ import numpy as np
 from robotd import recording
 from robotd.errors import OutputError, TrajectoryError, Unavailable
 from robotd.estimator.camera_model import CameraModel, mount_rotation
-from robotd.estimator.se2 import yaw_to_quaternion
+from robotd.estimator.se2 import rotation_to_quaternion, yaw_to_quaternion
 from robotd.messages import Health, Pose
 from robotd.offline.evaluate import relative_to_start, truth_at
 from robotd.tum import read_tum
@@ -55,22 +54,6 @@ IMU_SCHEMA = {
     },
     "required": ["timestamp", "frame_id", "angular_velocity", "linear_acceleration"],
 }  # fmt: skip
-
-
-def _quaternion(r: np.ndarray) -> tuple[float, float, float, float]:
-    """(x, y, z, w) of a rotation matrix (Shepperd's method: stable for every rotation)."""
-    t = np.trace(r)
-    if t > 0:
-        s = 2.0 * math.sqrt(1.0 + t)
-        return ((r[2, 1] - r[1, 2]) / s, (r[0, 2] - r[2, 0]) / s, (r[1, 0] - r[0, 1]) / s, 0.25 * s)
-    i = int(np.argmax(np.diag(r)))
-    j, k = (i + 1) % 3, (i + 2) % 3
-    s = 2.0 * math.sqrt(1.0 + r[i, i] - r[j, j] - r[k, k])
-    q = [0.0, 0.0, 0.0, (r[k, j] - r[j, k]) / s]
-    q[i] = 0.25 * s
-    q[j] = (r[j, i] + r[i, j]) / s
-    q[k] = (r[k, i] + r[i, k]) / s
-    return q[0], q[1], q[2], q[3]
 
 
 class _Channels:
@@ -176,8 +159,8 @@ def export(rec_path: Path, out: Path, est_path: Path | None = None, *, fusion: b
     c = _Channels(ctx, truth is not None, rec.encoder is not None, est is None, rec.imu is not None)
     cam = rec.camera
     m = cam.mount
-    mount_q = _quaternion(mount_rotation(m))
-    imu_q = _quaternion(rec.imu.info.rotation()) if rec.imu is not None else None
+    mount_q = rotation_to_quaternion(mount_rotation(m))
+    imu_q = rotation_to_quaternion(rec.imu.info.rotation()) if rec.imu is not None else None
     imu = rec.imu_by_frame()  # likewise for the IMU
     stamps = rec.t_ns.tolist()
     wheel = rec.wheel_by_frame()  # the samples up to each frame's time, as the odometry gets them

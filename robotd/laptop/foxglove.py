@@ -45,7 +45,7 @@ from typing import NamedTuple
 from pydantic import ValidationError
 
 from robotd.errors import Unavailable, UsageError
-from robotd.estimator.se2 import yaw_to_quaternion
+from robotd.estimator.se2 import rotation_to_quaternion, yaw_to_quaternion
 from robotd.laptop.listen import is_one_robot, open_session, zenoh_config
 from robotd.messages import Health, ImageInfo, Imu, Pose, Status, key
 
@@ -427,7 +427,6 @@ def mounts_from_status(status: Status) -> list[tuple[str, tuple, tuple]]:
     configured, only its axes: at base_link's origin, as export-mcap puts it."""
     from robotd.config import ImuMount, Mount
     from robotd.estimator import camera_model, imu
-    from robotd.laptop.export_mcap import _quaternion
 
     if status.mounts is not None:
         m, im = status.mounts.camera, status.mounts.imu
@@ -437,9 +436,10 @@ def mounts_from_status(status: Status) -> list[tuple[str, tuple, tuple]]:
         has_imu = cfg.get("imu", {}).get("driver", "none") != "none"
         im = ImuMount.model_validate(cfg["imu"]["mount"]) if has_imu else None
     r_cam = camera_model.mount_rotation(camera_model.Mount(m.x_m, m.y_m, m.height_m, m.pitch_rad, m.yaw_rad))
-    out = [("camera", (m.x_m, m.y_m, m.height_m), _quaternion(r_cam))]
+    out = [("camera", (m.x_m, m.y_m, m.height_m), rotation_to_quaternion(r_cam))]
     if im is not None:
-        out.append(("imu", (0.0, 0.0, 0.0), _quaternion(imu.mount_rotation(im.roll_rad, im.pitch_rad, im.yaw_rad))))
+        r_imu = imu.mount_rotation(im.roll_rad, im.pitch_rad, im.yaw_rad)
+        out.append(("imu", (0.0, 0.0, 0.0), rotation_to_quaternion(r_imu)))
     return out
 
 

@@ -9,12 +9,12 @@ The IMU frame is the IMU's own axes, in which its readings are published.
 
 from __future__ import annotations
 
-import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
 
+from robotd.estimator.se2 import rotation_to_quaternion, yaw_to_quaternion
 from robotd.messages import Pose
 from robotd.ros2.keys import TYPE_HASH_UNSUPPORTED, Distro
 
@@ -39,27 +39,9 @@ def pose_covariance(cov3: Sequence[float]) -> np.ndarray:
     return out
 
 
-def yaw_quaternion(yaw: float) -> tuple[float, float, float, float]:
-    """(x, y, z, w) of a rotation by yaw about z."""
-    return 0.0, 0.0, math.sin(yaw / 2), math.cos(yaw / 2)
-
-
 def matrix_quaternion(r: np.ndarray) -> tuple[float, float, float, float]:
-    """(x, y, z, w), w ≥ 0, of a 3×3 rotation matrix (Shepperd's method: stable for every rotation)."""
-    m = np.asarray(r, dtype=np.float64)
-    t = np.trace(m)
-    if t > 0:
-        s = 2.0 * math.sqrt(1.0 + t)
-        q = ((m[2, 1] - m[1, 2]) / s, (m[0, 2] - m[2, 0]) / s, (m[1, 0] - m[0, 1]) / s, s / 4)
-    else:
-        i = int(np.argmax(np.diag(m)))
-        j, k = (i + 1) % 3, (i + 2) % 3
-        s = 2.0 * math.sqrt(1.0 + m[i, i] - m[j, j] - m[k, k])
-        v = [0.0, 0.0, 0.0]
-        v[i] = s / 4
-        v[j] = (m[j, i] + m[i, j]) / s
-        v[k] = (m[k, i] + m[i, k]) / s
-        q = (v[0], v[1], v[2], (m[k, j] - m[j, k]) / s)
+    """(x, y, z, w) of a 3×3 rotation matrix, with w ≥ 0 (one of the two quaternions of every rotation)."""
+    q = rotation_to_quaternion(np.asarray(r, dtype=np.float64))
     sign = -1.0 if q[3] < 0 else 1.0
     return tuple(float(sign * c) for c in q)  # type: ignore[return-value]
 
@@ -113,7 +95,7 @@ class RosMessages:
     def odometry(self, pose: Pose, stamp_ns: int) -> bytes:
         """nav_msgs/Odometry: the pose in odom with its covariance, the twist in base_link."""
         p = self._pose_cov(pose=self._pose(position=self._point(x=pose.x_m, y=pose.y_m, z=0.0),
-                                           orientation=self._quaternion(yaw_quaternion(pose.yaw_rad))),
+                                           orientation=self._quaternion(yaw_to_quaternion(pose.yaw_rad))),
                            covariance=pose_covariance(pose.cov))  # fmt: skip
         tw = self._twist_cov(twist=self._twist(linear=self._vec(x=pose.vx_mps, y=0.0, z=0.0),
                                                angular=self._vec(x=0.0, y=0.0, z=pose.yaw_rate_rps)),
@@ -128,7 +110,7 @@ class RosMessages:
     def tf_pose(self, pose: Pose, stamp_ns: int) -> bytes:
         """tf2_msgs/TFMessage with odom → base_link."""
         t = self._transform_stamped(stamp_ns, self.odom, self.base_link, (pose.x_m, pose.y_m, 0.0),
-                                    yaw_quaternion(pose.yaw_rad))  # fmt: skip
+                                    yaw_to_quaternion(pose.yaw_rad))  # fmt: skip
         return self._serialize(self._tf(transforms=[t]), TF_MESSAGE)
 
     def tf_mounts(self, mounts: Sequence[Mount], stamp_ns: int) -> bytes:
