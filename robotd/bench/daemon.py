@@ -187,7 +187,8 @@ def _tree(pid: int) -> list[int]:
     return out
 
 
-def _cpu_rss(pids: list[int]) -> tuple[float, int]:
+def cpu_rss(pids: list[int]) -> tuple[float, int]:
+    """CPU seconds (user + system) and resident bytes of the processes, from /proc; a process gone counts 0."""
     cpu, rss = 0.0, 0
     for p in pids:
         try:
@@ -281,11 +282,11 @@ def measure(rec: Path, workdir: Path, loops: int = 1, slow_subscriber_ms: float 
         while proc.poll() is None:
             if t_start is None and poses_recv:
                 t_start = time.monotonic()
-                cpu0, _ = _cpu_rss(_tree(proc.pid))
-                parent0, _ = _cpu_rss([proc.pid])
+                cpu0, _ = cpu_rss(_tree(proc.pid))
+                parent0, _ = cpu_rss([proc.pid])
             if t_start is not None:
-                cpu, rss = _cpu_rss(_tree(proc.pid))
-                parent, _ = _cpu_rss([proc.pid])
+                cpu, rss = cpu_rss(_tree(proc.pid))
+                parent, _ = cpu_rss([proc.pid])
                 samples.append((time.monotonic(), cpu, rss))
             time.sleep(0.5)
         done.wait(5)

@@ -15,7 +15,6 @@ from __future__ import annotations
 import argparse
 import base64
 import json
-import os
 import re
 import signal
 import struct
@@ -25,10 +24,10 @@ import threading
 import time
 from collections import defaultdict
 
+from robotd.bench.daemon import cpu_rss
 from robotd.messages import Health, Imu, Pose, key
 
 SUBPROTOCOL = "foxglove.sdk.v1"
-CLK_TCK = os.sysconf("SC_CLK_TCK")
 
 
 class FoxgloveClient:
@@ -162,12 +161,6 @@ class FoxgloveClient:
         self.close()
 
 
-def _cpu_s(pid: int) -> float:
-    with open(f"/proc/{pid}/stat") as f:
-        fields = f.read().rsplit(")", 1)[1].split()
-    return (int(fields[11]) + int(fields[12])) / CLK_TCK  # utime, stime
-
-
 def _wait_line(stream, needle: str, timeout_s: float) -> str:
     got: list[str] = []
     found = threading.Event()
@@ -232,14 +225,14 @@ def run(robots: int = 4, rate_hz: float = 120.0, seconds: float = 10.0, imu_hz: 
                     imus += 1
                 time.sleep(max(0.0, t0 + (k + 1) / rate_hz - time.monotonic()))
 
-        cpu0, wall0 = _cpu_s(bridge.pid), time.monotonic()
+        cpu0, wall0 = cpu_rss([bridge.pid])[0], time.monotonic()
         threads = [threading.Thread(target=drive, args=(i,)) for i in range(robots)]
         for t in threads:
             t.start()
         for t in threads:
             t.join()
         client.wait_for(lambda c: all(c.count(f"/{r}/pose") >= seq0 + n for r in ids), 5.0)
-        cpu, wall = _cpu_s(bridge.pid) - cpu0, time.monotonic() - wall0
+        cpu, wall = cpu_rss([bridge.pid])[0] - cpu0, time.monotonic() - wall0
         lat_ms, delivered = [], {}
         for r in ids:
             with client._cond:

@@ -82,8 +82,7 @@ class _Topic:
         self._pub = session.declare_publisher(names.key, congestion_control=zenoh.CongestionControl.DROP,
                                               reliability=reliability)  # fmt: skip
         self._token = session.liveliness().declare_token(names.token)
-        self.seq = 0  # of the last sample put; rmw_zenoh's first is 1
-        self.sent = 0
+        self.seq = 0  # of the last sample put, so also how many were; rmw_zenoh's first is 1
 
     def wanted(self) -> bool:
         return bool(self._pub.matching_status.matching)
@@ -91,7 +90,6 @@ class _Topic:
     def put(self, payload: bytes) -> None:
         self.seq += 1
         self._pub.put(payload, attachment=attachment(self.seq, time.time_ns(), self.names.gid))
-        self.sent += 1
 
     def close(self) -> None:
         for entity in (self._token, self._pub):
@@ -166,4 +164,4 @@ class Ros2Publisher:
             t.close()
         with contextlib.suppress(Exception):
             self._node_token.undeclare()
-        log.info("ros2: %s", ", ".join(f"{t.names.topic} {t.sent} sent" for t in self.topics))
+        log.info("ros2: %s", ", ".join(f"{t.names.topic} {t.seq} sent" for t in self.topics))

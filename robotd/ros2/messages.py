@@ -29,6 +29,9 @@ TWIST_COVARIANCE = np.diag([UNOBSERVED_VARIANCE] * 6).ravel()
 # Where the Pose's row-major 3×3 of (x, y, yaw) goes in ROS's row-major 6×6 of (x, y, z, rot x, rot y, rot z).
 _POSE_AXES = (0, 1, 5)
 _POSE_INDEX = np.array([6 * r + c for r in _POSE_AXES for c in _POSE_AXES])
+# sensor_msgs/Imu's covariances: no orientation (the first element -1, as the message asks), the rest unknown.
+_NO_ORIENTATION_COVARIANCE = np.array([-1.0] + [0.0] * 8)
+_UNKNOWN_COVARIANCE = np.zeros(9)
 _POSE_TEMPLATE = np.diag([0.0, 0.0, UNOBSERVED_VARIANCE, UNOBSERVED_VARIANCE, UNOBSERVED_VARIANCE, 0.0]).ravel()
 
 
@@ -77,6 +80,7 @@ class RosMessages:
         self._transform, self._stamped = t["geometry_msgs/msg/Transform"], t["geometry_msgs/msg/TransformStamped"]
         self._tf = t[TF_MESSAGE]
         self._imu = t[IMU]
+        self._identity = self._quat(x=0.0, y=0.0, z=0.0, w=1.0)  # the Imu's orientation: none (its covariance says)
 
     def type_hash(self, ros_type: str) -> str:
         """The type's hash as it goes into keys: RIHS01_… on Jazzy, TypeHashNotSupported on Humble."""
@@ -123,12 +127,10 @@ class RosMessages:
         """sensor_msgs/Imu in the IMU's axes: no orientation (its covariance's first element -1, as the message
         asks; the quaternion itself the identity, which no consumer chokes on), rates and specific force with
         covariances unknown (all zero)."""
-        no_orientation = np.zeros(9)
-        no_orientation[0] = -1.0
-        msg = self._imu(header=self._stamp(stamp_ns, frame), orientation=self._quat(x=0.0, y=0.0, z=0.0, w=1.0),
-                        orientation_covariance=no_orientation,
+        msg = self._imu(header=self._stamp(stamp_ns, frame), orientation=self._identity,
+                        orientation_covariance=_NO_ORIENTATION_COVARIANCE,
                         angular_velocity=self._vec(x=gyro[0], y=gyro[1], z=gyro[2]),
-                        angular_velocity_covariance=np.zeros(9),
+                        angular_velocity_covariance=_UNKNOWN_COVARIANCE,
                         linear_acceleration=self._vec(x=accel[0], y=accel[1], z=accel[2]),
-                        linear_acceleration_covariance=np.zeros(9))  # fmt: skip
+                        linear_acceleration_covariance=_UNKNOWN_COVARIANCE)  # fmt: skip
         return self._serialize(msg, IMU)

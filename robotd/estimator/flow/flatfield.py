@@ -53,7 +53,6 @@ class FlatField:
         self._gain = np.full((height, width), 255, np.uint8)
         self._unit = 255.0
         self._pending: tuple[np.ndarray, float] | None = None
-        self._small: np.ndarray | None = None  # the latest sample, sub-sampled (uncorrected)
         self.reset()
 
     def reset(self) -> None:
@@ -64,11 +63,6 @@ class FlatField:
         self._pending = None
         self._gain.fill(255)
         self._unit = 255.0
-
-    @property
-    def level(self) -> float:
-        """Mean grey level of the latest sampled frame (uncorrected): worked out when asked, not on every sample."""
-        return 0.0 if self._small is None else float(cv2.mean(self._small)[0])
 
     @property
     def ready(self) -> bool:
@@ -99,7 +93,6 @@ class FlatField:
         )
         small = small.astype(np.float32)
         cv2.accumulateWeighted(small, self._mean, min(1.0, w / min(self._travel_px, self.memory_px)))
-        self._small = small
         self._samples += 1
         warming = self._travel_px < self.settle_px
         due = self._samples % self.refresh_every == 0 or (warming and self._travel_px >= 2.0 * self._refreshed_at_px)
