@@ -25,8 +25,10 @@ refuses a result that fails it (CalibrationRejected, exit 65) unless forced.
 
 from __future__ import annotations
 
+import functools
 import itertools
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -156,7 +158,9 @@ def _pct(x: float) -> str:
 
 # -- mount ------------------------------------------------------------------------------------------------------
 def _mount(rec: recording.Recording, distance_m: float | None, distance_std_m: float, use_encoder: bool,
-           params: KeyframeParams | None, ref: Configured, verdict: Verdict) -> dict:  # fmt: skip
+           params: KeyframeParams | None, ref: Configured, verdict: Verdict,
+           own_track: Callable[[], FlowTrack]) -> dict:  # fmt: skip
+    """own_track(): the flow with the recording's own calibration, the first pass (shared with the gyro's)."""
     cam0 = rec.camera
     height, yaw = cam0.mount.height_m, cam0.mount.yaw_rad
     wheel = _encoder_distance_at(rec) if use_encoder else None
@@ -164,8 +168,8 @@ def _mount(rec: recording.Recording, distance_m: float | None, distance_std_m: f
         distance_m = float(wheel[-1] - wheel[0])
     if distance_m is None or distance_m <= 0.2:
         raise RecordingError(f"{rec.path}: a straight drive of at least 0.2 m is needed (got {distance_m} m)")
-    for _ in range(2):
-        track = _flow_track(rec, _with(cam0, height, yaw), params)
+    for i in range(2):
+        track = own_track() if i == 0 else _flow_track(rec, _with(cam0, height, yaw), params)
         d = track.xy[-1] - track.xy[0]
         flow_len = float(np.hypot(*d))
         if flow_len < 1e-3:
@@ -386,14 +390,16 @@ def calibrate(
     ref = Configured.from_config(against) if against is not None else Configured.from_recording(rec)
     verdict = Verdict()
     result: dict[str, Any] = {"recording": str(rec_path), "against": ref.source}
+    # The flow with the recording's own calibration, run once for the mount's first pass and the gyro.
+    own_track = functools.cache(lambda: _flow_track(rec, rec.camera, params))
     if distance_m is not None or use_encoder:
-        result.update(_mount(rec, distance_m, distance_std_m, use_encoder, params, ref, verdict))
+        result.update(_mount(rec, distance_m, distance_std_m, use_encoder, params, ref, verdict, own_track))
         if distance_m is not None and rec.encoder is not None:
             result["wheel"] = _wheel(rec, distance_m, distance_std_m, ref, verdict)
     if imu:
         # The flow with the recording's own calibration: the mount's track is scaled by a height that may be
         # nonsense, and the standstill test measures metres.
-        track = _flow_track(rec, rec.camera, params)
+        track = own_track()
         result.setdefault("frames", len(rec))
         result.setdefault("frames_with_flow", int(track.valid.sum()))
         result["gyro"] = _gyro(rec, track, ref, verdict)
