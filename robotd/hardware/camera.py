@@ -142,6 +142,7 @@ class Picamera2Camera:
     ) -> None:
         self.width, self.height, self.fps = width, height, fps
         self.asked_fps = fps  # fps, or the sensor mode's maximum once the camera has told it
+        self._modes_read = False  # listing them configures every mode: once (probe or first open) is enough
         self.exposure_us, self.analogue_gain = exposure_us, analogue_gain
         self.sensor_size = sensor_size
         self.buffer_count = buffer_count
@@ -162,19 +163,23 @@ class Picamera2Camera:
             return False
 
     def _clamp_rate(self, cam: Any) -> None:
-        """asked_fps from the configured rate and the sensor mode's maximum, which picamera2 reports."""
+        """asked_fps from the configured rate and the sensor mode's maximum, which picamera2 reports; learnt
+        once, so a restarted camera neither lists the modes again nor repeats the warning."""
+        if self._modes_read:
+            return
         try:
             modes = list(cam.sensor_modes)
         except Exception as e:  # an old picamera2, a driver that lists no modes: ask for the rate as configured
             log.debug("camera: no sensor modes (%s); asking %.2f fps as configured", e, self.fps)
             return
+        self._modes_read = True
         top = fastest_rate(modes, self.sensor_size)
         if top is None:
             log.warning("camera: no sensor mode is %s (picamera2 lists %s); asking %.2f fps as configured",
                         self.sensor_size, [tuple(m.get("size", ())) for m in modes], self.fps)  # fmt: skip
             return
         asked = min(self.fps, top)
-        if asked < self.fps and asked != self.asked_fps:
+        if asked < self.fps:
             size = self.sensor_size
             where = f"the {size[0]}×{size[1]} sensor mode" if size else "the fastest sensor mode"
             log.warning("camera: camera.fps %.2f is more than %s delivers; asking its maximum, %.2f fps",
