@@ -157,7 +157,7 @@ class Odometry:
             self._last_rel = (0.0, 0.0, 0.0) if f.keyframe else None
         if gyro_turn is not None:
             fu.calibrate_gyro(gyro_turn, dt, chain_turn, chain_var, still)
-        else:
+        elif self._yaw_axis is not None:  # an IMU whose readings stopped (without one there is nothing to restart)
             fu.gyro_interrupted()
         wheel_ok = self._wheel_now is not None
         slipping = self._check_slip(t_ns, trusted)
