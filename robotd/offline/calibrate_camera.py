@@ -568,12 +568,13 @@ def main(args) -> int:
     if args.write:
         config_edit.check_can_set(Path(args.write), CALIBRATION_KEYS)  # before the work, not after it
     cfg = load(config_path) if config_path else None
-    if args.write and args.size and _size(args.size) != (cfg.camera.width, cfg.camera.height):
+    size = _size(args.size) if args.size else None
+    if args.write and size is not None and size != (cfg.camera.width, cfg.camera.height):
         raise UsageError(f"--size {args.size} is not {args.write}'s camera size {cfg.camera.width}x"
                          f"{cfg.camera.height}: --write writes at the size the daemon uses")  # fmt: skip
     views = open_views(Path(args.source))
-    if args.size:
-        output_size = _size(args.size)
+    if size is not None:
+        output_size = size
     elif cfg is not None:
         output_size = (cfg.camera.width, cfg.camera.height)
     else:
@@ -597,10 +598,8 @@ def main(args) -> int:
                                        "give --force")  # fmt: skip
         else:
             i = result["intrinsics"]
-            config_edit.set_values(Path(args.write), {
-                "camera.calibration.intrinsics.fx": i["fx"], "camera.calibration.intrinsics.fy": i["fy"],
-                "camera.calibration.intrinsics.cx": i["cx"], "camera.calibration.intrinsics.cy": i["cy"],
-                "camera.calibration.distortion": result["distortion"]})  # fmt: skip
+            values = (i["fx"], i["fy"], i["cx"], i["cy"], result["distortion"])
+            config_edit.set_values(Path(args.write), dict(zip(CALIBRATION_KEYS, values, strict=True)))
             result["written_to"] = args.write
     print(json.dumps(result))  # the numbers, written or not
     if refused is not None:
