@@ -75,43 +75,52 @@ class _Channels:
         self.imu = foxglove.Channel("/imu", schema=IMU_SCHEMA, context=ctx) if has_imu else None
         self.robotd_pose = self.robotd_health = None
         if has_robotd:
-            self.robotd_pose = foxglove.Channel("/robotd/pose", schema=_titled(Pose), context=ctx)
-            self.robotd_health = foxglove.Channel("/robotd/health", schema=_titled(Health), context=ctx)
+            self.robotd_pose = foxglove.Channel("/robotd/pose", schema=titled_schema(Pose), context=ctx)
+            self.robotd_health = foxglove.Channel("/robotd/health", schema=titled_schema(Health), context=ctx)
 
 
-def _titled(model) -> dict:
+# The Foxglove messages robotd builds, shared with the live bridge (robotd/laptop/foxglove.py).
+def titled_schema(model) -> dict:
+    """A pydantic model's JSON schema, titled robotd.<Model> as Foxglove shows it."""
     schema = model.model_json_schema()
     schema["title"] = f"robotd.{model.__name__}"
     return schema
 
 
-def _imu_message(sample) -> dict:
-    g, a = sample.gyro, sample.accel
-    return {"timestamp": {"sec": sample.t_ns // 1_000_000_000, "nsec": sample.t_ns % 1_000_000_000},
-            "frame_id": IMU, "t_ns": sample.t_ns,
+def imu_message(t_ns: int, gyro, accel, stamp_ns: int | None = None, frame_id: str = IMU) -> dict:
+    """An IMU reading on IMU_SCHEMA; stamped at stamp_ns (the reading's own t_ns by default)."""
+    g, a, s = gyro, accel, t_ns if stamp_ns is None else stamp_ns
+    return {"timestamp": {"sec": s // 1_000_000_000, "nsec": s % 1_000_000_000},
+            "frame_id": frame_id, "t_ns": t_ns,
             "angular_velocity": {"x": g[0], "y": g[1], "z": g[2]},
             "linear_acceleration": {"x": a[0], "y": a[1], "z": a[2]}}  # fmt: skip
 
 
-def _stamp(t_ns: int):
+def timestamp_of(t_ns: int):
     from foxglove.messages import Timestamp
 
     return Timestamp(sec=t_ns // 1_000_000_000, nsec=t_ns % 1_000_000_000)
 
 
-def _pose_in_frame(t_ns: int, x: float, y: float, yaw: float):
+def planar_pose(x: float, y: float, yaw: float):
+    """A foxglove Pose on the floor (z 0) turned by yaw."""
     from foxglove.messages import Pose as FgPose
-    from foxglove.messages import PoseInFrame, Quaternion, Vector3
+    from foxglove.messages import Quaternion, Vector3
 
     qx, qy, qz, qw = yaw_to_quaternion(yaw)
-    pose = FgPose(position=Vector3(x=x, y=y, z=0.0), orientation=Quaternion(x=qx, y=qy, z=qz, w=qw))
-    return PoseInFrame(timestamp=_stamp(t_ns), frame_id=ODOM, pose=pose)
+    return FgPose(position=Vector3(x=x, y=y, z=0.0), orientation=Quaternion(x=qx, y=qy, z=qz, w=qw))
 
 
-def _transform(t_ns: int, parent: str, child: str, xyz, q):
+def _pose_in_frame(t_ns: int, x: float, y: float, yaw: float):
+    from foxglove.messages import PoseInFrame
+
+    return PoseInFrame(timestamp=timestamp_of(t_ns), frame_id=ODOM, pose=planar_pose(x, y, yaw))
+
+
+def frame_transform(t_ns: int, parent: str, child: str, xyz, q):
     from foxglove.messages import FrameTransform, Quaternion, Vector3
 
-    return FrameTransform(timestamp=_stamp(t_ns), parent_frame_id=parent, child_frame_id=child,
+    return FrameTransform(timestamp=timestamp_of(t_ns), parent_frame_id=parent, child_frame_id=child,
                           translation=Vector3(x=float(xyz[0]), y=float(xyz[1]), z=float(xyz[2])),
                           rotation=Quaternion(x=q[0], y=q[1], z=q[2], w=q[3]))  # fmt: skip
 
@@ -121,7 +130,7 @@ def _calibration(t_ns: int, cam: CameraModel):
 
     i = cam.intrinsics
     d = list(cam.distortion) + [0.0] * max(0, 5 - len(cam.distortion))
-    return CameraCalibration(timestamp=_stamp(t_ns), frame_id=CAMERA, width=cam.width, height=cam.height,
+    return CameraCalibration(timestamp=timestamp_of(t_ns), frame_id=CAMERA, width=cam.width, height=cam.height,
                              distortion_model="plumb_bob", D=d[:5], K=[i.fx, 0.0, i.cx, 0.0, i.fy, i.cy, 0.0, 0.0, 1.0],
                              R=[1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0],
                              P=[i.fx, 0.0, i.cx, 0.0, 0.0, i.fy, i.cy, 0.0, 0.0, 0.0, 1.0, 0.0])  # fmt: skip
@@ -176,18 +185,18 @@ def export(rec_path: Path, out: Path, est_path: Path | None = None, *, fusion: b
                 c.encoder.log({"t_ns": t_enc, "position": position, "distance_m": enc_dist[j]}, log_time=t_enc)
                 j += 1
             for sample in next(imu):
-                c.imu.log(_imu_message(sample), log_time=sample.t_ns)
+                c.imu.log(imu_message(sample.t_ns, sample.gyro, sample.accel), log_time=sample.t_ns)
                 counts["imu"] += 1
             frame = np.ascontiguousarray(rec.frames[i])
-            c.image.log(RawImage(timestamp=_stamp(t), frame_id=CAMERA, width=cam.width, height=cam.height,
+            c.image.log(RawImage(timestamp=timestamp_of(t), frame_id=CAMERA, width=cam.width, height=cam.height,
                                  encoding="mono8", step=cam.width, data=frame.tobytes()), log_time=t)  # fmt: skip
             counts["frames"] += 1
             if t >= next_calibration:
                 next_calibration = t + 1_000_000_000
                 c.calibration.log(_calibration(t, cam), log_time=t)
-                c.tf.log(_transform(t, BASE, CAMERA, (m.x_m, m.y_m, m.height_m), mount_q), log_time=t)
+                c.tf.log(frame_transform(t, BASE, CAMERA, (m.x_m, m.y_m, m.height_m), mount_q), log_time=t)
                 if imu_q is not None:  # the format gives the IMU's axes, not its place: at base_link's origin
-                    c.tf.log(_transform(t, BASE, IMU, (0.0, 0.0, 0.0), imu_q), log_time=t)
+                    c.tf.log(frame_transform(t, BASE, IMU, (0.0, 0.0, 0.0), imu_q), log_time=t)
             pose_xyyaw = None
             if steps is not None:
                 _, p, took = next(steps)
@@ -208,7 +217,7 @@ def export(rec_path: Path, out: Path, est_path: Path | None = None, *, fusion: b
             if pose_xyyaw is not None:
                 x, y, yaw = pose_xyyaw
                 c.pose.log(_pose_in_frame(t, x, y, yaw), log_time=t)
-                c.tf.log(_transform(t, ODOM, BASE, (x, y, 0.0), yaw_to_quaternion(yaw)), log_time=t)
+                c.tf.log(frame_transform(t, ODOM, BASE, (x, y, 0.0), yaw_to_quaternion(yaw)), log_time=t)
                 counts["poses"] += 1
             if truth is not None:
                 c.truth.log(_pose_in_frame(t, float(truth.xy[i, 0]), float(truth.xy[i, 1]), float(truth.yaw[i])),

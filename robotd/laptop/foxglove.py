@@ -46,6 +46,7 @@ from pydantic import ValidationError
 
 from robotd.errors import Unavailable, UsageError
 from robotd.estimator.se2 import rotation_to_quaternion, yaw_to_quaternion
+from robotd.laptop.export_mcap import frame_transform, imu_message, planar_pose, timestamp_of, titled_schema
 from robotd.laptop.listen import is_one_robot, open_session, zenoh_config
 from robotd.messages import Health, ImageInfo, Imu, Pose, Status, key
 
@@ -96,7 +97,7 @@ class PathTrace:
             if math.hypot(x - lx, y - ly) < self.step_m and turn < self.turn_rad:
                 return False
         self.points.append((x, y, yaw))
-        self.poses.append(_fg_pose(x, y, yaw))
+        self.poses.append(planar_pose(x, y, yaw))
         if len(self.poses) > self.max_poses:
             self.points, self.poses = self.points[::2], self.poses[::2]
             self.step_m *= 2.0
@@ -107,26 +108,6 @@ class PathTrace:
     def clear(self) -> None:
         self.points, self.poses, self.changed = [], [], True
         self.step_m, self.turn_rad = self._steps
-
-
-def _fg_pose(x: float, y: float, yaw: float):
-    from foxglove.messages import Pose as FgPose
-    from foxglove.messages import Quaternion, Vector3
-
-    qx, qy, qz, qw = yaw_to_quaternion(yaw)
-    return FgPose(position=Vector3(x=x, y=y, z=0.0), orientation=Quaternion(x=qx, y=qy, z=qz, w=qw))
-
-
-def _stamp(wall_ns: int):
-    from foxglove.messages import Timestamp
-
-    return Timestamp(sec=wall_ns // 1_000_000_000, nsec=wall_ns % 1_000_000_000)
-
-
-def _titled(model) -> dict:
-    schema = model.model_json_schema()
-    schema["title"] = f"robotd.{model.__name__}"
-    return schema
 
 
 class Arrival(NamedTuple):
@@ -189,11 +170,11 @@ def _robot_topics(ctx, robot_id: str, one_robot: bool) -> RobotTopics:
         "pose": ch.PoseInFrameChannel(f"{p}/pose", context=ctx),
         "tf": ch.FrameTransformsChannel(f"{p}/tf", context=ctx),
         "path": ch.PosesInFrameChannel(f"{p}/path", context=ctx),
-        "robotd_pose": foxglove.Channel(f"{p}/robotd/pose", schema=_titled(Pose), context=ctx),
-        "health": foxglove.Channel(f"{p}/health", schema=_titled(Health), context=ctx),
+        "robotd_pose": foxglove.Channel(f"{p}/robotd/pose", schema=titled_schema(Pose), context=ctx),
+        "health": foxglove.Channel(f"{p}/health", schema=titled_schema(Health), context=ctx),
         "imu": foxglove.Channel(f"{p}/imu", schema=IMU_SCHEMA, context=ctx),
         "image": ch.CompressedImageChannel(f"{p}/{CAMERA_TOPIC}", context=ctx),
-        "image_info": foxglove.Channel(f"{p}/camera/info", schema=_titled(ImageInfo), context=ctx),
+        "image_info": foxglove.Channel(f"{p}/camera/info", schema=titled_schema(ImageInfo), context=ctx),
     }
     names = ("odom", "base_link", "imu", "camera")
     frames = {n: n if one_robot else f"{robot_id}/{n}" for n in names}
@@ -322,11 +303,12 @@ class Bridge:
         r.path.add(p.x_m, p.y_m, p.yaw_rad)
         ch, fr = r.channels, r.frames
         if ch["pose"].has_sinks() or ch["tf"].has_sinks():
-            stamp, pose = _stamp(wall), _fg_pose(p.x_m, p.y_m, p.yaw_rad)
+            stamp, pose = timestamp_of(wall), planar_pose(p.x_m, p.y_m, p.yaw_rad)
             if ch["pose"].has_sinks():
                 ch["pose"].log(PoseInFrame(timestamp=stamp, frame_id=fr["odom"], pose=pose))
             if ch["tf"].has_sinks():
-                tf = _transform(wall, fr["odom"], fr["base_link"], (p.x_m, p.y_m, 0.0), yaw_to_quaternion(p.yaw_rad))
+                q = yaw_to_quaternion(p.yaw_rad)
+                tf = frame_transform(wall, fr["odom"], fr["base_link"], (p.x_m, p.y_m, 0.0), q)
                 ch["tf"].log(FrameTransforms(transforms=[tf]))
         if ch["robotd_pose"].has_sinks():
             ch["robotd_pose"].log(payload)  # validated: the daemon's JSON is the schema's
@@ -342,11 +324,7 @@ class Bridge:
         if not r.channels["imu"].has_sinks():
             return
         wall = r.clock.wall_ns(m.t_ns, arrival_ns)
-        g, a = m.gyro_rps, m.accel_mps2
-        r.channels["imu"].log({"timestamp": {"sec": wall // 1_000_000_000, "nsec": wall % 1_000_000_000},
-                               "frame_id": r.frames["imu"], "t_ns": m.t_ns,
-                               "angular_velocity": {"x": g[0], "y": g[1], "z": g[2]},
-                               "linear_acceleration": {"x": a[0], "y": a[1], "z": a[2]}})  # fmt: skip
+        r.channels["imu"].log(imu_message(m.t_ns, m.gyro_rps, m.accel_mps2, wall, r.frames["imu"]))
 
     def _on_image(self, r: RobotTopics, payload: bytes, attachment: bytes | None, arrival_ns: int) -> None:
         from foxglove.messages import CompressedImage
@@ -357,7 +335,7 @@ class Bridge:
         info = ImageInfo.model_validate_json(attachment)
         r.counts["image"] += 1
         wall = r.clock.wall_ns(info.t_ns, arrival_ns)
-        r.channels["image"].log(CompressedImage(timestamp=_stamp(wall), frame_id=r.frames["camera"], data=payload,
+        r.channels["image"].log(CompressedImage(timestamp=timestamp_of(wall), frame_id=r.frames["camera"], data=payload,
                                                 format="jpeg"))  # fmt: skip
         r.channels["image_info"].log(attachment)
 
@@ -389,7 +367,8 @@ class Bridge:
             if r.mounts and now - r.static_sent_at >= STATIC_EVERY_S and ch.has_sinks():
                 r.static_sent_at = now
                 stamp = time.time_ns()
-                ch.log(FrameTransforms(transforms=[_transform(stamp, r.frames["base_link"], r.frames[child], xyz, q)
+                base = r.frames["base_link"]
+                ch.log(FrameTransforms(transforms=[frame_transform(stamp, base, r.frames[child], xyz, q)
                                                    for child, xyz, q in r.mounts]))  # fmt: skip
 
     def _send_paths(self, now: float) -> None:
@@ -401,8 +380,8 @@ class Bridge:
             ch = r.channels["path"]
             if ch.has_sinks():
                 p = r.last_pose  # the path reaches the robot, not only its last kept pose
-                poses = [*r.path.poses, _fg_pose(p.x_m, p.y_m, p.yaw_rad)]
-                ch.log(PosesInFrame(timestamp=_stamp(r.last_stamp_ns), frame_id=r.frames["odom"], poses=poses))
+                poses = [*r.path.poses, planar_pose(p.x_m, p.y_m, p.yaw_rad)]
+                ch.log(PosesInFrame(timestamp=timestamp_of(r.last_stamp_ns), frame_id=r.frames["odom"], poses=poses))
                 r.path.changed = False
                 r.path_sent_at = now
 
@@ -441,14 +420,6 @@ def mounts_from_status(status: Status) -> list[tuple[str, tuple, tuple]]:
         r_imu = imu.mount_rotation(im.roll_rad, im.pitch_rad, im.yaw_rad)
         out.append(("imu", (0.0, 0.0, 0.0), rotation_to_quaternion(r_imu)))
     return out
-
-
-def _transform(wall_ns: int, parent: str, child: str, xyz, q):
-    from foxglove.messages import FrameTransform, Quaternion, Vector3
-
-    return FrameTransform(timestamp=_stamp(wall_ns), parent_frame_id=parent, child_frame_id=child,
-                          translation=Vector3(x=float(xyz[0]), y=float(xyz[1]), z=float(xyz[2])),
-                          rotation=Quaternion(x=float(q[0]), y=float(q[1]), z=float(q[2]), w=float(q[3])))  # fmt: skip
 
 
 def start_server(ctx, listener, host: str, port: int):
