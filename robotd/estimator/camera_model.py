@@ -21,15 +21,17 @@ _UNDISTORT_CRITERIA = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 20, 1e-9
 
 if hasattr(cv2, "undistortPointsIter"):  # OpenCV 4.x
 
-    def _undistort(pts: np.ndarray, k: np.ndarray, d: np.ndarray, r: np.ndarray | None) -> np.ndarray:
+    def undistort(pts: np.ndarray, k: np.ndarray, d: np.ndarray, r: np.ndarray | None,
+                  criteria: tuple = _UNDISTORT_CRITERIA) -> np.ndarray:  # fmt: skip
         """Undistorted normalised points, mapped through r (any 3×3, with the perspective division) if given."""
-        return cv2.undistortPointsIter(pts, k, d, r, None, _UNDISTORT_CRITERIA)
+        return cv2.undistortPointsIter(pts, k, d, r, None, criteria)
 
 else:  # OpenCV 5.x folded the iterative variant into undistortPoints
 
-    def _undistort(pts: np.ndarray, k: np.ndarray, d: np.ndarray, r: np.ndarray | None) -> np.ndarray:
+    def undistort(pts: np.ndarray, k: np.ndarray, d: np.ndarray, r: np.ndarray | None,
+                  criteria: tuple = _UNDISTORT_CRITERIA) -> np.ndarray:  # fmt: skip
         """Undistorted normalised points, mapped through r (any 3×3, with the perspective division) if given."""
-        return cv2.undistortPoints(pts, k, d, None, r, None, _UNDISTORT_CRITERIA)
+        return cv2.undistortPoints(pts, k, d, None, r, None, criteria)
 
 
 def _image_border(width: int, height: int, step: int = 8) -> np.ndarray:
@@ -121,14 +123,14 @@ class CameraModel:
         if not self._has_distortion:
             i = self.intrinsics
             return (pts.reshape(-1, 2) - (i.cx, i.cy)) / (i.fx, i.fy)
-        return _undistort(pts, self._k, self._d, None).reshape(-1, 2)
+        return undistort(pts, self._k, self._d, None).reshape(-1, 2)
 
     def pixel_to_floor(self, pixels: np.ndarray) -> np.ndarray:
         """Floor points (N, 2) in the base frame seen at pixels (N, 2); NaN where a ray misses the floor."""
         pts = np.asarray(pixels, dtype=np.float64).reshape(-1, 1, 2)
         # One OpenCV call: undistort, then the homography from the normalised image plane to the floor.
         if self._has_distortion:
-            out = _undistort(pts, self._k, self._d, self._floor_h).reshape(-1, 2)
+            out = undistort(pts, self._k, self._d, self._floor_h).reshape(-1, 2)
         else:
             out = cv2.perspectiveTransform(pts, self._floor_h_pix).reshape(-1, 2)
         if not self._whole_image_sees_floor:

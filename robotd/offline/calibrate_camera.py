@@ -25,6 +25,7 @@ import cv2
 import numpy as np
 
 from robotd.errors import EXIT_DATAERR, EXIT_OK, InputMissing, OutputError, RobotdError, Unavailable, UsageError
+from robotd.estimator.camera_model import undistort
 
 # Sized for a camera 0.1–0.3 m above the floor (320×240 sees about 0.2 m × 0.15 m of a board 0.2 m away):
 # 12 mm squares put up to 165 corners into a view, while a marker (8 mm, 6 cells with its border) keeps about
@@ -184,11 +185,7 @@ class CameraIntrinsics:
         criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 50, 1e-12)
         pts = np.asarray(pixels, dtype=np.float64).reshape(-1, 1, 2)
         d = np.asarray(self.distortion, dtype=np.float64)
-        if hasattr(cv2, "undistortPointsIter"):  # OpenCV 4.x
-            out = cv2.undistortPointsIter(pts, self.matrix, d, None, None, criteria)
-        else:
-            out = cv2.undistortPoints(pts, self.matrix, d, None, None, None, criteria)
-        return out.reshape(-1, 2)
+        return undistort(pts, self.matrix, d, None, criteria).reshape(-1, 2)
 
 
 def mapping_error_px(estimate: CameraIntrinsics, truth: CameraIntrinsics, step: int = 1) -> dict:
