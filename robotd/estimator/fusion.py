@@ -290,9 +290,7 @@ class Fusion:
         self._chain_step = math.hypot(self.pose[0] - before[0], self.pose[1] - before[1])
         self.pose_cov = _chain_cov(self.kf, self.kf_cov, scaled, rel_cov, lam, xy, yaw)
         if keyframe:
-            self.kf, self.kf_cov = self.pose, self.pose_cov
-            self._kf_frames = 0
-            self._kf_quality = self._quality
+            self._take_keyframe(self.pose_cov)
         self._quality = 0.0  # consumed: a frame trusts() was not asked about has no fit
         self._started = True
         self.in_dropout = False
@@ -353,10 +351,14 @@ class Fusion:
         self.pose_cov = self._bridge_cov[:3, :3].copy()
         self.yaw_rate = turn / dt if dt > 0 else 0.0
         if keyframe:  # the flow's new keyframe is this (bridged) frame
-            self.kf, self.kf_cov = self.pose, self.pose_cov.copy()
-            self._kf_frames = 0
-            self._kf_quality = self._quality
+            self._take_keyframe(self.pose_cov.copy())
         self._quality = 0.0
+
+    def _take_keyframe(self, cov: np.ndarray) -> None:
+        """The pose now is the flow's new keyframe: the chain goes on from it, with cov and this frame's quality."""
+        self.kf, self.kf_cov = self.pose, cov
+        self._kf_frames = 0
+        self._kf_quality = self._quality
 
     def _begin_dropout(self) -> None:
         p = self.p
