@@ -18,6 +18,7 @@ from robotd.offline import doctor, doctor_devices, doctor_system
 from robotd.offline.doctor_camera import SHARPNESS_MIN, sharpness
 from robotd.offline.doctor_report import FAIL, PASS, SKIP, WARN, Report
 from robotd.offline.doctor_system import Unit
+from tests.test_imu_drivers import FakeChip, FakeI2c  # at collection: pytest rewrites it once, no thread running
 
 SECONDS = 0.6
 NO_UNIT = Unit(None, user="robotd-doctor-test-nobody")
@@ -421,21 +422,25 @@ def test_a_serial_encoder_and_the_imu_on_its_port_are_watched_together(tmp_path)
             os.write(master, format_imu_line(k % 65536, (0.0, 0.0, math.radians(0.5)), (0.0, 0.0, 9.81)))
             k += 1
 
-    threading.Thread(target=microcontroller, daemon=True).start()
     config = sim_config(tmp_path, encoder={"driver": "serial", "port": os.ttyname(slave)}, imu={"driver": "serial"})
     import grp
 
     try:
         grp.getgrnam("dialout")
     except KeyError:
+        os.close(master)
+        os.close(slave)
         pytest.skip("this system has no dialout group")
     # The unit's user (this one) gets dialout for the serial port from the unit's SupplementaryGroups=.
     unit = Unit(None, user=pwd.getpwuid(os.getuid()).pw_name, groups=("dialout",))
     out = io.StringIO()
+    writer = threading.Thread(target=microcontroller, daemon=True)
+    writer.start()
     try:
         code = doctor.run(config, SECONDS, out, unit=unit)
     finally:
         stop.set()
+        writer.join(timeout=5)  # before its descriptor closes: a write to a closed (or reused) fd otherwise
         os.close(master)
         os.close(slave)
     checks = checks_of(out.getvalue())
@@ -452,7 +457,6 @@ def test_an_i2c_imu_answers_who_am_i_and_its_bias_at_rest_is_measured(tmp_path, 
     """The I²C driver itself, through build_drivers, on the fake smbus2 bus of tests/test_imu_drivers.py: an
     MPU-6050 at 0x68 whose gyro reads 131 counts on z at rest (2 °/s at ±500 °/s)."""
     from robotd.hardware import imu_i2c
-    from tests.test_imu_drivers import FakeChip, FakeI2c
 
     chip = FakeChip("mpu", 0x68)
     chip.live = True  # its outputs move by a count, as a measuring chip's do: not frozen
