@@ -168,3 +168,48 @@ def test_a_wheel_within_its_tolerance_is_measured_but_hardly_applied():
     off = ScaleEstimator()
     feed(off, lambda t: 1.03 * 0.3 * t, lambda t: 0.3 * t, duration_s=2.0)
     assert off.applied == pytest.approx(1.03, abs=0.003)
+
+
+def feed_turning(est, s_true, heading, *, scale=1.0, wheel_y_m=0.0, floor_noise_m=0.0, duration_s, seed=0):
+    """As feed(), with the chain's heading: the wheel `wheel_y_m` left of the centre line rolls s − y·θ; the flow
+    reads s/scale, each frame off by its own error (the fits between keyframes: floor_noise_m, seeded)."""
+    rng = np.random.default_rng(seed)
+    te = np.arange(0.0, duration_s + 1.0, 1.0 / WHEEL_HZ)
+    te_ns = T0 + np.round(te * 1e9).astype(np.int64)
+    for i in range(round(duration_s * FPS)):
+        t_s = i / FPS
+        t_ns = T0 + round(t_s * 1e9)
+        est.floor_seen(t_ns, s_true(t_s) / scale + floor_noise_m * rng.standard_normal(), heading(t_s))
+        k = int(np.searchsorted(te_ns, t_ns - LAG_NS, side="right")) - 1
+        if k >= 0:
+            est.wheel_seen(int(te_ns[k]), s_true(te[k]) - wheel_y_m * heading(te[k]))
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_a_circle_leaves_a_calibrated_scale_alone(seed):
+    # The 0.4 m circle: κ = 2.5 m⁻¹ throughout, the flow right on average but each frame ~1 mm off. Over one window
+    # Δθ (exact) tracks the true distance better than Δflow does; taken as the window's curvature, least squares
+    # read λ 2–7 % off with the wheel centimetres off the centre line, and a cut at 2.5 m⁻¹ kept only the windows
+    # whose Δflow came out long. Neither λ nor y can be told from the other on a circle.
+    v, kappa = 0.2, 2.5
+    est = ScaleEstimator()
+    feed_turning(est, lambda t: v * t, lambda t: kappa * v * t, floor_noise_m=0.001, duration_s=12.8, seed=seed)
+    assert est.windows >= 40  # the whole circle counts, not the half whose flow read long
+    # What is measured says how little it knows, and what is applied stays at one.
+    assert abs(est.scale - 1.0) < 3 * est.sigma
+    assert est.applied == pytest.approx(1.0, abs=0.002)
+
+
+def test_a_wheel_off_the_centre_line_is_learnt_on_turns_of_both_signs():
+    # An S whose steering swings smoothly, κ = 2 sin(2π s / 1.5 m) m⁻¹, the encoder on the left rear wheel (7 cm),
+    # the camera's scale 4 % off.
+    v, amp, period = 0.25, 2.0, 1.5
+    w = 2 * math.pi / period
+
+    def heading(t):
+        return amp / w * (1.0 - math.cos(w * v * t))
+
+    est = ScaleEstimator()
+    feed_turning(est, lambda t: v * t, heading, scale=1.04, wheel_y_m=0.07, floor_noise_m=0.0005, duration_s=16.0)
+    assert est.wheel_offset_m == pytest.approx(0.07, abs=0.007)
+    assert est.scale == pytest.approx(1.04, abs=0.003)

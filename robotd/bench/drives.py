@@ -25,6 +25,9 @@ recording states (`SimSpec.wheel_scale`, drawn from the seed). 320×240. The kin
 - `blank-slip`: there-and-back (2.5 m and back): a 0.6 m featureless stretch crossed twice, and a wheel slip
   (10-12 cm) on seen floor.
 - `blank-sbend`: the S-curve whose steering reverses (at s = 1.5 m) while the camera sees a 0.6 m blank stretch.
+- `circle`: the ARES paper's 0.4 m circle (one lap and a little, 2.56 m at 0.2 m/s) with chassis motion: a turn
+  of one sign and constant curvature, where the wheel's scale and its offset from the centre line cannot be told
+  apart (added after the first held-out runs, for the scale estimator's weakness on the demo's circle).
 
 Each at 58.9 fps (the stock camera stack's rate) and 120 fps: `<kind>_59` and `<kind>_120`. Each set also holds
 Monte-Carlo repeats of two kinds, `fast_<fps>_mc<k>` and `bounce_<fps>_mc<k>` (k = 1..4: other seeds, the
@@ -64,7 +67,7 @@ from robotd.sim.simulate import SimSpec, Slip, simulate
 
 DEFAULT_ROOT = Path("/work/drives")
 SETS = ("tuning", "heldout")
-KINDS = ("clean", "bounce", "fast", "long", "height3", "blank-slip", "blank-sbend")
+KINDS = ("clean", "bounce", "fast", "long", "height3", "blank-slip", "blank-sbend", "circle")
 FPS = {"59": 58.9, "120": 120.0}
 MONTE_CARLO_KINDS = ("fast", "bounce")
 MONTE_CARLO_RUNS = 4
@@ -85,6 +88,7 @@ _SETS = {
             "height3": ("grass", "coins"),
             "blank-slip": ("gravel", "coins"),
             "blank-sbend": ("grass", "astronaut"),
+            "circle": ("chelsea", "gravel"),
         },
         "imu_mounts": ((0.0, 0.0, 0.0), (0.0, 0.0, 90.0)),
         "recorded_height_m": 0.194,
@@ -102,6 +106,7 @@ _SETS = {
             "height3": ("rocket", "brick"),
             "blank-slip": ("moon", "camera"),
             "blank-sbend": ("camera", "coffee"),
+            "circle": ("coffee", "hubble_deep_field"),
         },
         "imu_mounts": ((0.0, 0.0, 0.0), (180.0, 0.0, -90.0)),
         "recorded_height_m": 0.206,
@@ -176,6 +181,7 @@ def _spec(set_name: str, kind: str, fps: float, seed: int) -> SimSpec:
         "height3": SimSpec("square", speed_scale=2.0, recorded_camera_height_m=cfg["recorded_height_m"]),
         "blank-slip": SimSpec("there-and-back", featureless=(cfg["blank_slip"][0],), slips=(cfg["blank_slip"][1],)),
         "blank-sbend": SimSpec("s-curve", featureless=(cfg["sbend_band"],)),
+        "circle": SimSpec("circle", chassis=ChassisSpec()),
     }[kind]
     spec = replace(base, fps=fps, textures=textures, seed=seed, camera_height_m=TRUE_HEIGHT_M).with_all_effects()
     if kind == "fast":

@@ -27,8 +27,20 @@ from collections import deque
 
 COMMIT_DELAY_NS = 200_000_000  # longer than the slip window (robotd/estimator/params.py) and then some
 WINDOW_M = 0.05  # of floor per ratio term; contiguous windows telescope, so their length is not the noise
-MAX_CURVATURE = 2.5  # 1/m: tighter turns (scrub, the arc's chord) are left out
-WHEEL_Y_M = 0.1  # prior σ of the encoder wheel's offset from the centre line
+# A window's curvature κ is the heading's change over CURVATURE_SIDE windows either side of it, not over the window
+# itself: over one window, Δθ/Δflow carries that window's own error in Δflow (each frame's fit between keyframes is
+# ~1 mm off, more than the wheel's quantisation), and least squares then "learnt" that the wheel rolls as the
+# heading turns — true on a circle, where Δθ = κ·distance exactly — and read λ 2–7 % off with y centimetres off,
+# or, through a cut at 2.5 m⁻¹, kept exactly the windows whose Δflow came out long (the 0.4 m circle sits there).
+# The wider span's ends are other frames than the window's, and centred it does not lag a turning steering. On a
+# drive of constant curvature κ·Δf is then Δf times a constant: λ and y cannot be told apart, λ's σ says so, and
+# what is applied stays at one.
+CURVATURE_SIDE = 2
+# Tight turns count for less (a real tyre scrubs, and y's error enters as κ·y): a window's noise grows smoothly as
+# √(1 + (κ/TURN_CURVATURE)²); only what no car-like chassis can drive is left out.
+TURN_CURVATURE = 2.5  # 1/m
+MAX_CURVATURE = 8.0  # 1/m: a 0.125 m radius, turning on the spot: the flow or the wheel has gone wrong
+WHEEL_Y_M = 0.05  # prior σ of the encoder wheel's offset from the centre line: a rear wheel is ±0.07 m (track 0.14)
 BOUNDS = (0.85, 1.18)  # ±15 % or so of camera height: beyond that, recalibrate (robotd calibrate)
 WHEEL_SIGMA = 0.005  # the wheel's diameter against the nominal (tyres): what a calibrated camera may disagree by
 MISCALIBRATED_SIGMA = 0.05  # how far off a miscalibrated camera's scale may be…
@@ -83,10 +95,14 @@ class ScaleEstimator:
         self._var_sum = 0.0  # of the wheel sum: each unbroken stretch's two ends
         self._floor = FloorTrack()
         self._start: tuple[float, float, float] | None = None  # (wheel, floor, heading) where the window began
+        # Window ends (and a stretch's first start): (number, stretch, floor, heading), for the windows' curvature.
+        self._bounds: deque[tuple[int, int, float, float]] = deque(maxlen=4 * CURVATURE_SIDE + 8)
+        self._n_bounds = 0
+        self._stretch = 0
         self._fit = (1.0, 0.0)
         # Windows wait this long before they count: a slip is detected within the slip window, perhaps after a
-        # window that holds its start was closed.
-        self._pending: deque[tuple[int, float, float, float, bool]] = deque()
+        # window that holds its start was closed. And until the CURVATURE_SIDE windows after them have closed.
+        self._pending: deque[tuple[int, float, float, float, bool, int, int]] = deque()
         self._fit_var = math.inf
         self._fresh_stretch = True
 
@@ -115,6 +131,7 @@ class ScaleEstimator:
     def interrupt(self) -> None:
         """A dropout, a stretch not to use: the window starts again once the stretch is good."""
         self._start = None
+        self._stretch += 1
         self._floor.clear()
         self._fresh_stretch = True
 
@@ -131,29 +148,48 @@ class ScaleEstimator:
         floor, heading = at
         if self._start is None:
             self._start = (wheel_m, floor, heading)
+            self._add_bound(floor, heading)
             return False
         dw, df = wheel_m - self._start[0], floor - self._start[1]
         if abs(df) < WINDOW_M:
             return False
-        kappa = (heading - self._start[2]) / df
+        kappa = (heading - self._start[2]) / df  # the window's own: only to throw out what no chassis drives
         self._start = (wheel_m, floor, heading)
+        self._add_bound(floor, heading)
         if dw * df <= 0 or not BOUNDS[0] <= dw / df <= BOUNDS[1] or abs(kappa) > MAX_CURVATURE:
             self._fresh_stretch = True  # not a scale error: a slip the detector missed, or a stretch gone wrong
             return False
-        self._pending.append((t_ns, abs(dw), abs(df), kappa * (1.0 if df > 0 else -1.0), self._fresh_stretch))
+        end = self._n_bounds - 1
+        self._pending.append((t_ns, abs(dw), abs(df), 1.0 if df > 0 else -1.0, self._fresh_stretch, self._stretch, end))
         self._fresh_stretch = False
         changed = False
         while self._pending and self._pending[0][0] <= t_ns - COMMIT_DELAY_NS:
-            self._commit(*self._pending.popleft()[1:])
+            _, w, f, sign, fresh, stretch, end = self._pending[0]
+            if stretch == self._stretch and self._n_bounds - 1 < end + CURVATURE_SIDE:
+                break  # the windows after it are still to come
+            self._pending.popleft()
+            self._commit(w, f, sign * self._curvature(stretch, end), fresh)
             changed = True
         return changed
+
+    def _add_bound(self, floor: float, heading: float) -> None:
+        self._bounds.append((self._n_bounds, self._stretch, floor, heading))
+        self._n_bounds += 1
+
+    def _curvature(self, stretch: int, end: int) -> float:
+        """κ over the window ending at boundary `end` and up to CURVATURE_SIDE windows either side, within its
+        stretch."""
+        first, last = end - 1 - CURVATURE_SIDE, end + CURVATURE_SIDE
+        around = [b for b in self._bounds if b[1] == stretch and first <= b[0] <= last]
+        (_, _, f0, h0), (_, _, f1, h1) = around[0], around[-1]
+        return (h1 - h0) / (f1 - f0) if f1 != f0 else 0.0
 
     def _commit(self, w: float, f: float, kappa: float, fresh: bool) -> None:
         if fresh:  # a new stretch brings its own end's quantisation
             self._var_sum += 2.0 * (self.count_m**2 / 12.0 + END_NOISE_M**2)
         fade = math.exp(-f / MEMORY_M)
         k = f * kappa
-        weight = 1.0 / (WINDOW_NOISE * f) ** 2
+        weight = 1.0 / ((WINDOW_NOISE * f) ** 2 * (1.0 + (kappa / TURN_CURVATURE) ** 2))
         self._ff = self._ff * fade + weight * f * f
         self._fk = self._fk * fade + weight * f * k
         self._kk = self._kk * fade + weight * k * k
