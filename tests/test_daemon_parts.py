@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import threading
 
 import numpy as np
 
@@ -152,3 +153,55 @@ def test_the_watchdog_stops_when_the_event_loop_is_blocked(short_drive, notify_s
     assert gaps.max() >= 1.0
     worst = int(gaps.argmax())
     assert pings[worst] <= blocked_at[0] + 0.5 and worst + 1 < len(pings)
+
+
+class _SlowToOpenCamera:
+    """Fails its first open (so the supervisor retries in its thread), then opens only when `release` is set."""
+
+    def __init__(self) -> None:
+        self.opens = 0
+        self.opening, self.release, self.opened = threading.Event(), threading.Event(), threading.Event()
+        self.closed_after_open = threading.Event()
+
+    def open(self) -> None:
+        self.opens += 1
+        if self.opens == 1:
+            raise OSError("not yet")
+        self.opening.set()
+        self.release.wait(10.0)
+        self.opened.set()
+
+    def read_into(self, out: np.ndarray) -> int | None:
+        self.closed_after_open.wait(10.0)  # a capture thread idles until the camera is closed
+        return None
+
+    def close(self) -> None:
+        if self.opened.is_set():
+            self.closed_after_open.set()
+
+
+def test_a_camera_still_opening_at_shutdown_is_closed_once_it_has_opened():
+    # Cancelling the supervisor does not stop its thread in camera.open(); close() must wait for it, or the capture
+    # it then starts would write into a ring that is gone, with the camera left open.
+    from robotd.daemon.capture import CameraSupervisor
+    from robotd.daemon.health import Counters
+
+    cam = _SlowToOpenCamera()
+
+    async def main() -> None:
+        sup = CameraSupervisor(cam, Counters(), stall_timeout_s=1.0, on_frame=lambda seq: None,
+                               on_change=lambda: None, on_end=lambda: None)  # fmt: skip
+        with FrameRing(None, 4, 8, 8, create=True) as ring:
+            sup.start(ring)  # the first open fails: run() retries it in its thread
+            task = asyncio.create_task(sup.run())
+            assert await asyncio.get_running_loop().run_in_executor(None, cam.opening.wait, 10.0)
+            task.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await task
+            # The open finishes while close() is (or is about to be) waiting for it.
+            threading.Timer(0.2, cam.release.set).start()
+            sup.close()
+        assert cam.opened.wait(10.0)
+        assert cam.closed_after_open.is_set()
+
+    asyncio.run(main())

@@ -9,6 +9,7 @@ of the daemon goes on.
 from __future__ import annotations
 
 import asyncio
+import concurrent.futures
 import contextlib
 import logging
 import threading
@@ -24,6 +25,7 @@ log = logging.getLogger(__name__)
 FIRST_FRAME_TIMEOUT_S = 2.0  # after a camera (re)opens, before it counts as stalled
 BACKOFF_S, BACKOFF_MAX_S = 0.5, 5.0  # between attempts to open a camera that fails
 POLL_S = 0.05  # how often the supervisor looks
+CLOSE_WAIT_S = 10.0  # for a camera still opening or closing when the daemon stops
 
 
 class Capture:
@@ -104,6 +106,10 @@ class CameraSupervisor:
         self._frames_at_start = 0
         self._problem: Problem | None = None
         self.ended = False  # a replay's last frame has been captured
+        # The camera opening or closing in a thread (it can take seconds): cancelling run() does not stop that
+        # thread, so close() waits for it, or it could start a capture on a ring that is gone.
+        self._in_thread: concurrent.futures.Future | None = None
+        self._thread = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="camera-open")
 
     def problem(self) -> Problem | None:
         return self._problem
@@ -165,7 +171,6 @@ class CameraSupervisor:
 
     async def run(self) -> None:
         """The supervision loop; returns at the end of a replay."""
-        loop = asyncio.get_running_loop()
         backoff = BACKOFF_S
         timeout = self.stall_timeout_s
         while True:
@@ -173,7 +178,7 @@ class CameraSupervisor:
             capture = self._capture
             if capture is None:
                 try:
-                    await loop.run_in_executor(None, self._start_capture)
+                    await self._off_loop(self._start_capture)
                 except Exception as e:
                     self._set_problem(("failed", f"camera: {e}; retrying in {backoff:.1f} s"))
                     await asyncio.sleep(backoff)
@@ -193,11 +198,19 @@ class CameraSupervisor:
             first = self.counters.frames_captured == self._frames_at_start
             if stalled > (max(timeout, FIRST_FRAME_TIMEOUT_S) if first else timeout):
                 self._set_problem(("degraded", f"camera: no frame for {stalled:.2f} s; restarting it"))
-                await loop.run_in_executor(None, self._stop_capture)
+                await self._off_loop(self._stop_capture)
                 continue
             backoff = BACKOFF_S
             if self._problem is not None and self.counters.frames_captured > self._frames_at_start:
                 self._set_problem(None)
 
+    async def _off_loop(self, call: Callable[[], None]) -> None:
+        self._in_thread = self._thread.submit(call)
+        await asyncio.wrap_future(self._in_thread)
+
     def close(self) -> None:
+        if self._in_thread is not None:
+            with contextlib.suppress(Exception):  # its failure was run()'s to report
+                self._in_thread.result(timeout=CLOSE_WAIT_S)
+        self._thread.shutdown(wait=False)
         self._stop_capture()
