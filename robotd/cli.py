@@ -68,7 +68,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
 
         cfg = load(args.config)
         params = cfg.estimator.keyframe
-        fusion_params = cfg.estimator.fusion
+        fusion_params = cfg.fusion_params()
         estimator = estimator or cfg.estimator.name
         online_scale = cfg.estimator.online_scale if online_scale is None else online_scale
     out = _output(args.out)

@@ -28,6 +28,13 @@ class EstimatorSection(_Strict):
     # differs from one by more than its dead band; always estimated and reported in health as flow_scale.
     online_scale: bool = True
 
+    @field_validator("fusion", mode="before")
+    @classmethod
+    def _no_gyro_calibration_here(cls, value: Any) -> Any:
+        if isinstance(value, dict) and GYRO_CALIBRATION_KEYS & value.keys():
+            raise ValueError("the gyro's calibration is set as imu.gyro_bias_rps and imu.gyro_scale, not here")
+        return value
+
 
 class Intrinsics(_Strict):
     fx: float = Field(317.4, gt=0)
@@ -225,37 +232,10 @@ class Config(_Strict):
     # Passed to zenoh unchanged as its own configuration (peer/client mode, endpoints, TLS, access control).
     zenoh: dict[str, Any] = Field(default_factory=dict)
 
-    @model_validator(mode="before")
-    @classmethod
-    def _gyro_calibration_to_the_fusion(cls, data: Any) -> Any:
-        """imu.gyro_bias_rps and imu.gyro_scale are the fusion's starting point: copied into estimator.fusion,
-        the parameters the daemon's and replay's fusion are built from (their one home stays the imu section)."""
-        if not isinstance(data, dict):
-            return data
-        est = data.get("estimator")
-        fusion = est.get("fusion") if isinstance(est, dict) else getattr(est, "fusion", None)
-        if isinstance(fusion, dict) and GYRO_CALIBRATION_KEYS & fusion.keys():
-            raise ValueError("estimator.fusion: the gyro's calibration is set as imu.gyro_bias_rps and "
-                             "imu.gyro_scale, not here")  # fmt: skip
-        imu = data.get("imu")
-        values = ({k: imu[k] for k in GYRO_CALIBRATION_KEYS if k in imu} if isinstance(imu, dict)
-                  else {k: getattr(imu, k) for k in GYRO_CALIBRATION_KEYS} if isinstance(imu, ImuSection)
-                  else {})  # fmt: skip
-        if not values:
-            return data
-        # Anything but a mapping (or a section already built) is left for the field validation to refuse, with
-        # the key named: `estimator: ksigma` must be an error, not the defaults.
-        if "estimator" in data and not isinstance(est, (dict, EstimatorSection)):
-            return data
-        if isinstance(est, dict) and "fusion" in est and not isinstance(fusion, (dict, FusionParams)):
-            return data
-        if isinstance(est, EstimatorSection):
-            est = est.model_dump()
-        est = dict(est) if isinstance(est, dict) else {}
-        if isinstance(fusion, FusionParams):
-            fusion = fusion.model_dump()
-        est["fusion"] = {**(fusion if isinstance(fusion, dict) else {}), **values}
-        return {**data, "estimator": est}
+    def fusion_params(self) -> FusionParams:
+        """What the daemon's and replay's fusion are built from: estimator.fusion, starting from the gyro's
+        calibration (imu.gyro_bias_rps, imu.gyro_scale: their one home is the imu section)."""
+        return self.estimator.fusion.model_copy(update={k: getattr(self.imu, k) for k in GYRO_CALIBRATION_KEYS})
 
     @model_validator(mode="after")
     def _drivers_have_what_they_need(self) -> Config:

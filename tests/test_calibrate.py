@@ -223,11 +223,11 @@ def test_imu_alone_writes_the_gyro_keys_and_the_fusion_starts_from_them(turns_dr
     c = load(cfg)
     assert c.imu.gyro_bias_rps == pytest.approx(r["gyro"]["gyro_bias_rps"], abs=1e-9)
     assert c.imu.gyro_scale == pytest.approx(r["gyro"]["gyro_scale"], abs=1e-9)
-    # The daemon and replay build their fusion from estimator.fusion: the calibration is its starting point.
-    gyro = Fusion(c.estimator.fusion, gyro=True).gyro
+    # The daemon and replay build their fusion from Config.fusion_params(): the calibration is its starting point.
+    gyro = Fusion(c.fusion_params(), gyro=True).gyro
     assert gyro is not None
     assert (gyro.bias, gyro.scale) == pytest.approx((r["gyro"]["gyro_bias_rps"], r["gyro"]["gyro_scale"]))
-    plain = Fusion(load(REPO_CONFIG).estimator.fusion, gyro=True).gyro
+    plain = Fusion(load(REPO_CONFIG).fusion_params(), gyro=True).gyro
     assert plain is not None and (plain.bias, plain.scale) == (0.0, 1.0)
 
 
@@ -240,7 +240,7 @@ def test_replay_starts_from_the_configured_gyro_calibration_and_goes_on_learning
     cfg = tmp_path / "c.yaml"
     cfg.write_text(f"imu: {{gyro_bias_rps: {off}, gyro_scale: {scale}}}\n")
     rec = recording.load(turns_drive)
-    fused, odo, steps = run_odometry(rec, fusion_params=load(cfg).estimator.fusion)
+    fused, odo, steps = run_odometry(rec, fusion_params=load(cfg).fusion_params())
     assert fused and odo.gyro_bias_rps == pytest.approx(off)
     for _ in steps:
         pass

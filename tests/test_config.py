@@ -98,9 +98,11 @@ def test_the_camera_defaults_are_what_the_stock_ov5647_driver_delivers():
 
 
 def test_the_gyro_calibration_is_the_fusions_starting_point_and_has_one_home():
-    cfg = parse({"imu": {"gyro_bias_rps": -0.004, "gyro_scale": 1.02}})
-    assert (cfg.estimator.fusion.gyro_bias_rps, cfg.estimator.fusion.gyro_scale) == (-0.004, 1.02)
-    assert (parse({}).estimator.fusion.gyro_bias_rps, parse({}).estimator.fusion.gyro_scale) == (0.0, 1.0)
+    cfg = parse({"imu": {"gyro_bias_rps": -0.004, "gyro_scale": 1.02},
+                 "estimator": {"fusion": {"flow_walk_m": 0.0002}}})  # fmt: skip
+    built = cfg.fusion_params()  # what the daemon and replay build their fusion from
+    assert (built.gyro_bias_rps, built.gyro_scale, built.flow_walk_m) == (-0.004, 1.02, 0.0002)
+    assert (parse({}).fusion_params().gyro_bias_rps, parse({}).fusion_params().gyro_scale) == (0.0, 1.0)
     dump = cfg.model_dump(mode="json")  # the effective config (check-config, status) names them under imu only
     assert "gyro_scale" not in dump["estimator"]["fusion"] and dump["imu"]["gyro_scale"] == 1.02
     assert parse(dump) == cfg
@@ -126,6 +128,6 @@ def test_ros2_topics_are_names_rcl_accepts(topic, ok):
 
 @pytest.mark.parametrize("estimator", ["ksigma", None, [1], {"fusion": 3}])
 def test_a_broken_estimator_section_is_refused_beside_a_gyro_calibration(estimator):
-    # imu.gyro_* are copied into estimator.fusion before validation: that must not paper over a bad section
+    # imu.gyro_* beside it must not paper over a bad section
     with pytest.raises(ConfigError, match="estimator"):
         parse({"imu": {"gyro_scale": 1.0}, "estimator": estimator})

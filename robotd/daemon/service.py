@@ -179,7 +179,7 @@ class Service:
         rotation = None if d.imu is None or d.imu_info is None else tuple(d.imu_info.rotation().ravel().tolist())
         return WorkerSpec(self._ring.name, self._ring.slots, d.camera_model, est.name, est.keyframe,
                           fusion=d.fuse_wheel, initial_velocity=self.poses.last_velocity, wheel=e.wheel,
-                          online_scale=est.online_scale, fusion_params=est.fusion,
+                          online_scale=est.online_scale, fusion_params=self.cfg.fusion_params(),
                           imu_rotation=rotation)  # fmt: skip
 
     def _maybe_finish(self) -> None:

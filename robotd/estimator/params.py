@@ -93,7 +93,7 @@ class FusionParams(_Params):
     gyro_bias_walk_rps_rts: float = Field(5e-5, ge=0, description="rad/s per √s")
     gyro_scale_sigma: float = Field(0.01, ge=0)
     # The gyro's calibration the filter starts from (measured = gyro_scale · true + gyro_bias_rps). Its one home in
-    # the config is the imu section (imu.gyro_bias_rps, imu.gyro_scale), which robotd/config.py copies here: not
+    # the config is the imu section (imu.gyro_bias_rps, imu.gyro_scale), which Config.fusion_params() puts here: not
     # a key of estimator.fusion, and left out of its dumps.
     gyro_bias_rps: float = Field(0.0, ge=-0.5, le=0.5, exclude=True)
     gyro_scale: float = Field(1.0, ge=0.5, le=1.5, exclude=True)
