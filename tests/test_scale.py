@@ -195,9 +195,10 @@ def test_a_circle_leaves_a_calibrated_scale_alone(seed):
     est = ScaleEstimator()
     feed_turning(est, lambda t: v * t, lambda t: kappa * v * t, floor_noise_m=0.001, duration_s=12.8, seed=seed)
     assert est.windows >= 40  # the whole circle counts, not the half whose flow read long
-    # What is measured says how little it knows, and what is applied stays at one.
+    # What is measured says how little it knows, and nothing is applied from it: the flow's scale stands.
     assert abs(est.scale - 1.0) < 3 * est.sigma
-    assert est.applied == pytest.approx(1.0, abs=0.002)
+    assert est.sigma > scale.MEASURED_SIGMA
+    assert est.applied == 1.0
 
 
 def test_a_wheel_off_the_centre_line_is_learnt_on_turns_of_both_signs():

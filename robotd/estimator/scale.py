@@ -45,6 +45,7 @@ BOUNDS = (0.85, 1.18)  # ±15 % or so of camera height: beyond that, recalibrate
 WHEEL_SIGMA = 0.005  # the wheel's diameter against the nominal (tyres): what a calibrated camera may disagree by
 MISCALIBRATED_SIGMA = 0.05  # how far off a miscalibrated camera's scale may be…
 MISCALIBRATED_PRIOR = 0.2  # …and how likely it is that it is, before the wheel has said anything
+MEASURED_SIGMA = MISCALIBRATED_SIGMA / 2  # λ is applied once measured to better than this
 MEMORY_M = 20.0  # old stretches fade over this much floor
 # The flow's distance over one window against the wheel's, beyond the encoder's quantisation: 1 % (the chassis'
 # bounce moves the camera's height, and so the flow's scale, by ±1 %; the fit's own noise).
@@ -232,7 +233,12 @@ class ScaleEstimator:
         odds = MISCALIBRATED_PRIOR / (1.0 - MISCALIBRATED_PRIOR) * math.exp(min(log_odds, 50.0))
         self.miscalibrated = odds / (1.0 + odds)
         gain = MISCALIBRATED_SIGMA**2 / far  # the posterior mean of λ if miscalibrated
-        step = self.miscalibrated * gain * off
+        # Applied only once λ is measured to within half the spread of the miscalibration it is tested for: before
+        # that (the first decimetres, or turns that make λ and y inseparable: a circle, two turns alike, σ 0.1) the
+        # mixture's mean would move λ by its prior's share alone, p·gain·off (0.4 % on two turns with λ̂ 10 % off),
+        # and the flow's own scale stands.
+        weight = self.miscalibrated if self.sigma < MEASURED_SIGMA else 0.0
+        step = weight * gain * off
         # Below 0.01 % a scale is not worth applying: the fused pose then stays the flow's bit for bit.
         self.applied = 1.0 if abs(step) < 1e-4 else min(BOUNDS[1], max(BOUNDS[0], 1.0 + step))
         # The mixture's variance about what is applied: the calibrated camera's λ is one, the other's is the
