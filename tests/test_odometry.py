@@ -261,3 +261,33 @@ def test_a_featureless_stretch_early_in_a_drive_is_bridged_by_the_wheel(flat_fie
     for i in (gap[-1], n - 1):
         assert poses[i].x_m == pytest.approx(truth(d, i), abs=WHEEL_TOL_M)
     assert poses[-1].source == "fused"
+
+
+@pytest.mark.parametrize("newer_samples", [False, True])
+def test_the_gyro_turn_of_a_frame_is_over_the_frame_interval_not_its_samples(newer_samples):
+    # 200 Hz samples, frames at 120 fps: a frame's latest sample is up to 5 ms older than the frame (replay), or,
+    # live, the samples handed over with a frame may be a little newer than it. The turn credited to a frame must
+    # be the one over the frames' own interval — the chain's — or a turn at 1 rad/s is 5 mrad off per frame.
+    from robotd.estimator.imu import ImuSample
+
+    camera = CameraModel(320, 240, Intrinsics(300, 300, 159.5, 119.5), Mount(0.0, 0.0, 0.2))
+    odo = Odometry(camera, imu_rotation=np.eye(3))
+
+    def rate(t_s: float) -> float:
+        return 1.0 + 0.5 * t_s  # rad/s, turning faster and faster
+
+    samples = [ImuSample(round(k * 5e6), (0.0, 0.0, rate(k * 5e-3)), (0.0, 0.0, 9.81)) for k in range(400)]
+    frames = [round(2.5e6 + i * 1e9 / 120) for i in range(200)]
+    j = 0
+    prev = None
+    for t in frames:
+        horizon = t + (4_000_000 if newer_samples else 0)  # live: samples up to 4 ms past the frame came with it
+        k = j
+        while j < len(samples) and samples[j].t_ns <= horizon:
+            j += 1
+        turn = odo._integrate_gyro(samples[k:j], t)
+        if prev is not None:
+            t0, t1 = prev * 1e-9, t * 1e-9
+            true_turn = (t1 - t0) + 0.25 * (t1 * t1 - t0 * t0)
+            assert turn == pytest.approx(true_turn, abs=1e-5)  # what holding the rate over ≤ 5 ms leaves (old: 1.7e-3)
+        prev = t

@@ -91,6 +91,7 @@ class Odometry:
         self._speed_t: int | None = None
         self._wheel_accel = 0.0  # m/s², smoothed
         self._gyro_last: tuple[int, float] | None = None  # (t_ns, yaw rate) of the latest IMU sample
+        self._gyro_carry = 0.0  # the turn credited to the last frame between its latest sample and its own time
         self._t_ns: int | None = None
         self._floor_path = 0.0  # the flow's own distance along the heading, unscaled (for λ)…
         self._floor_scaled = 0.0  # …and scaled as it was chained (for slip: a new λ must not look like one)
@@ -180,7 +181,7 @@ class Odometry:
 
     # -- inputs ----------------------------------------------------------------------------------------------------
     def _integrate_gyro(self, samples: Iterable[ImuSample], t_ns: int) -> float | None:
-        """The base frame's yaw rate integrated over the samples given (trapezoids between sample times); None
+        """The base frame's yaw rate integrated since the last frame (trapezoids between sample times); None
         without an IMU, or when its latest sample is older than GYRO_GAP_NS (a bus gone, a port down): the
         dead reckoning then holds the steering instead, and the calibration waits."""
         if self._yaw_row is None:
@@ -198,7 +199,14 @@ class Odometry:
             last = (smp.t_ns, wz)
         self._gyro_last = last
         if last is None or t_ns - last[0] > GYRO_GAP_NS:
+            self._gyro_carry = 0.0
             return None
+        # To the frame's own time, not to its latest sample (up to a sample period off, 5 ms at 200 Hz: a turn at
+        # 1 rad/s is then 5 mrad off the chain's over the same frames): the latest rate held to the frame (or
+        # taken back, for samples newer than it), and last frame's such share taken off again.
+        held = last[1] * (t_ns - last[0]) * 1e-9
+        turn += held - self._gyro_carry
+        self._gyro_carry = held
         return turn
 
     def _advance_wheel(self, t_ns: int) -> float:
