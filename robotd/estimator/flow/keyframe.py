@@ -249,6 +249,11 @@ class KeyframeFlow:
             self._pts_vel[:n] = (self.camera.floor_to_pixel(moved) - pts[:n]) / eps
         self._detect_wait = 0 if len(pts) >= p.min_inliers else p.detect_retry_frames
 
+    # LK's own error measure is not used, and asking for the windows' smallest eigenvalue in its place spares OpenCV a
+    # pass over every window (about a tenth of the call). That pass also failed a track whose answer lies out of
+    # the image it was given; such a track now fails the backward call instead, which starts from it.
+    _LK_FLAGS = cv2.OPTFLOW_USE_INITIAL_FLOW | cv2.OPTFLOW_LK_GET_MIN_EIGENVALS
+
     def _track(self, frame: np.ndarray, idx: np.ndarray, guess: np.ndarray, levels: int) -> tuple[np.ndarray, ...]:
         """LK from the keyframe into frame for features idx from their guessed positions, and back:
         (positions, good, forward–backward disagreement)."""
@@ -268,12 +273,11 @@ class KeyframeFlow:
             p0, guess = p0 - off, guess - off
         else:
             guess = guess.copy()  # LK writes its answer into the guess; the caller may retry with it
-        flags = cv2.OPTFLOW_USE_INITIAL_FLOW
         p1, st1, _ = cv2.calcOpticalFlowPyrLK(
-            kf, cur, p0, guess, winSize=self._win, maxLevel=levels, criteria=self._crit, flags=flags
+            kf, cur, p0, guess, winSize=self._win, maxLevel=levels, criteria=self._crit, flags=self._LK_FLAGS
         )
         back, st2, _ = cv2.calcOpticalFlowPyrLK(
-            cur, kf, p1, p0.copy(), winSize=self._win, maxLevel=levels, criteria=self._crit, flags=flags
+            cur, kf, p1, p0.copy(), winSize=self._win, maxLevel=levels, criteria=self._crit, flags=self._LK_FLAGS
         )
         fb = np.abs(back - p0).max(axis=1)
         good = (st1 & st2).ravel().view(bool) & (fb < self.p.fb_threshold_px)  # status is 0/1 uint8: a view, no copy
