@@ -365,6 +365,39 @@ def test_deterministic_and_reset_starts_afresh(tilted):
     assert first[-1].pose != (0.0, 0.0, 0.0)  # it did go somewhere
 
 
+def test_tracks_are_those_of_lk_with_its_error_measure(tilted):
+    """_track asks LK for the windows' smallest eigenvalue instead of its (unused) error, which is cheaper: the
+    tracks, their verdicts and forward–backward disagreements must be the very bits of the plain call's, for
+    guesses good, bad and far off (most of those fail), on a blank frame, at one level and with the pyramid; and so
+    must every step of a drive."""
+    cam, scene = tilted
+    poses = [arc(0.06, 0.0, 0.1, i / 20) for i in range(21)] + [None, None] + [arc(0.06, 0.0, 0.1, 1.0)] * 3
+    frames = [scene.view(*p) if p is not None else BLANK for p in poses]
+    fast, plain = KeyframeFlow(cam), KeyframeFlow(cam)
+    plain._LK_FLAGS = cv2.OPTFLOW_USE_INITIAL_FLOW  # LK computing its error measure, as before
+    a = [fast.step(f, T0 + i * FRAME_NS) for i, f in enumerate(frames)]
+    b = [plain.step(f, T0 + i * FRAME_NS) for i, f in enumerate(frames)]
+    assert all(_same(x, y) for x, y in zip(a, b, strict=True))
+    assert sum(s.keyframe for s in a) >= 2 and not a[21].valid  # it renewed, and it lost the blank frames
+
+    est = KeyframeFlow(cam)
+    est.step(scene.view(0.0, 0.0, 0.0), T0)
+    idx = np.arange(len(est._kf_pts))
+    moved = scene.view(0.004, 0.001, 0.01)
+    rng = np.random.default_rng(5)
+    for frame, spread in ((moved, 0.5), (moved, 3.0), (moved, 30.0), (BLANK, 1.0)):
+        guess = (est._kf_pts + rng.normal(0.0, spread, est._kf_pts.shape)).astype(np.float32)
+        guess = np.clip(guess, 0.0, (W - 1, H - 1)).astype(np.float32)
+        for levels in (0, 3):
+            est._LK_FLAGS = KeyframeFlow._LK_FLAGS
+            p1, good, fb = est._track(frame, idx, guess, levels)
+            est._LK_FLAGS = cv2.OPTFLOW_USE_INITIAL_FLOW
+            q1, ok, fb_plain = est._track(frame, idx, guess, levels)
+            assert np.array_equal(p1, q1) and np.array_equal(good, ok) and np.array_equal(fb, fb_plain)
+            if frame is moved and spread == 0.5:
+                assert good.mean() > 0.5  # the comparison is not of failures only
+
+
 def test_the_estimator_does_not_modify_or_keep_the_callers_frame(flat):
     cam, scene = flat
     frames = [scene.view(0.002 * i, 0.0, 0.0) for i in range(12)]
