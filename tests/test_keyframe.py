@@ -398,6 +398,18 @@ def test_tracks_are_those_of_lk_with_its_error_measure(tilted):
                 assert good.mean() > 0.5  # the comparison is not of failures only
 
 
+def test_detected_features_floor_points_are_pixel_to_floors(tilted):
+    """Features found at full size sit on whole pixels, whose floor points are looked up: they must be the very
+    values pixel_to_floor gives (through the pitched, distorted lens, where the undistortion iterates)."""
+    cam, scene = tilted
+    est = KeyframeFlow(cam)
+    pts = est._detect(scene.view(0.01, 0.0, 0.05))
+    assert len(pts) > 50 and np.array_equal(pts, np.round(pts))
+    assert np.array_equal(est._floor_of_detected(pts), cam.pixel_to_floor(pts))
+    corners = np.array([[0, 0], [W - 1, 0], [0, H - 1], [W - 1, H - 1]], np.float32)  # where distortion is largest
+    assert np.array_equal(est._floor_of_detected(corners), cam.pixel_to_floor(corners))
+
+
 def test_the_estimator_does_not_modify_or_keep_the_callers_frame(flat):
     cam, scene = flat
     frames = [scene.view(0.002 * i, 0.0, 0.0) for i in range(12)]

@@ -74,12 +74,14 @@ class _KeyframeStep(FlowStep):
         return {k: (v() if isinstance(v, _Later) else v) for k, v in self.__dict__.items()}
 
 
-def floor_sight_mask(camera: CameraModel, scale: int, border_px: int, footprint_ratio: float) -> np.ndarray:
-    """uint8 mask (at 1/scale resolution) of pixels that see the floor finely and sit away from the border."""
+def floor_sight_mask(camera: CameraModel, scale: int, border_px: int, footprint_ratio: float,
+                     floor: np.ndarray | None = None) -> np.ndarray:  # fmt: skip
+    """uint8 mask (at 1/scale resolution) of pixels that see the floor finely and sit away from the border; floor,
+    if given, is camera.pixel_to_floor of the cells' centres, row by row (the image's pixels when scale is 1)."""
     h, w = camera.height // scale, camera.width // scale
     v, u = np.mgrid[0:h, 0:w].astype(np.float64)
     centres = np.column_stack([(u.ravel() + 0.5) * scale - 0.5, (v.ravel() + 0.5) * scale - 0.5])
-    p0 = camera.pixel_to_floor(centres)
+    p0 = camera.pixel_to_floor(centres) if floor is None else floor
     p1 = camera.pixel_to_floor(centres + (1.0, 0.0))
     p2 = camera.pixel_to_floor(centres + (0.0, 1.0))
     e1, e2 = p1 - p0, p2 - p0
@@ -115,8 +117,16 @@ class KeyframeFlow:
         self._max_travel_m = p.max_travel_frac * min(camera.width, camera.height) * self._mpp
         # Detect on a half-size image above 400 px: Shi-Tomasi costs ~4× less and LK refines at full size.
         self._scale = 2 if camera.width > DETECT_HALF_ABOVE_PX else 1
-        self._mask = floor_sight_mask(camera, self._scale, self._margin + 2, p.footprint_ratio)
+        # Features detected at full size sit on whole pixels: their floor points are looked up, not undistorted
+        # anew at every keyframe (pixel_to_floor maps each point on its own, so these are its very values).
+        self._floor_lut = None
+        if self._scale == 1:
+            v, u = np.mgrid[0 : camera.height, 0 : camera.width].astype(np.float64)
+            self._floor_lut = camera.pixel_to_floor(np.column_stack([u.ravel(), v.ravel()]))
+        self._mask = floor_sight_mask(camera, self._scale, self._margin + 2, p.footprint_ratio, self._floor_lut)
         self._mask_f = (self._mask > 0).astype(np.float32)
+        if self._floor_lut is not None:
+            self._floor_lut = self._floor_lut.reshape(camera.height, camera.width, 2)
         bx, by, bw, bh = cv2.boundingRect(self._mask)
         self._mask_box = (bx, by, bx + bw, by + bh)
         self._ransac = RigidRansac(seed=seed)
@@ -207,6 +217,13 @@ class KeyframeFlow:
     def _pose_cov(self) -> np.ndarray:
         return self._cov() if isinstance(self._cov, _Later) else self._cov
 
+    def _floor_of_detected(self, pts: np.ndarray) -> np.ndarray:
+        """camera.pixel_to_floor of features _detect found (looked up where they sit on whole pixels)."""
+        if self._floor_lut is None:
+            return self.camera.pixel_to_floor(pts)
+        at = pts.astype(np.intp)
+        return self._floor_lut[at[:, 1], at[:, 0]]
+
     def _to_mid_row_time(self, pixels: np.ndarray, floor: np.ndarray, vel: Pose2) -> np.ndarray:
         """Moves floor points seen by rolling-shutter rows to where they were at the frame's (middle-row) time."""
         if self.camera.readout_s == 0.0:
@@ -228,7 +245,7 @@ class KeyframeFlow:
         # Frames may be views of a ring buffer that is about to be overwritten; a corrected frame is our own.
         self._kf_img = frame if self._flat is not None else frame.copy()
         self._kf_pts = pts
-        floor = self.camera.pixel_to_floor(pts)
+        floor = self._floor_of_detected(pts)
         self._kf_floor = self._to_mid_row_time(pts, floor, self._vel)
         self._pts = pts.copy()
         self._alive = np.isfinite(self._kf_floor[:, 0])
