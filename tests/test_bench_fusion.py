@@ -27,7 +27,7 @@ def test_every_drive_has_every_effect_and_the_imu(drive: CatalogueDrive):
     assert s.imu is not None and s.imu == ImuSpec(mount_deg=s.imu.mount_deg)
     assert s.drop_rate == 0.02 and s.pitch_deg == 15.0 and s.effects.noise_sigma > 0 and s.effects.readout_s > 0
     assert 0.001 - 1e-9 <= abs(s.wheel_scale - 1.0) <= 0.002 + 1e-9
-    assert (s.chassis is not None) == (drive.kind in ("bounce", "circle"))
+    assert (s.chassis is not None) == (drive.kind in ("bounce", "circle", "fast-bounce"))
     assert drive.floor_seen == (not drive.kind.startswith("blank"))
     assert drive.worst_target_pct == (0.5 if drive.kind == "blank-sbend" else 0.3)
 
@@ -38,6 +38,8 @@ def test_the_kinds_are_what_the_issue_asks():
         assert names == {f"{k}_{f}" for k in KINDS for f in FPS}
         fast = by_name(set_name, "fast_120").spec
         assert fast.speed_scale == 4.0 and fast.effects.exposure_s == 0.003
+        rough = by_name(set_name, "fast-bounce_59").spec
+        assert rough.speed_scale == 4.0 and rough.effects.exposure_s == 0.003 and rough.chassis is not None
         h3 = by_name(set_name, "height3_59").spec
         assert abs(h3.recorded_camera_height_m / h3.camera_height_m - 1.0) == pytest.approx(0.03)
         assert by_name(set_name, "long_59").spec.scenario == "patrol-17m"

@@ -28,6 +28,9 @@ recording states (`SimSpec.wheel_scale`, drawn from the seed). 320×240. The kin
 - `circle`: the ARES paper's 0.4 m circle (one lap and a little, 2.56 m at 0.2 m/s) with chassis motion: a turn
   of one sign and constant curvature, where the wheel's scale and its offset from the centre line cannot be told
   apart (added after the first held-out runs, for the scale estimator's weakness on the demo's circle).
+- `fast-bounce`: `fast` with the chassis motion of `bounce`: at 1 m/s the S-curve's 1.7 m/s² sideways and 2 m/s²
+  forward accelerations roll the body 0.8° and pitch it 2°, which tilts the camera's view of the floor (added
+  with `circle`: a probe drive of this kind showed the flow's heading 2.8 % off in fast turns).
 
 Each at 58.9 fps (the stock camera stack's rate) and 120 fps: `<kind>_59` and `<kind>_120`. Each set also holds
 Monte-Carlo repeats of two kinds, `fast_<fps>_mc<k>` and `bounce_<fps>_mc<k>` (k = 1..4: other seeds, the
@@ -67,7 +70,7 @@ from robotd.sim.simulate import SimSpec, Slip, simulate
 
 DEFAULT_ROOT = Path("/work/drives")
 SETS = ("tuning", "heldout")
-KINDS = ("clean", "bounce", "fast", "long", "height3", "blank-slip", "blank-sbend", "circle")
+KINDS = ("clean", "bounce", "fast", "long", "height3", "blank-slip", "blank-sbend", "circle", "fast-bounce")
 FPS = {"59": 58.9, "120": 120.0}
 MONTE_CARLO_KINDS = ("fast", "bounce")
 MONTE_CARLO_RUNS = 4
@@ -89,6 +92,7 @@ _SETS = {
             "blank-slip": ("gravel", "coins"),
             "blank-sbend": ("grass", "astronaut"),
             "circle": ("chelsea", "gravel"),
+            "fast-bounce": ("grass", "coins"),
         },
         "imu_mounts": ((0.0, 0.0, 0.0), (0.0, 0.0, 90.0)),
         "recorded_height_m": 0.194,
@@ -107,6 +111,7 @@ _SETS = {
             "blank-slip": ("moon", "camera"),
             "blank-sbend": ("camera", "coffee"),
             "circle": ("coffee", "hubble_deep_field"),
+            "fast-bounce": ("rocket", "moon"),
         },
         "imu_mounts": ((0.0, 0.0, 0.0), (180.0, 0.0, -90.0)),
         "recorded_height_m": 0.206,
@@ -182,9 +187,10 @@ def _spec(set_name: str, kind: str, fps: float, seed: int) -> SimSpec:
         "blank-slip": SimSpec("there-and-back", featureless=(cfg["blank_slip"][0],), slips=(cfg["blank_slip"][1],)),
         "blank-sbend": SimSpec("s-curve", featureless=(cfg["sbend_band"],)),
         "circle": SimSpec("circle", chassis=ChassisSpec()),
+        "fast-bounce": SimSpec("s-curve", speed_scale=4.0, chassis=ChassisSpec()),
     }[kind]
     spec = replace(base, fps=fps, textures=textures, seed=seed, camera_height_m=TRUE_HEIGHT_M).with_all_effects()
-    if kind == "fast":
+    if kind in ("fast", "fast-bounce"):
         spec = replace(spec, effects=replace(spec.effects, exposure_s=0.003))
     imu = ImuSpec(mount_deg=cfg["imu_mounts"][k % 2])
     return replace(spec, imu=imu, wheel_scale=_wheel_scale(seed))
