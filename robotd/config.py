@@ -31,7 +31,9 @@ class EstimatorSection(_Strict):
     @field_validator("fusion", mode="before")
     @classmethod
     def _no_gyro_calibration_here(cls, value: Any) -> Any:
-        if isinstance(value, dict) and GYRO_CALIBRATION_KEYS & value.keys():
+        # A section built in code counts its explicitly set fields, as a mapping its keys.
+        given = value.model_fields_set if isinstance(value, FusionParams) else value if isinstance(value, dict) else {}
+        if GYRO_CALIBRATION_KEYS & set(given):
             raise ValueError("the gyro's calibration is set as imu.gyro_bias_rps and imu.gyro_scale, not here")
         return value
 

@@ -6,6 +6,7 @@ import pytest
 
 from robotd.config import load, parse
 from robotd.errors import EXIT_CONFIG, ConfigError
+from robotd.estimator.params import FusionParams
 
 REPO = Path(__file__).resolve().parent.parent
 
@@ -108,6 +109,9 @@ def test_the_gyro_calibration_is_the_fusions_starting_point_and_has_one_home():
     assert parse(dump) == cfg
     with pytest.raises(ConfigError, match=r"imu\.gyro_bias_rps and imu\.gyro_scale, not here"):
         parse({"estimator": {"fusion": {"gyro_scale": 1.02}}})
+    with pytest.raises(ConfigError, match=r"imu\.gyro_bias_rps and imu\.gyro_scale, not here"):
+        parse({"estimator": {"fusion": FusionParams(gyro_scale=1.02)}})  # a section built in code, too
+    assert parse({"estimator": {"fusion": FusionParams(flow_walk_m=0.0002)}}).fusion_params().flow_walk_m == 0.0002
     with pytest.raises(ConfigError, match=r"'imu\.gyro_scale'"):
         parse({"imu": {"gyro_scale": 3.0}})
 

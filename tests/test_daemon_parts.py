@@ -198,10 +198,14 @@ def test_a_camera_still_opening_at_shutdown_is_closed_once_it_has_opened():
             task.cancel()
             with contextlib.suppress(asyncio.CancelledError):
                 await task
-            # The open finishes while close() is (or is about to be) waiting for it.
-            threading.Timer(0.2, cam.release.set).start()
-            sup.close()
-        assert cam.opened.wait(10.0)
+            closing = threading.Thread(target=sup.close)
+            closing.start()
+            closing.join(0.2)
+            assert closing.is_alive()  # close() waits for the open (the old one returned at once)
+            cam.release.set()
+            closing.join(10.0)
+            assert not closing.is_alive()
+        assert cam.opened.is_set()
         assert cam.closed_after_open.is_set()
 
     asyncio.run(main())

@@ -214,3 +214,47 @@ def test_a_wheel_off_the_centre_line_is_learnt_on_turns_of_both_signs():
     feed_turning(est, lambda t: v * t, heading, scale=1.04, wheel_y_m=0.07, floor_noise_m=0.0005, duration_s=16.0)
     assert est.wheel_offset_m == pytest.approx(0.07, abs=0.007)
     assert est.scale == pytest.approx(1.04, abs=0.003)
+
+
+@pytest.mark.parametrize("interrupted", [False, True])
+def test_many_rejected_windows_while_others_wait_do_not_lose_their_curvature(interrupted):
+    # A good stretch, then a metre the wheel disagrees with (a stuck encoder: every window rejected), then good
+    # floor again: the windows still waiting for their neighbours keep the boundaries their curvature needs.
+    v = 0.25
+    est = ScaleEstimator()
+
+    def wheel(t):
+        return v * min(t, 1.0) + v * max(0.0, t - 5.0)  # stuck from 1 s to 5 s
+
+    def floor(t):
+        return v * t
+
+    good = (lambda t: not 1.05 < t < 1.1) if interrupted else (lambda t: True)
+    feed(est, wheel, floor, duration_s=8.0, good=good)  # used to raise IndexError: the boundaries were evicted
+    assert est.windows > 10
+    assert est.scale == pytest.approx(1.0, abs=0.01)  # the two windows half stuck count (no slip detector here)
+
+
+def test_a_k_turn_s_span_is_not_a_curvature():
+    # Forwards with the steering at full lock, then backwards with it reversed (the heading goes on turning while
+    # the floor distance comes back): a span across the reversal would read κ many times the true 2 m⁻¹.
+    est = ScaleEstimator()
+    kappas = []
+    original = est._commit
+
+    def commit(w, f, kappa, fresh):
+        kappas.append(kappa)
+        original(w, f, kappa, fresh)
+
+    est._commit = commit
+
+    def s(t):  # 1 m forwards, then back
+        return 0.25 * t if t < 4.0 else 1.0 - 0.25 * (t - 4.0)
+
+    def heading(t):
+        return 2.0 * (0.25 * t if t < 4.0 else 1.0 + 0.25 * (t - 4.0))  # the heading keeps turning the same way
+
+    feed_turning(est, s, heading, duration_s=8.0)
+    # Only the windows at the reversal itself are off (their own Δθ/Δflow, or a span that just touches it).
+    off = [k for k in kappas if abs(abs(k) - 2.0) > 1e-3]
+    assert len(kappas) > 30 and len(off) <= 2 and all(abs(k) <= 4.0 + 1e-6 for k in off)

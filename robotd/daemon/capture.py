@@ -210,7 +210,11 @@ class CameraSupervisor:
 
     def close(self) -> None:
         if self._in_thread is not None:
-            with contextlib.suppress(Exception):  # its failure was run()'s to report
+            try:
                 self._in_thread.result(timeout=CLOSE_WAIT_S)
+            except concurrent.futures.TimeoutError:
+                log.warning("camera: still opening or closing after %.0f s; closing it anyway", CLOSE_WAIT_S)
+            except Exception:  # its failure was run()'s to report
+                pass
         self._thread.shutdown(wait=False)
         self._stop_capture()

@@ -196,6 +196,8 @@ class Odometry:
             wz = a[0] * g[0] + a[1] * g[1] + a[2] * g[2]
             if last is not None and smp.t_ns - last[0] <= GYRO_GAP_NS:
                 turn += 0.5 * (wz + last[1]) * (smp.t_ns - last[0]) * 1e-9
+            elif last is not None:
+                self._gyro_carry = 0.0  # a gap: what was held past the last frame is not integrated over either
             last = (smp.t_ns, wz)
         self._gyro_last = last
         if last is None or t_ns - last[0] > GYRO_GAP_NS:

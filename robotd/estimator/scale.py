@@ -3,10 +3,11 @@ straight, well-seen, slip-free stretches.
 
 The flow's metres rest on the camera's height, which changes with load, tyres and a calibration a few per cent
 off; the wheel's circumference does not. So the wheel's distance over each window of well-seen floor is a
-measurement of λ times the flow's: Δwheel = λ·Δflow·(1 − y·κ), where κ is the window's curvature (the chain's
-turn per metre) and y how far the encoder's wheel sits left of the centre line (a wheel off the centre rolls a
-shorter arc in a left turn and a longer one in a right turn; y is learnt with λ, from a prior of zero ± WHEEL_Y_M,
-so turns of both signs teach it and a drive of straights needs none). Least squares over every window, a sum:
+measurement of λ times the flow's: Δwheel = λ·Δflow·(1 − y·κ), where κ is the path's curvature about the window
+(the chain's turn per metre over it and CURVATURE_SIDE windows either side) and y how far the encoder's wheel
+sits left of the centre line (a wheel off the centre rolls a shorter arc in a left turn and a longer one in a
+right turn; y is learnt with λ, from a prior of zero ± WHEEL_Y_M, so turns of both signs teach it and a drive of
+straights needs none). Least squares over every window, a sum:
 over one unbroken stretch the encoder's 1.42 mm quantisation enters only at its two ends, so λ sharpens as
 1/distance (a count over 0.3 m is 0.5 %, over 3 m 0.05 %). Old windows fade over `MEMORY_M` of floor, so a load
 that changes on a long patrol is followed.
@@ -15,6 +16,7 @@ that changes on a long patrol is followed.
 well each explains the measured λ: the camera is calibrated (λ = 1 exactly: what disagreement there is comes from
 the measurement and from the wheel's own diameter, a fraction of a per cent off with tyre pressure and wear,
 `WHEEL_SIGMA`), or it is not (λ anywhere within ±`MISCALIBRATED_SIGMA`, a priori `MISCALIBRATED_PRIOR` likely).
+It is applied only once measured to ±MEASURED_SIGMA (a circle cannot tell λ from y: nothing is applied there).
 A calibrated camera and a wheel within its tolerance keep the applied λ within a few hundredths of a per cent of
 one, so the fused estimate stays the flow's where the floor is seen; a camera height a few per cent off is caught
 within the first decimetres, and the path driven so far is rescaled with it (Odometry).
@@ -22,6 +24,7 @@ within the first decimetres, and the path driven so far is rescaled with it (Odo
 
 from __future__ import annotations
 
+import itertools
 import math
 from collections import deque
 
@@ -97,13 +100,13 @@ class ScaleEstimator:
         self._floor = FloorTrack()
         self._start: tuple[float, float, float] | None = None  # (wheel, floor, heading) where the window began
         # Window ends (and a stretch's first start): (number, stretch, floor, heading), for the windows' curvature.
-        self._bounds: deque[tuple[int, int, float, float]] = deque(maxlen=4 * CURVATURE_SIDE + 8)
+        self._bounds: deque[tuple[int, int, float, float]] = deque()
         self._n_bounds = 0
         self._stretch = 0
         self._fit = (1.0, 0.0)
         # Windows wait this long before they count: a slip is detected within the slip window, perhaps after a
         # window that holds its start was closed. And until the CURVATURE_SIDE windows after them have closed.
-        self._pending: deque[tuple[int, float, float, float, bool, int, int]] = deque()
+        self._pending: deque[tuple[int, float, float, float, bool, int, int, float]] = deque()
         self._fit_var = math.inf
         self._fresh_stretch = True
 
@@ -154,36 +157,49 @@ class ScaleEstimator:
         dw, df = wheel_m - self._start[0], floor - self._start[1]
         if abs(df) < WINDOW_M:
             return False
-        kappa = (heading - self._start[2]) / df  # the window's own: only to throw out what no chassis drives
+        kappa = (heading - self._start[2]) / df  # the window's own: to throw out what no chassis drives
         self._start = (wheel_m, floor, heading)
         self._add_bound(floor, heading)
         if dw * df <= 0 or not BOUNDS[0] <= dw / df <= BOUNDS[1] or abs(kappa) > MAX_CURVATURE:
             self._fresh_stretch = True  # not a scale error: a slip the detector missed, or a stretch gone wrong
-            return False
-        end = self._n_bounds - 1
-        self._pending.append((t_ns, abs(dw), abs(df), 1.0 if df > 0 else -1.0, self._fresh_stretch, self._stretch, end))
-        self._fresh_stretch = False
+        else:
+            sign = 1.0 if df > 0 else -1.0
+            self._pending.append((t_ns, abs(dw), abs(df), sign, self._fresh_stretch, self._stretch, self._n_bounds - 1,
+                                  kappa))  # fmt: skip
+            self._fresh_stretch = False
         changed = False
         while self._pending and self._pending[0][0] <= t_ns - COMMIT_DELAY_NS:
-            _, w, f, sign, fresh, stretch, end = self._pending[0]
+            _, w, f, sign, fresh, stretch, end, own = self._pending[0]
             if stretch == self._stretch and self._n_bounds - 1 < end + CURVATURE_SIDE:
                 break  # the windows after it are still to come
             self._pending.popleft()
-            self._commit(w, f, sign * self._curvature(stretch, end), fresh)
+            self._commit(w, f, sign * self._curvature(stretch, end, own), fresh)
             changed = True
         return changed
 
     def _add_bound(self, floor: float, heading: float) -> None:
-        self._bounds.append((self._n_bounds, self._stretch, floor, heading))
+        bounds = self._bounds
+        bounds.append((self._n_bounds, self._stretch, floor, heading))
         self._n_bounds += 1
+        # Kept back to the earliest boundary a waiting window's span may reach (however many windows were
+        # rejected since), and a span's worth when none waits.
+        oldest = self._pending[0][6] - 1 - CURVATURE_SIDE if self._pending else self._n_bounds - 2 - 2 * CURVATURE_SIDE
+        while bounds and bounds[0][0] < oldest:
+            bounds.popleft()
 
-    def _curvature(self, stretch: int, end: int) -> float:
+    def _curvature(self, stretch: int, end: int, own: float) -> float:
         """κ over the window ending at boundary `end` and up to CURVATURE_SIDE windows either side, within its
-        stretch."""
+        stretch; the window's own (`own`) where the span has no other windows, or reverses (a K-turn: the
+        floor distance goes back and forth, and the span's κ means nothing)."""
         first, last = end - 1 - CURVATURE_SIDE, end + CURVATURE_SIDE
         around = [b for b in self._bounds if b[1] == stretch and first <= b[0] <= last]
-        (_, _, f0, h0), (_, _, f1, h1) = around[0], around[-1]
-        return (h1 - h0) / (f1 - f0) if f1 != f0 else 0.0
+        if len(around) < 3:
+            return own
+        f = [b[2] for b in around]
+        net = f[-1] - f[0]
+        travelled = sum(abs(b - a) for a, b in itertools.pairwise(f))
+        kappa = (around[-1][3] - around[0][3]) / net if abs(net) > 0.9 * travelled else math.inf
+        return kappa if abs(kappa) <= MAX_CURVATURE else own
 
     def _commit(self, w: float, f: float, kappa: float, fresh: bool) -> None:
         if fresh:  # a new stretch brings its own end's quantisation
