@@ -258,3 +258,19 @@ def test_a_k_turn_s_span_is_not_a_curvature():
     # Only the windows at the reversal itself are off (their own Δθ/Δflow, or a span that just touches it).
     off = [k for k in kappas if abs(abs(k) - 2.0) > 1e-3]
     assert len(kappas) > 30 and len(off) <= 2 and all(abs(k) <= 4.0 + 1e-6 for k in off)
+
+
+def test_nothing_is_applied_while_the_fit_puts_the_wheel_where_no_rear_wheel_can_be():
+    # The same S as above, but what the windows say needs the encoder wheel 12 cm off the centre line (a rear wheel
+    # of this chassis is 7 cm off at most): not a scale measurement — after a hard acceleration pitched the view,
+    # the first windows of a turn of one sign fitted λ 0.90 with y −0.10 m and 8 % was applied for a moment.
+    v, amp, period = 0.25, 2.0, 1.5
+    w = 2 * math.pi / period
+
+    def heading(t):
+        return amp / w * (1.0 - math.cos(w * v * t))
+
+    est = ScaleEstimator()
+    feed_turning(est, lambda t: v * t, heading, scale=1.04, wheel_y_m=0.12, floor_noise_m=0.0005, duration_s=16.0)
+    assert est.wheel_offset_m > scale.WHEEL_Y_MAX_M and est.sigma < scale.MEASURED_SIGMA
+    assert est.applied == 1.0

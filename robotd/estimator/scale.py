@@ -16,7 +16,8 @@ that changes on a long patrol is followed.
 well each explains the measured λ: the camera is calibrated (λ = 1 exactly: what disagreement there is comes from
 the measurement and from the wheel's own diameter, a fraction of a per cent off with tyre pressure and wear,
 `WHEEL_SIGMA`), or it is not (λ anywhere within ±`MISCALIBRATED_SIGMA`, a priori `MISCALIBRATED_PRIOR` likely).
-It is applied only once measured to ±MEASURED_SIGMA (a circle cannot tell λ from y: nothing is applied there).
+It is applied only once measured to ±MEASURED_SIGMA (a circle cannot tell λ from y: nothing is applied there),
+and while y is where a rear wheel can be (WHEEL_Y_MAX_M).
 A calibrated camera and a wheel within its tolerance keep the applied λ within a few hundredths of a per cent of
 one, so the fused estimate stays the flow's where the floor is seen; a camera height a few per cent off is caught
 within the first decimetres, and the path driven so far is rescaled with it (Odometry).
@@ -48,7 +49,8 @@ BOUNDS = (0.85, 1.18)  # ±15 % or so of camera height: beyond that, recalibrate
 WHEEL_SIGMA = 0.005  # the wheel's diameter against the nominal (tyres): what a calibrated camera may disagree by
 MISCALIBRATED_SIGMA = 0.05  # how far off a miscalibrated camera's scale may be…
 MISCALIBRATED_PRIOR = 0.2  # …and how likely it is that it is, before the wheel has said anything
-MEASURED_SIGMA = MISCALIBRATED_SIGMA / 2  # λ is applied once measured to better than this
+MEASURED_SIGMA = MISCALIBRATED_SIGMA / 2  # λ is applied once measured to better than this…
+WHEEL_Y_MAX_M = 0.07  # …and while the fit puts the wheel no further off the centre line than a rear wheel can be
 MEMORY_M = 20.0  # old stretches fade over this much floor
 # The flow's distance over one window against the wheel's, beyond the encoder's quantisation: 1 % (the chassis'
 # bounce moves the camera's height, and so the flow's scale, by ±1 %; the fit's own noise).
@@ -253,7 +255,7 @@ class ScaleEstimator:
         # that (the first decimetres, or turns that make λ and y inseparable: a circle, two turns alike, σ 0.1) the
         # mixture's mean would move λ by its prior's share alone, p·gain·off (0.4 % on two turns with λ̂ 10 % off),
         # and the flow's own scale stands.
-        weight = self.miscalibrated if self.sigma < MEASURED_SIGMA else 0.0
+        weight = self.miscalibrated if self.sigma < MEASURED_SIGMA and abs(self.wheel_offset_m) < WHEEL_Y_MAX_M else 0.0
         step = weight * gain * off
         # Below 0.01 % a scale is not worth applying: the fused pose then stays the flow's bit for bit.
         self.applied = 1.0 if abs(step) < 1e-4 else min(BOUNDS[1], max(BOUNDS[0], 1.0 + step))
