@@ -201,9 +201,9 @@ def test_a_circle_leaves_a_calibrated_scale_alone(seed):
     assert est.applied == 1.0
 
 
-def test_a_wheel_off_the_centre_line_is_learnt_on_turns_of_both_signs():
-    # An S whose steering swings smoothly, κ = 2 sin(2π s / 1.5 m) m⁻¹, the encoder on the left rear wheel (7 cm),
-    # the camera's scale 4 % off.
+def s_curve(wheel_y_m: float, scale_off: float = 1.04) -> ScaleEstimator:
+    """An S whose steering swings smoothly, κ = 2 sin(2π s / 1.5 m) m⁻¹, at 0.25 m/s for 4 m, the encoder wheel
+    wheel_y_m left of the centre line, the camera's scale scale_off."""
     v, amp, period = 0.25, 2.0, 1.5
     w = 2 * math.pi / period
 
@@ -211,7 +211,13 @@ def test_a_wheel_off_the_centre_line_is_learnt_on_turns_of_both_signs():
         return amp / w * (1.0 - math.cos(w * v * t))
 
     est = ScaleEstimator()
-    feed_turning(est, lambda t: v * t, heading, scale=1.04, wheel_y_m=0.07, floor_noise_m=0.0005, duration_s=16.0)
+    feed_turning(est, lambda t: v * t, heading, scale=scale_off, wheel_y_m=wheel_y_m, floor_noise_m=0.0005,
+                 duration_s=16.0)  # fmt: skip
+    return est
+
+
+def test_a_wheel_off_the_centre_line_is_learnt_on_turns_of_both_signs():
+    est = s_curve(wheel_y_m=0.07)  # the left rear wheel
     assert est.wheel_offset_m == pytest.approx(0.07, abs=0.007)
     assert est.scale == pytest.approx(1.04, abs=0.003)
 
@@ -264,13 +270,6 @@ def test_nothing_is_applied_while_the_fit_puts_the_wheel_where_no_rear_wheel_can
     # The same S as above, but what the windows say needs the encoder wheel 12 cm off the centre line (a rear wheel
     # of this chassis is 7 cm off at most): not a scale measurement — after a hard acceleration pitched the view,
     # the first windows of a turn of one sign fitted λ 0.90 with y −0.10 m and 8 % was applied for a moment.
-    v, amp, period = 0.25, 2.0, 1.5
-    w = 2 * math.pi / period
-
-    def heading(t):
-        return amp / w * (1.0 - math.cos(w * v * t))
-
-    est = ScaleEstimator()
-    feed_turning(est, lambda t: v * t, heading, scale=1.04, wheel_y_m=0.12, floor_noise_m=0.0005, duration_s=16.0)
+    est = s_curve(wheel_y_m=0.12)
     assert est.wheel_offset_m > scale.WHEEL_Y_MAX_M and est.sigma < scale.MEASURED_SIGMA
     assert est.applied == 1.0
