@@ -28,6 +28,7 @@ from __future__ import annotations
 import itertools
 import math
 from collections import deque
+from typing import NamedTuple
 
 COMMIT_DELAY_NS = 200_000_000  # longer than the slip window (robotd/estimator/params.py) and then some
 WINDOW_M = 0.05  # of floor per ratio term; contiguous windows telescope, so their length is not the noise
@@ -59,6 +60,28 @@ NOISE_PRIOR_WINDOWS = 5.0  # how many windows' worth the nominal noise weighs ag
 # At each end of an unbroken stretch: the encoder's quantisation (a count/√12) and the camera's pitch, which moves
 # the view by height × Δpitch (1.5 mm for 0.4° at 0.2 m) and comes back when the pitch does.
 END_NOISE_M = 0.0015
+
+
+class _Bound(NamedTuple):
+    """Where a window ended (or a stretch's first began): the boundaries that windows' curvature spans."""
+
+    n: int  # counts every boundary ever
+    stretch: int
+    floor_m: float
+    heading: float
+
+
+class _Window(NamedTuple):
+    """A window closed and waiting to be committed (COMMIT_DELAY_NS, and its CURVATURE_SIDE successors)."""
+
+    t_ns: int
+    wheel_m: float  # |Δwheel|
+    floor_m: float  # |Δflow|
+    sign: float  # of Δflow: backwards is -1
+    fresh: bool  # the first of a stretch
+    stretch: int
+    end: int  # _Bound.n where it ends
+    own_kappa: float  # Δθ/Δflow over the window alone
 
 
 class FloorTrack:
@@ -102,13 +125,13 @@ class ScaleEstimator:
         self._floor = FloorTrack()
         self._start: tuple[float, float, float] | None = None  # (wheel, floor, heading) where the window began
         # Window ends (and a stretch's first start): (number, stretch, floor, heading), for the windows' curvature.
-        self._bounds: deque[tuple[int, int, float, float]] = deque()
+        self._bounds: deque[_Bound] = deque()
         self._n_bounds = 0
         self._stretch = 0
         self._fit = (1.0, 0.0)
         # Windows wait this long before they count: a slip is detected within the slip window, perhaps after a
         # window that holds its start was closed. And until the CURVATURE_SIDE windows after them have closed.
-        self._pending: deque[tuple[int, float, float, float, bool, int, int, float]] = deque()
+        self._pending: deque[_Window] = deque()
         self._fit_var = math.inf
         self._fresh_stretch = True
 
@@ -166,42 +189,42 @@ class ScaleEstimator:
             self._fresh_stretch = True  # not a scale error: a slip the detector missed, or a stretch gone wrong
         else:
             sign = 1.0 if df > 0 else -1.0
-            self._pending.append((t_ns, abs(dw), abs(df), sign, self._fresh_stretch, self._stretch, self._n_bounds - 1,
-                                  kappa))  # fmt: skip
+            self._pending.append(_Window(t_ns, abs(dw), abs(df), sign, self._fresh_stretch, self._stretch,
+                                         self._n_bounds - 1, kappa))  # fmt: skip
             self._fresh_stretch = False
         changed = False
-        while self._pending and self._pending[0][0] <= t_ns - COMMIT_DELAY_NS:
-            _, w, f, sign, fresh, stretch, end, own = self._pending[0]
-            if stretch == self._stretch and self._n_bounds - 1 < end + CURVATURE_SIDE:
+        while self._pending and self._pending[0].t_ns <= t_ns - COMMIT_DELAY_NS:
+            win = self._pending[0]
+            if win.stretch == self._stretch and self._n_bounds - 1 < win.end + CURVATURE_SIDE:
                 break  # the windows after it are still to come
             self._pending.popleft()
-            self._commit(w, f, sign * self._curvature(stretch, end, own), fresh)
+            self._commit(win.wheel_m, win.floor_m, win.sign * self._curvature(win), win.fresh)
             changed = True
         return changed
 
     def _add_bound(self, floor: float, heading: float) -> None:
         bounds = self._bounds
-        bounds.append((self._n_bounds, self._stretch, floor, heading))
+        bounds.append(_Bound(self._n_bounds, self._stretch, floor, heading))
         self._n_bounds += 1
         # Kept back to the earliest boundary a waiting window's span may reach (however many windows were
         # rejected since), and a span's worth when none waits.
-        oldest = self._pending[0][6] - 1 - CURVATURE_SIDE if self._pending else self._n_bounds - 2 - 2 * CURVATURE_SIDE
-        while bounds and bounds[0][0] < oldest:
+        oldest = self._pending[0].end - 1 - CURVATURE_SIDE if self._pending else self._n_bounds - 2 - 2 * CURVATURE_SIDE
+        while bounds and bounds[0].n < oldest:
             bounds.popleft()
 
-    def _curvature(self, stretch: int, end: int, own: float) -> float:
-        """κ over the window ending at boundary `end` and up to CURVATURE_SIDE windows either side, within its
-        stretch; the window's own (`own`) where the span has no other windows, or reverses (a K-turn: the
-        floor distance goes back and forth, and the span's κ means nothing)."""
-        first, last = end - 1 - CURVATURE_SIDE, end + CURVATURE_SIDE
-        around = [b for b in self._bounds if b[1] == stretch and first <= b[0] <= last]
+    def _curvature(self, win: _Window) -> float:
+        """κ over the window and up to CURVATURE_SIDE windows either side, within its stretch; the window's own
+        where the span has no other windows, or reverses (a K-turn: the floor distance goes back and forth, and
+        the span's κ means nothing)."""
+        first, last = win.end - 1 - CURVATURE_SIDE, win.end + CURVATURE_SIDE
+        around = [b for b in self._bounds if b.stretch == win.stretch and first <= b.n <= last]
         if len(around) < 3:
-            return own
-        f = [b[2] for b in around]
+            return win.own_kappa
+        f = [b.floor_m for b in around]
         net = f[-1] - f[0]
         travelled = sum(abs(b - a) for a, b in itertools.pairwise(f))
-        kappa = (around[-1][3] - around[0][3]) / net if abs(net) > 0.9 * travelled else math.inf
-        return kappa if abs(kappa) <= MAX_CURVATURE else own
+        kappa = (around[-1].heading - around[0].heading) / net if abs(net) > 0.9 * travelled else math.inf
+        return kappa if abs(kappa) <= MAX_CURVATURE else win.own_kappa
 
     def _commit(self, w: float, f: float, kappa: float, fresh: bool) -> None:
         if fresh:  # a new stretch brings its own end's quantisation
