@@ -22,8 +22,10 @@ LAG_NS = 20_000_000
 T0 = 1_000_000_000
 
 
-def feed(est, wheel_m, floor_m, duration_s, *, good=lambda t: True, start_s=0.0, on_frame=lambda est: None):
-    """Drives est over duration_s: wheel_m(t), floor_m(t) are the two distances; good(t) False interrupts."""
+def feed(est, wheel_m, floor_m, duration_s, *, good=lambda t: True, start_s=0.0, on_frame=lambda est: None,
+         heading=lambda t: 0.0):  # fmt: skip
+    """Drives est over duration_s: wheel_m(t), floor_m(t) are the two distances, heading(t) the chain's; good(t)
+    False interrupts."""
     te = np.arange(0.0, start_s + duration_s + 1.0, 1.0 / WHEEL_HZ)
     te_ns = T0 + np.round(te * 1e9).astype(np.int64)
     n = round(duration_s * FPS)
@@ -31,7 +33,7 @@ def feed(est, wheel_m, floor_m, duration_s, *, good=lambda t: True, start_s=0.0,
         t_s = start_s + i / FPS
         t_ns = T0 + round(t_s * 1e9)
         if good(t_s):
-            est.floor_seen(t_ns, floor_m(t_s))
+            est.floor_seen(t_ns, floor_m(t_s), heading(t_s))
         else:
             est.interrupt()
         # The latest wheel sample old enough to be used, as Odometry hands it over.
@@ -174,15 +176,8 @@ def feed_turning(est, s_true, heading, *, scale=1.0, wheel_y_m=0.0, floor_noise_
     """As feed(), with the chain's heading: the wheel `wheel_y_m` left of the centre line rolls s − y·θ; the flow
     reads s/scale, each frame off by its own error (the fits between keyframes: floor_noise_m, seeded)."""
     rng = np.random.default_rng(seed)
-    te = np.arange(0.0, duration_s + 1.0, 1.0 / WHEEL_HZ)
-    te_ns = T0 + np.round(te * 1e9).astype(np.int64)
-    for i in range(round(duration_s * FPS)):
-        t_s = i / FPS
-        t_ns = T0 + round(t_s * 1e9)
-        est.floor_seen(t_ns, s_true(t_s) / scale + floor_noise_m * rng.standard_normal(), heading(t_s))
-        k = int(np.searchsorted(te_ns, t_ns - LAG_NS, side="right")) - 1
-        if k >= 0:
-            est.wheel_seen(int(te_ns[k]), s_true(te[k]) - wheel_y_m * heading(te[k]))
+    feed(est, lambda t: s_true(t) - wheel_y_m * heading(t),
+         lambda t: s_true(t) / scale + floor_noise_m * rng.standard_normal(), duration_s, heading=heading)  # fmt: skip
 
 
 @pytest.mark.parametrize("seed", range(4))
