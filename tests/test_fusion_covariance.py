@@ -79,7 +79,7 @@ def test_a_weak_fit_and_the_fits_against_its_keyframe_count_for_less():
 def test_the_gyro_bias_error_grows_the_heading_variance_of_a_dropout_as_time_squared():
     p = FusionParams()
     fu = Fusion(p, gyro=True)
-    pb = fu.gyro.P[0, 0]
+    pb = fu.gyro.P[1, 1]
     dt, n = 1 / 120, 240  # two seconds on the gyro, driving straight
     for _ in range(n):
         fu.floor_lost(0.002, dt, 0.0, False, False)
@@ -91,28 +91,28 @@ def test_the_gyro_bias_error_grows_the_heading_variance_of_a_dropout_as_time_squ
     assert math.sqrt(fu.pose_cov[2, 2]) > math.sqrt(pb) * t
 
 
-def test_the_published_noise_model_does_not_move_the_pose_nor_the_gyro_calibration():
-    """The covariance feeds nothing back: other published noise numbers, the same poses and the same gyro bias."""
+def test_without_a_gyro_the_published_noise_model_does_not_move_the_pose():
+    """Without a gyro the covariance feeds nothing back: other published noise numbers, the same poses. (With one,
+    the fits' variance is what weighs the chain against the gyro: GyroCalibration.)"""
     runs = []
     for params in (FusionParams(), FusionParams(flow_yaw_walk_rad=0.01, view_sigma_rad=0.01, flow_yaw_motion_rad=0.1,
                                                 flow_weak_quality=0.9, flow_walk_m=0.01)):  # fmt: skip
-        fu = Fusion(params, gyro=True)
+        fu = Fusion(params)
         rng = np.random.default_rng(7)
         poses = []
         for k in range(300):
             j = k % 5 + 1
             rel = (j * 0.004, 0.0002 * j, 0.002 * j)
             assert fu.trusts(True, float(rng.uniform(0.05, 1.0)))
-            turn, var = fu.floor_seen(rel, np.diag([1e-8, 1e-8, 1e-7]), j == 5, 1.0)
-            fu.calibrate_gyro(turn + 0.003 / 120 + float(rng.normal(0, 1e-5)), 1 / 120, turn, var, False)
+            fu.floor_seen(rel, np.diag([1e-8, 1e-8, 1e-7]), j == 5, 1.0)
             poses.append(fu.pose)
+        seen_var = fu.pose_cov[2, 2]
         for _ in range(30):
-            fu.floor_lost(0.002, 1 / 120, 0.003 / 120, False, True)
+            fu.floor_lost(0.002, 1 / 120, None, False, True)
             poses.append(fu.pose)
-        runs.append((np.array(poses), fu.gyro.bias, fu.pose_cov[2, 2]))
-    (a, bias_a, var_a), (b, bias_b, var_b) = runs
+        runs.append((np.array(poses), seen_var))
+    (a, var_a), (b, var_b) = runs
     assert np.array_equal(a, b)
-    assert bias_a == bias_b and bias_a != FusionParams().gyro_bias_rps
     assert var_b > 2 * var_a  # the covariance did change
 
 

@@ -29,8 +29,8 @@ class ScriptedFlow:
 
     name = "keyframe"
 
-    def __init__(self, truth, fit=lambda i: (True, 0.9), renew_m=0.02, noise=0.0, seed=0):
-        self.truth, self.fit, self.renew_m, self.noise = truth, fit, renew_m, noise
+    def __init__(self, truth, fit=lambda i: (True, 0.9), renew_m=0.02, noise=0.0, seed=0, yaw_noise=0.0):
+        self.truth, self.fit, self.renew_m, self.noise, self.yaw_noise = truth, fit, renew_m, noise, yaw_noise
         self.reset()
         self._rng = np.random.default_rng(seed)
 
@@ -51,11 +51,13 @@ class ScriptedFlow:
             return FlowStep(t_ns, self.pose, Z3, (0, 0, 0), Z3, (0, 0, 0), 0.0, False, keyframe=True)
         rel = between(self.kf_true, true)
         rel = (rel[0] + self._rng.normal(0, self.noise), rel[1] + self._rng.normal(0, self.noise), rel[2])
+        if self.yaw_noise:
+            rel = (rel[0], rel[1], rel[2] + self._rng.normal(0, self.yaw_noise))
         self.pose = compose(self.kf_est, rel)
         renew = math.hypot(rel[0], rel[1]) > self.renew_m
         if renew:
             self.kf_true, self.kf_est = true, self.pose
-        cov = np.diag([1e-8, 1e-8, 1e-6])
+        cov = np.diag([1e-8, 1e-8, max(1e-6, self.yaw_noise**2)])
         return FlowStep(t_ns, self.pose, cov, (0, 0, 0), cov, (0.3, 0.0, 0.0), quality, True, keyframe=renew,
                         rel=rel, rel_cov=cov)  # fmt: skip
 
@@ -119,15 +121,50 @@ def drive(flow, distance, seconds, *, yaw_rate=None, bias=0.0, gyro_scale=1.0, w
 
 
 def test_where_the_floor_is_seen_the_fused_pose_is_the_flow_bit_for_bit():
-    # Every fit weak (0.2–0.5: a bouncing, blurred 1 m/s drive scores so), some keyframes renewed on the weakest:
-    # the old filter threw such fits away and ended 5–10× worse than the flow. Now each one is chained.
+    # Without a gyro. Every fit weak (0.2–0.5: a bouncing, blurred 1 m/s drive scores so), some keyframes renewed on
+    # the weakest: the old filter threw such fits away and ended 5–10× worse than the flow. Now each one is chained.
     truth, distance, _ = arc(kappa=lambda s: 1.5 * math.sin(2 * s))
     rng = np.random.default_rng(1)
     qualities = rng.uniform(0.2, 0.5, 2000)
     flow = ScriptedFlow(truth, fit=lambda i: (True, float(qualities[i])), noise=2e-4)
-    _, poses = drive(flow, distance, 10.0)
+    _, poses = drive(flow, distance, 10.0, imu=False)
     assert_is_the_flow(poses, distance(10.0))
     assert {p.source for p in poses[30:]} == {"fused"}
+
+
+def test_with_a_gyro_the_heading_is_better_than_the_flow_s_where_the_fits_turn_noisily():
+    # Each renewal's fit 1 mrad off in heading (a fast drive's fits are 0.3–0.5, a bouncing one's 0.7): the
+    # chain's heading walks by √N of it. The gyro (0.3 °/s bias, learnt standing at the start; 0.5 % scale error,
+    # learnt against the chain in the turn) carries the heading between renewals. Over eight seeds the fused
+    # heading's and position's worst errors are smaller on the whole, and on most drives one by one. Not on
+    # every one: the scale is learnt only as well as the chain's turns tell it (docs/estimator.md, "The gyro").
+    truth, distance, yaw_rate = arc(kappa=lambda s: 1.5 * math.sin(2 * s), start_s=1.0)
+    ratios = []
+    for seed in range(8):
+        worst = {}
+        for imu in (False, True):
+            flow = ScriptedFlow(truth, yaw_noise=1e-3, seed=seed)
+            _, poses = drive(flow, distance, 11.0, yaw_rate=yaw_rate, bias=math.radians(0.3), gyro_scale=1.005,
+                             imu=imu)  # fmt: skip
+            yaw = max(abs(p.yaw_rad - truth(i / FPS)[2]) for i, p in enumerate(poses))
+            pos = max(math.hypot(p.x_m - truth(i / FPS)[0], p.y_m - truth(i / FPS)[1]) for i, p in enumerate(poses))
+            worst[imu] = (yaw, pos)
+        assert worst[False][0] > 0.008  # the flow's own walk
+        ratios.append((worst[True][0] / worst[False][0], worst[True][1] / worst[False][1]))
+    yaw_ratio, pos_ratio = np.array(ratios).T
+    assert np.median(yaw_ratio) < 0.7 and np.median(pos_ratio) < 0.5
+    assert (pos_ratio < 1.0).sum() >= 6
+
+
+def test_a_gyro_that_disagrees_with_the_floor_is_not_trusted_for_the_heading():
+    # A wrongly mounted or stuck gyro reads no turn while the floor turns: after a couple of 5σ disagreements the
+    # heading is the flow's again.
+    truth, distance, _ = arc(kappa=lambda s: 0.8 * math.sin(1.5 * s))
+    odo, poses = drive(ScriptedFlow(truth), distance, 10.0)  # no yaw_rate: the gyro reads zero
+    assert not odo._fusion.gyro.consistent
+    end, t = poses[-1], truth(10.0 - 1 / FPS)
+    assert abs(end.yaw_rad - t[2]) < 0.05  # (the gyro's zero, believed throughout: 0.65 rad)
+    assert math.hypot(end.x_m - t[0], end.y_m - t[1]) < 0.05 * distance(10.0)
 
 
 def test_the_gyro_bias_is_learnt_at_a_standstill():
@@ -177,7 +214,7 @@ def test_a_wheel_that_spins_is_a_slip_and_moves_nothing():
     def spinning(t):  # 5 cm of extra wheel between 1 and 1.5 s
         return distance(t) + 0.05 * min(max((t - 1.0) / 0.5, 0.0), 1.0)
 
-    odo, poses = drive(ScriptedFlow(truth), spinning, 3.0)
+    odo, poses = drive(ScriptedFlow(truth), spinning, 3.0, imu=False)
     assert odo.slip_events == 1
     assert any(p.slip for p in poses) and not poses[-1].slip
     assert_is_the_flow(poses, distance(3.0))  # the slip is kept out of the scale too
@@ -186,17 +223,17 @@ def test_a_wheel_that_spins_is_a_slip_and_moves_nothing():
 def test_a_camera_height_three_per_cent_off_is_learnt_and_the_path_rescaled():
     # The flow reads 3 % short (the camera sits 3 % higher than calibrated); a 0.3 % wheel error is not a reason
     # to touch a calibrated camera, a 3 % disagreement is.
-    truth, distance, _ = arc(kappa=lambda s: 0.8 * math.sin(1.5 * s))
+    truth, distance, yaw_rate = arc(kappa=lambda s: 0.8 * math.sin(1.5 * s))
 
     def short(t):
         x, y, th = truth(t)
         return (x / 1.03, y / 1.03, th)
 
-    odo, poses = drive(ScriptedFlow(short), distance, 10.0)
+    odo, poses = drive(ScriptedFlow(short), distance, 10.0, yaw_rate=yaw_rate)
     assert odo.flow_scale == pytest.approx(1.03, abs=0.003)
     end, t = poses[-1], truth(10.0 - 1 / FPS)
     assert math.hypot(end.x_m - t[0], end.y_m - t[1]) < 0.002 * distance(10.0)
-    odo, poses = drive(ScriptedFlow(truth), distance, 10.0, wheel_scale=1.003)
+    odo, poses = drive(ScriptedFlow(truth), distance, 10.0, wheel_scale=1.003, imu=False)
     assert odo.flow_scale == pytest.approx(1.003, abs=0.002)
     assert_is_the_flow(poses, distance(10.0))  # a wheel within its tolerance does not move a calibrated camera
 

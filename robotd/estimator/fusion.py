@@ -42,6 +42,9 @@ LAG_S = 0.02  # encoder samples are used once they are this old, so that daemon 
 # A single frame without a fit on a floor seen steadily for this many frames returns at once: it is a hiccup, not
 # the edge of a blank patch, where fits and dropouts alternate and the fits are the weakest.
 STEADY_FRAMES = 10
+# A gyro that disagrees with the flow's chain by 5σ this often (rejections decaying by 0.9 a keyframe renewal: two
+# within a few renewals) is not used for the heading while the floor is seen: a wrong mount, a stuck reading.
+REJECTIONS_MAX = 1.5
 WEAK_QUALITY_MIN = 0.05  # a weak fit's covariance grows at most (flow_weak_quality / this)²
 
 
@@ -105,32 +108,55 @@ def _line(s: np.ndarray, th: np.ndarray) -> tuple[float, float] | None:
 
 
 class GyroCalibration:
-    """The gyro's yaw-rate bias b (rad/s) and scale error g: measured ω = (1 + g)·ω_true + b + noise.
+    """The gyro's yaw-rate bias b (rad/s) and scale error g, learnt against the flow's heading, and the heading the
+    two give together at each keyframe renewal.
 
-    A Kalman filter on (b, g). Each measurement is a segment of time T over which the true change of heading Δθ
-    is known from elsewhere (the flow's chain, or zero for a wheel standing still): ∫ω − Δθ = b·T + g·Δθ.
-    The bias walks slowly (temperature), the scale error hardly at all.
+    measured ω = (1 + g)·ω_true + b + noise. A Kalman filter on (θ, b, g, W, V): θ the heading of the flow's current
+    keyframe, and the flow's chain heading c (its fits' turns summed) as a measurement of it, c = θ + W + V. W is
+    the chain's random walk (each renewal's fit error stays in the chain), V what the view adds and takes back (the
+    body leaning in a turn and bouncing shows the camera the floor turned a little: a few mrad, gone when the lean
+    is). Between renewals the calibrated gyro carries θ: θ_n = θ + (G − b·T)/(1 + g). So a turn is the gyro's where
+    the gyro is surer than the fits, the chain's heading pulls θ back where the gyro's calibration drifts, and what
+    the view does to the chain for a second is not taken for a wrong gyro.
+    The bias and scale's errors are the same from renewal to renewal: the filter carries them as such (the cross
+    terms of P). A wheel standing still holds the heading: the gyro's whole reading is then its bias.
     """
 
     def __init__(self, p: FusionParams) -> None:
         self.p = p
         # The configured calibration (imu.gyro_bias_rps, imu.gyro_scale) is where the filter starts, with the noise
         # model's uncertainty about it (a power-on bias is not the one calibrated): it goes on learning from there.
-        self.x = np.array([p.gyro_bias_rps, p.gyro_scale - 1.0])
-        self.P = np.diag([p.gyro_bias_sigma_rps**2, p.gyro_scale_sigma**2])
-        self.segments = 0
+        self.x = np.array([0.0, p.gyro_bias_rps, p.gyro_scale - 1.0, 0.0, 0.0])  # θ, b, g, W, V
+        self.P = np.diag([0.0, p.gyro_bias_sigma_rps**2, p.gyro_scale_sigma**2, 0.0, 0.0])
+        self.chain = 0.0  # c: the flow's own heading at the current keyframe
+        self.renewals = 0  # keyframe renewals where the gyro and the chain met
+        self.rejected = 0  # …where the two disagreed by more than 5σ: the chain's heading taken
+        self.consistent = True  # False once the gyro has disagreed with the chain too often: then the chain alone
+        self._recent_rejections = 0.0  # rejections, decaying by 0.9 a renewal
+        self._turn = 0.0  # the gyro's turn since the keyframe, over _span seconds of driving
+        self._span = 0.0
+        self._whole = True  # every frame since the keyframe had a gyro reading
+        self._still = [0.0, 0.0]  # gyro turn, seconds of a standstill segment
 
     @property
     def bias(self) -> float:
-        return float(self.x[0])
+        return float(self.x[1])
 
     @property
     def scale(self) -> float:
-        return 1.0 + float(self.x[1])
+        return 1.0 + float(self.x[2])
+
+    @property
+    def heading(self) -> float:
+        return float(self.x[0])
+
+    @property
+    def heading_var(self) -> float:
+        return float(self.P[0, 0])
 
     def true_turn(self, gyro_turn: float, dt: float) -> float:
         """The change of heading that a measured gyro turn over dt means."""
-        return (gyro_turn - self.x[0] * dt) / (1.0 + self.x[1])
+        return (gyro_turn - self.x[1] * dt) / (1.0 + self.x[2])
 
     def turn_variance(self, dt: float, turn: float, elapsed_s: float = 0.0) -> float:
         """Variance that true_turn over one frame adds to a heading integrated since elapsed_s before it: white
@@ -138,22 +164,102 @@ class GyroCalibration:
         T seconds it grows the heading's variance as P_b·T², not P_b·T·dt: this frame adds P_b·((T + dt)² − T²)."""
         p = self.p
         coherent = (elapsed_s + dt) ** 2 - elapsed_s**2
-        return p.gyro_noise_rps_rthz**2 * dt + self.P[0, 0] * coherent + self.P[1, 1] * turn * turn
+        return p.gyro_noise_rps_rthz**2 * dt + self.P[1, 1] * coherent + self.P[2, 2] * turn * turn
 
-    def update(self, gyro_turn: float, true_turn: float, duration_s: float, true_turn_var: float) -> None:
-        p = self.p
-        self.P[0, 0] += p.gyro_bias_walk_rps_rts**2 * duration_s
-        h = np.array([duration_s, true_turn])
-        innov = gyro_turn - true_turn - float(h @ self.x)
-        r = p.gyro_noise_rps_rthz**2 * duration_s + true_turn_var
-        ph = self.P @ h
-        s = float(h @ ph) + r
-        if innov * innov > 25.0 * s:  # 5σ: a knock, a wheel that slid sideways: not the gyro's error
+    # -- per frame -------------------------------------------------------------------------------------------------
+    def frame(self, gyro_turn: float, dt: float, still: bool) -> None:
+        """One frame's gyro turn over dt: summed towards the next renewal, or, the wheel standing, its bias."""
+        if not still:
+            self._turn += gyro_turn
+            self._span += dt
+            self._still = [0.0, 0.0]
             return
-        k = ph / s
+        st = self._still
+        st[0] += gyro_turn
+        st[1] += dt
+        if st[1] >= self.p.gyro_segment_s:
+            self._standstill(st[0], st[1])
+            self._still = [0.0, 0.0]
+
+    def interrupted(self) -> None:
+        """A frame without a gyro reading: the turn since the keyframe is not the gyro's to tell."""
+        self._whole = False
+        self._still = [0.0, 0.0]
+
+    def restart(self, heading: float, heading_var: float) -> None:
+        """A keyframe taken off the chain (a dropout's bridged pose): the heading and the chain start from it."""
+        x, P = self.x, self.P
+        x[0] = self.chain = heading
+        x[3] = x[4] = 0.0
+        P[0, :] = P[:, 0] = P[3, :] = P[:, 3] = P[4, :] = P[:, 4] = 0.0
+        P[0, 0] = heading_var
+        self._turn = self._span = 0.0
+        self._whole = True
+
+    def renew(self, flow_turn: float, flow_var: float) -> float:
+        """The flow's keyframe renews, its fit's turn since the last one flow_turn (its error's variance flow_var,
+        which stays in the chain): returns the new keyframe's heading."""
+        p = self.p
+        span, gturn, whole = self._span, self._turn, self._whole
+        self._turn = self._span = 0.0
+        self._whole = True
+        x, P = self.x, self.P
+        self.chain += flow_turn
+        if not whole or span <= 0.0 or not self.consistent:
+            # No gyro to carry the heading: the fit's turn, whose error is then the heading's, not the chain's offset.
+            x[0] += flow_turn
+            P[0, 0] += flow_var
+            return float(x[0])
+        b, g = float(x[1]), float(x[2])
+        s = 1.0 + g
+        turn = (gturn - b * span) / s
+        a = math.exp(-span / p.flow_view_tau_s)
+        f = np.eye(5)
+        f[0, 1], f[0, 2], f[4, 4] = -span / s, -turn / s, a
+        P = f @ P @ f.T
+        P[0, 0] += p.gyro_noise_rps_rthz**2 * span / (s * s)
+        P[1, 1] += p.gyro_bias_walk_rps_rts**2 * span
+        P[3, 3] += flow_var
+        P[4, 4] += p.flow_view_yaw_rad**2 * (1.0 - a * a)
+        x[0] += turn
+        x[4] *= a
+        # The chain's heading measures θ + W + V.
+        innov = self.chain - (x[0] + x[3] + x[4])
+        ph = P[:, 0] + P[:, 3] + P[:, 4]
+        S = ph[0] + ph[3] + ph[4] + 1e-14
+        if innov * innov > 25.0 * S:
+            # 5σ apart: a fit gone wrong, or a gyro that is (a wrong mount, a stuck reading). Either way the chain
+            # is what the flow alone would say: the heading follows it, as without a gyro, and is as unsure as the
+            # disagreement. A gyro that disagrees again soon is not used for the heading any more (`consistent`).
+            self.rejected += 1
+            self._recent_rejections = self._recent_rejections * 0.9 + 1.0
+            if self._recent_rejections > REJECTIONS_MAX:
+                self.consistent = False
+            x[0] += innov
+            P[0, 0] += innov * innov
+            self.P = P
+            return float(x[0])
+        self._recent_rejections *= 0.9
+        k = ph / S
+        x += k * innov
+        self.P = P - np.outer(k, ph)
+        self.renewals += 1
+        return float(x[0])
+
+    def _standstill(self, gyro_turn: float, duration_s: float) -> None:
+        """The wheel stood for duration_s: the heading held, the gyro's whole reading is its bias."""
+        p = self.p
+        P = self.P
+        P[1, 1] += p.gyro_bias_walk_rps_rts**2 * duration_s
+        innov = gyro_turn - float(self.x[1]) * duration_s
+        ph = P[:, 1] * duration_s
+        S = ph[1] * duration_s + p.gyro_noise_rps_rthz**2 * duration_s
+        if innov * innov > 25.0 * S:  # 5σ: a knock, the robot lifted or pushed: not the gyro's error
+            return
+        k = ph / S
+        k[0] = 0.0  # the heading stays where the chain has it (its correlation with b is tiny after a standstill)
         self.x += k * innov
-        self.P -= np.outer(k, ph)
-        self.segments += 1
+        self.P = P - np.outer(k, ph) - np.outer(ph, k) + np.outer(k, k) * S
 
 
 class Slip:
@@ -245,9 +351,6 @@ class Fusion:
         self._bridge = np.zeros(4)  # x, y, yaw, κ (the held steering, without a gyro)
         self._bridge_cov = np.zeros((4, 4))
         self._kappa_sigma = self.p.dropout_curvature_sigma
-        # gyro turn, chain turn, seconds, chain-turn variance and distance of a calibration segment
-        self._seg = [0.0, 0.0, 0.0, 0.0, 0.0]
-        self._still = [0.0, 0.0]  # gyro turn, seconds of a standstill segment
         self._chain_step = 0.0
         self._kf_frames = 0  # frames chained since the keyframe
         self._quality = 1.0  # of the fit trusts() was last asked about: the one floor_seen chains
@@ -256,8 +359,8 @@ class Fusion:
 
     # -- the floor seen: the chain -----------------------------------------------------------------------------
     def floor_seen(self, rel: tuple[float, float, float], rel_cov: np.ndarray, keyframe: bool,
-                   lam: float) -> tuple[float, float]:  # fmt: skip
-        """Chains a fit; returns the chain's change of heading since the last frame and the fit's yaw variance."""
+                   lam: float) -> float:  # fmt: skip
+        """Chains a fit; returns the change of heading since the last frame."""
         p = self.p
         travel = math.hypot(rel[0], rel[1])
         self._kf_frames += 1
@@ -271,11 +374,14 @@ class Fusion:
         # outliers that were kept bias it. So is every fit against a keyframe taken on such a view (its features
         # crowd into the textured edge). The fit's covariance grows as (weak / quality)², quality the lower of the
         # fit's and its keyframe's (at least WEAK_QUALITY_MIN).
-        # What the gyro's calibration takes the fit's heading to be worth: its own, wider model (gyro_chain_*).
-        r22 = float(rel_cov[2, 2]) + (p.flow_cov_floor_m / 0.05) ** 2 + p.gyro_chain_walk_rad**2 * travel
         quality = min(self._quality, self._kf_quality)
         if quality < p.flow_weak_quality:
             rel_cov = rel_cov * (p.flow_weak_quality / max(quality, WEAK_QUALITY_MIN)) ** 2
+        renewal = keyframe and self.gyro is not None
+        if renewal:
+            # The new keyframe's heading: the gyro's and the chain's together (GyroCalibration).
+            heading = self.gyro.renew(rel[2], float(rel_cov[2, 2]) + yaw)
+            rel = (rel[0], rel[1], wrap_angle(heading - self.kf[2]))
         scaled = (lam * rel[0], lam * rel[1], rel[2])
         if lam != 1.0 and self.lever_m != (0.0, 0.0):
             # λ scales the camera's motion, not the base's: the base's is the camera's less the lever arm's swing
@@ -289,6 +395,16 @@ class Fusion:
         self.pose = compose(self.kf, scaled)
         self._chain_step = math.hypot(self.pose[0] - before[0], self.pose[1] - before[1])
         self.pose_cov = _chain_cov(self.kf, self.kf_cov, scaled, rel_cov, lam, xy, yaw)
+        if renewal:
+            # The heading's variance as the gyro's filter has it (the chain's sum of independent turns would not
+            # know the gyro's calibration errors are the same from keyframe to keyframe); its correlation with the
+            # position kept.
+            cov = self.pose_cov
+            var = self.gyro.heading_var
+            r = math.sqrt(var / cov[2, 2]) if cov[2, 2] > 0.0 else 0.0
+            cov[:2, 2] *= r
+            cov[2, :2] *= r
+            cov[2, 2] = var
         if keyframe:
             self._take_keyframe(self.pose_cov)
         self._quality = 0.0  # consumed: a frame trusts() was not asked about has no fit
@@ -296,7 +412,7 @@ class Fusion:
         self.in_dropout = False
         self._dropout_frames = 0
         self._seen_run += 1
-        return wrap_angle(self.pose[2] - before[2]), r22
+        return wrap_angle(self.pose[2] - before[2])
 
     def trusts(self, valid: bool, quality: float) -> bool:
         """Whether this frame's fit is chained: always, except just after a real dropout, until the floor has
@@ -352,6 +468,8 @@ class Fusion:
         self.yaw_rate = turn / dt if dt > 0 else 0.0
         if keyframe:  # the flow's new keyframe is this (bridged) frame
             self._take_keyframe(self.pose_cov.copy())
+            if self.gyro is not None:
+                self.gyro.restart(self.pose[2], float(self.pose_cov[2, 2]))
         self._quality = 0.0
 
     def _take_keyframe(self, cov: np.ndarray) -> None:
@@ -383,41 +501,16 @@ class Fusion:
             self._kappa_sigma = max(self._kappa_sigma, 0.7 * rate)
         self.memory.clear()
 
-    # -- the gyro's calibration --------------------------------------------------------------------------------
-    def calibrate_gyro(self, gyro_turn: float, dt: float, chain_turn: float | None, chain_var: float,
-                       still: bool) -> None:  # fmt: skip
-        """One frame's gyro turn against the chain's (None: the floor was not seen) or a wheel standing still."""
-        g, p = self.gyro, self.p
-        if g is None:
-            return
-        if chain_turn is not None:
-            seg = self._seg
-            seg[0] += gyro_turn
-            seg[1] += chain_turn
-            seg[2] += dt
-            # The chain's heading error over the segment: a fit's and the view's at each end (not each frame),
-            # and its walk over the distance between.
-            seg[3] += chain_var + p.gyro_chain_view_rad**2 if seg[3] == 0.0 else 0.0
-            seg[4] += self._chain_step
-            if seg[2] >= p.gyro_segment_s:
-                g.update(seg[0], seg[1], seg[2], 2.0 * seg[3] + p.gyro_chain_walk_rad**2 * seg[4])
-                self._seg = [0.0, 0.0, 0.0, 0.0, 0.0]
-        else:
-            self._seg = [0.0, 0.0, 0.0, 0.0, 0.0]
-        if still and chain_turn is None:
-            st = self._still
-            st[0] += gyro_turn
-            st[1] += dt
-            if st[1] >= p.gyro_segment_s:
-                g.update(st[0], 0.0, st[1], 0.0)
-                self._still = [0.0, 0.0]
-        else:
-            self._still = [0.0, 0.0]
+    # -- the gyro ---------------------------------------------------------------------------------------------
+    def gyro_frame(self, gyro_turn: float, dt: float, still: bool) -> None:
+        """This frame's gyro turn over dt, before the frame's fit is chained; still: the wheel stands."""
+        if self.gyro is not None:
+            self.gyro.frame(gyro_turn, dt, still)
 
     def gyro_interrupted(self) -> None:
-        """No gyro this frame: the calibration segments start again when it is back."""
-        self._seg = [0.0, 0.0, 0.0, 0.0, 0.0]
-        self._still = [0.0, 0.0]
+        """No gyro this frame: the turn since the keyframe is the fit's alone; the standstill starts again."""
+        if self.gyro is not None:
+            self.gyro.interrupted()
 
     # -- the scale changed: the path so far is rescaled about its start ------------------------------------------
     def rescale(self, ratio: float) -> None:

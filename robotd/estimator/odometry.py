@@ -136,9 +136,13 @@ class Odometry:
         self._t_ns = t_ns
         ds = self._advance_wheel(t_ns)
         still = self._wheel_still(t_ns)
+        if gyro_turn is not None:
+            fu.gyro_frame(gyro_turn, dt, still)
+        elif self._yaw_axis is not None:  # an IMU whose readings stopped (without one there is nothing to restart)
+            fu.gyro_interrupted()
         trusted = f.rel_cov is not None and fu.trusts(f.valid, f.quality)
         if trusted:
-            chain_turn, chain_var = fu.floor_seen(f.rel, f.rel_cov, f.keyframe, self._lam)
+            chain_turn = fu.floor_seen(f.rel, f.rel_cov, f.keyframe, self._lam)
             fu.yaw_rate = f.velocity[2]
             vx = f.velocity[0] * self._lam
             step = 0.0
@@ -152,14 +156,9 @@ class Odometry:
             fu.memory.add(self._floor_path, fu.pose[2], f.quality)
             self._heading += chain_turn
         else:
-            chain_turn, chain_var = None, 0.0
             fu.floor_lost(ds, dt, gyro_turn, still, f.keyframe)
             vx = self._wheel_speed
             self._last_rel = (0.0, 0.0, 0.0) if f.keyframe else None
-        if gyro_turn is not None:
-            fu.calibrate_gyro(gyro_turn, dt, chain_turn, chain_var, still)
-        elif self._yaw_axis is not None:  # an IMU whose readings stopped (without one there is nothing to restart)
-            fu.gyro_interrupted()
         wheel_ok = self._wheel_now is not None
         slipping = self._check_slip(t_ns, trusted)
         self._learn_scale(t_ns, trusted, slipping)

@@ -97,12 +97,11 @@ class FusionParams(_Params):
     # a key of estimator.fusion, and left out of its dumps.
     gyro_bias_rps: float = Field(0.0, ge=-0.5, le=0.5, exclude=True)
     gyro_scale: float = Field(1.0, ge=0.5, le=1.5, exclude=True)
-    gyro_segment_s: float = Field(0.25, gt=0, description="the flow's heading calibrates the gyro over this long")
-    # The chain's change of heading over a segment, as the calibration weighs it: the fit's own variance, a walk
-    # and a view term wider than the published covariance's (flow_yaw_walk_rad, view_sigma_rad), so that a
-    # stretch of fits worse than their model does not teach the gyro a wrong bias.
-    gyro_chain_walk_rad: float = Field(0.002, ge=0, description="rad per √m of travel")
-    gyro_chain_view_rad: float = Field(0.001, ge=0, description="rad at each end of a segment")
+    gyro_segment_s: float = Field(0.25, gt=0, description="a standstill teaches the gyro its bias over this long")
+    # What the view adds to the flow's chain heading and takes back (the body leaning in a turn, bouncing): the
+    # gyro's filter takes it for a Gauss-Markov offset of this size and time constant, not for the gyro's error.
+    flow_view_yaw_rad: float = Field(0.005, gt=0, description="rad")
+    flow_view_tau_s: float = Field(0.3, gt=0, description="s")
     # Slip: wheel and floor distances are compared over slip_window_s and may differ by slip_tol_m plus
     # slip_tol_frac of the distance; the wheel stays distrusted slip_hold_s after a disagreement.
     slip_window_s: float = Field(0.15, gt=0)
