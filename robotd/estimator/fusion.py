@@ -8,18 +8,20 @@ on every weak frame. Here the fit is the *input* that carries the pose, as the I
 
 - **Floor seen** (any valid keyframe fit, whatever its quality: the flow alone chains them all): the pose is the
   keyframe's pose ⊕ the fit, its translation multiplied by the flow's scale λ (robotd/estimator/scale.py); at a
-  keyframe renewal the keyframe moves to that pose. With λ = 1 (a calibrated camera) the fused pose *is* the
-  flow's pose, bit for bit: fused cannot lose to the flow where the flow sees the floor, by construction. The
-  covariance is the fit's plus what a fit cannot see (a share of each keyframe's travel), composed along the
-  chain.
+  keyframe renewal the keyframe moves to that pose. Without a gyro and with λ = 1 (a calibrated camera) the fused
+  pose *is* the flow's pose, bit for bit: fused cannot lose to the flow where the flow sees the floor, by
+  construction. The covariance is the fit's plus what a fit cannot see (a share of each keyframe's travel),
+  composed along the chain.
 - **Wheel**: measures λ (robotd/estimator/scale.py) and is checked against the floor for slip (Slip): over a short
   window the two distances must agree, or the pose is flagged `slip` and the stretch is kept out of λ. Through a
   dropout it carries the distance.
-- **Gyro**: while the floor is seen, the flow's heading calibrates it: over each `gyro_segment_s` the integrated
-  yaw rate against the chain's change of heading measures the bias and the scale error (GyroCalibration; at a
-  standstill that is the bias alone). Through a dropout the calibrated gyro carries the heading. An
-  automobile-type chassis cannot turn on the spot: a wheel standing still holds the heading (and teaches the gyro
-  its bias) whatever the gyro says.
+- **Gyro**: a calibrated gyro is five to ten times surer of a keyframe's turn than the fit, so it carries the
+  heading from renewal to renewal, and the flow's chain heading (the fits' turns summed) measures where it has
+  got to: a Kalman filter on the heading, the gyro's bias and scale error, and the chain's random walk and view
+  offset (GyroCalibration). The gyro is as good as its calibration and the chain is what calibrates it on the
+  move, so with a gyro the fused heading is better than the flow's on the whole, not on every drive by
+  construction (docs/estimator.md, "The gyro"). A wheel standing still holds the heading and teaches the gyro its
+  bias; a gyro that disagrees with the chain again and again is not used for the heading.
 - **Floor lost** (no fit): dead reckoning from the last pose — the wheel's distance along a heading from the gyro,
   or without one, the steering held (SteeringMemory: the line through heading against distance over the last
   stretch of strong fits). The flow's new keyframe, taken on the unseen floor, starts from that bridged pose.
