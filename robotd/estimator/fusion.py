@@ -139,6 +139,7 @@ class GyroCalibration:
         self._span = 0.0
         self._whole = True  # every frame since the keyframe had a gyro reading
         self._still = [0.0, 0.0]  # gyro turn, seconds of a standstill segment
+        self.tilt_rate = 0.0
 
     @property
     def bias(self) -> float:
@@ -169,8 +170,10 @@ class GyroCalibration:
         return p.gyro_noise_rps_rthz**2 * dt + self.P[1, 1] * coherent + self.P[2, 2] * turn * turn
 
     # -- per frame -------------------------------------------------------------------------------------------------
-    def frame(self, gyro_turn: float, dt: float, still: bool) -> None:
-        """One frame's gyro turn over dt: summed towards the next renewal, or, the wheel standing, its bias."""
+    def frame(self, gyro_turn: float, dt: float, still: bool, tilt_rate: float = 0.0) -> None:
+        """One frame's gyro turn over dt: summed towards the next renewal, or, the wheel standing, its bias.
+        tilt_rate: how fast the chassis rolls and pitches lately (rad/s rms), which sizes the chain's view offset."""
+        self.tilt_rate = tilt_rate
         if not still:
             self._turn += gyro_turn
             self._span += dt
@@ -222,7 +225,9 @@ class GyroCalibration:
         P[0, 0] += p.gyro_noise_rps_rthz**2 * span / (s * s)
         P[1, 1] += p.gyro_bias_walk_rps_rts**2 * span
         P[3, 3] += flow_var
-        P[4, 4] += p.flow_view_yaw_rad**2 * (1.0 - a * a)
+        # The view offset's size follows the chassis' roll and pitch (a still chassis shows the floor as it is).
+        view = min(p.flow_view_yaw_rad, p.flow_view_min_rad + p.flow_view_per_tilt_s * self.tilt_rate)
+        P[4, 4] += view * view * (1.0 - a * a)
         x[0] += turn
         x[4] *= a
         # The chain's heading measures θ + W + V.
@@ -504,10 +509,11 @@ class Fusion:
         self.memory.clear()
 
     # -- the gyro ---------------------------------------------------------------------------------------------
-    def gyro_frame(self, gyro_turn: float, dt: float, still: bool) -> None:
-        """This frame's gyro turn over dt, before the frame's fit is chained; still: the wheel stands."""
+    def gyro_frame(self, gyro_turn: float, dt: float, still: bool, tilt_rate: float = 0.0) -> None:
+        """This frame's gyro turn over dt, before the frame's fit is chained; still: the wheel stands; tilt_rate:
+        the chassis' recent roll and pitch rate, rms (rad/s)."""
         if self.gyro is not None:
-            self.gyro.frame(gyro_turn, dt, still)
+            self.gyro.frame(gyro_turn, dt, still, tilt_rate)
 
     def gyro_interrupted(self) -> None:
         """No gyro this frame: the turn since the keyframe is the fit's alone; the standstill starts again."""

@@ -24,6 +24,8 @@ from robotd.estimator.wheel import ROBOT_WHEEL, WheelEncoder, WheelOdometer
 WHEEL_SPEED_WINDOW_S = 0.05  # the wheel's own speed, which carries its latest reading forward to the frame
 GYRO_GAP_NS = 100_000_000  # IMU samples further apart than this are a gap, not a rate to integrate over
 STILL_NS = 150_000_000  # no count for this long (and no speed): standing still
+TILT_MEAN_S = 2.5  # the roll and pitch rates' slow mean (their bias and a slope's slow change) over this long…
+TILT_MS_S = 0.5  # …and how much they move about it, over this long
 
 
 @dataclass(frozen=True)
@@ -73,6 +75,12 @@ class Odometry:
         self._yaw_axis = None if self.imu_rotation is None else self.imu_rotation[2].copy()  # ω_z = row 2 · ω_imu
         # The same row as Python floats: the per-sample dot product on numpy scalars costs several times more.
         self._yaw_row = None if self._yaw_axis is None else tuple(float(v) for v in self._yaw_axis)
+        # …and rows 0 and 1: the chassis' roll and pitch rates, how much it bounces (fusion.py's view offset).
+        self._tilt_rows = (
+            None
+            if self.imu_rotation is None
+            else (tuple(float(v) for v in self.imu_rotation[0]), tuple(float(v) for v in self.imu_rotation[1]))
+        )
         self.reset()
 
     def reset(self) -> None:
@@ -92,6 +100,8 @@ class Odometry:
         self._wheel_accel = 0.0  # m/s², smoothed
         self._gyro_last: tuple[int, float] | None = None  # (t_ns, yaw rate) of the latest IMU sample
         self._gyro_carry = 0.0  # the turn credited to the last frame between its latest sample and its own time
+        self._tilt_mean = [0.0, 0.0]  # roll and pitch rate, slow means (rad/s)
+        self._tilt_ms = 0.0  # …and their mean square about them
         self._t_ns: int | None = None
         self._floor_path = 0.0  # the flow's own distance along the heading, unscaled (for λ)…
         self._floor_scaled = 0.0  # …and scaled as it was chained (for slip: a new λ must not look like one)
@@ -137,7 +147,7 @@ class Odometry:
         ds = self._advance_wheel(t_ns)
         still = self._wheel_still(t_ns)
         if gyro_turn is not None:
-            fu.gyro_frame(gyro_turn, dt, still)
+            fu.gyro_frame(gyro_turn, dt, still, math.sqrt(self._tilt_ms))
         elif self._yaw_axis is not None:  # an IMU whose readings stopped (without one there is nothing to restart)
             fu.gyro_interrupted()
         trusted = f.rel_cov is not None and fu.trusts(f.valid, f.quality)
@@ -194,7 +204,9 @@ class Odometry:
             g = smp.gyro
             wz = a[0] * g[0] + a[1] * g[1] + a[2] * g[2]
             if last is not None and smp.t_ns - last[0] <= GYRO_GAP_NS:
-                turn += 0.5 * (wz + last[1]) * (smp.t_ns - last[0]) * 1e-9
+                h = (smp.t_ns - last[0]) * 1e-9
+                turn += 0.5 * (wz + last[1]) * h
+                self._track_tilt(g, h)
             elif last is not None:
                 self._gyro_carry = 0.0  # a gap: what was held past the last frame is not integrated over either
             last = (smp.t_ns, wz)
@@ -209,6 +221,18 @@ class Odometry:
         turn += held - self._gyro_carry
         self._gyro_carry = held
         return turn
+
+    def _track_tilt(self, g: tuple[float, float, float], h: float) -> None:
+        """The chassis' roll and pitch rates about their slow mean (their biases), as a mean square over
+        TILT_MS_S."""
+        (r0, r1, r2), (p0, p1, p2) = self._tilt_rows
+        wx = r0 * g[0] + r1 * g[1] + r2 * g[2]
+        wy = p0 * g[0] + p1 * g[1] + p2 * g[2]
+        m = self._tilt_mean
+        u = min(1.0, h / TILT_MEAN_S)
+        m[0] += u * (wx - m[0])
+        m[1] += u * (wy - m[1])
+        self._tilt_ms += min(1.0, h / TILT_MS_S) * ((wx - m[0]) ** 2 + (wy - m[1]) ** 2 - self._tilt_ms)
 
     def _advance_wheel(self, t_ns: int) -> float:
         """Feeds the samples old enough to be certain to have arrived; the wheel's distance since the last frame."""

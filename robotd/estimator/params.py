@@ -99,8 +99,12 @@ class FusionParams(_Params):
     gyro_scale: float = Field(1.0, ge=0.5, le=1.5, exclude=True)
     gyro_segment_s: float = Field(0.25, gt=0, description="a standstill teaches the gyro its bias over this long")
     # What the view adds to the flow's chain heading and takes back (the body leaning in a turn, bouncing): the
-    # gyro's filter takes it for a Gauss-Markov offset of this size and time constant, not for the gyro's error.
-    flow_view_yaw_rad: float = Field(0.005, gt=0, description="rad")
+    # gyro's filter takes it for a Gauss-Markov offset with this time constant, not for the gyro's error. Its size
+    # follows the chassis' motion the IMU sees: flow_view_min_rad + flow_view_per_tilt_s × the roll and pitch
+    # rate (rms over the last half second), at most flow_view_yaw_rad.
+    flow_view_yaw_rad: float = Field(0.005, gt=0, description="rad, at most")
+    flow_view_min_rad: float = Field(0.002, gt=0, description="rad, a still chassis")
+    flow_view_per_tilt_s: float = Field(0.08, ge=0, description="rad per rad/s of roll and pitch rate")
     flow_view_tau_s: float = Field(0.3, gt=0, description="s")
     # Slip: wheel and floor distances are compared over slip_window_s and may differ by slip_tol_m plus
     # slip_tol_frac of the distance; the wheel stays distrusted slip_hold_s after a disagreement.
