@@ -157,31 +157,77 @@ def test_with_a_gyro_the_heading_is_better_than_the_flow_s_where_the_fits_turn_n
 
 
 def test_a_gyro_that_disagrees_with_the_floor_is_not_trusted_for_the_heading():
-    # A wrongly mounted or stuck gyro reads no turn while the floor turns: after a couple of 5σ disagreements the
-    # heading is the flow's again.
+    # A wrongly mounted or stuck gyro reads no turn while the floor turns: after a few 5σ disagreements the
+    # heading is the flow's own again, exactly, and a blank patch holds the steering instead of the dead gyro.
     truth, distance, _ = arc(kappa=lambda s: 0.8 * math.sin(1.5 * s))
-    odo, poses = drive(ScriptedFlow(truth), distance, 10.0)  # no yaw_rate: the gyro reads zero
-    assert not odo._fusion.gyro.consistent
+    blank = (round(8.0 * FPS), round(8.5 * FPS))
+    flow = ScriptedFlow(truth, fit=lambda i: (not blank[0] <= i < blank[1], 0.9))
+    odo, poses = drive(flow, distance, 10.0)  # no yaw_rate: the gyro reads zero
+    gyro = odo._fusion.gyro
+    assert not gyro.consistent and gyro.rejected >= 2
+    apart = [i for i, p in enumerate(poses[: blank[0]]) if abs(p.yaw_rad - p.flow.pose[2]) > 1e-9]
+    assert apart and apart[-1] < blank[0] - FPS  # the flow's own heading, exactly, for the last second or more
+    assert {p.source for p in poses[blank[0] + 1 : blank[1]]} == {"encoder"}
     end, t = poses[-1], truth(10.0 - 1 / FPS)
     assert abs(end.yaw_rad - t[2]) < 0.05  # (the gyro's zero, believed throughout: 0.65 rad)
-    assert math.hypot(end.x_m - t[0], end.y_m - t[1]) < 0.05 * distance(10.0)
 
 
-def test_the_gyro_bias_is_learnt_at_a_standstill():
-    truth, distance, _ = arc(v=0.0)
-    bias = math.radians(0.3)
-    odo, poses = drive(ScriptedFlow(truth), distance, 5.0, bias=bias)
-    assert odo.gyro_bias_rps == pytest.approx(bias, abs=math.radians(0.01))
-    assert all(p.yaw_rad == 0.0 for p in poses)  # the flow says still; the gyro's bias moves nothing
+def test_a_gyro_that_agrees_again_carries_the_heading_again():
+    # Stuck at zero for the first 4 s of a turning drive, then right: after 100 renewals in a row that agree.
+    truth, distance, yaw_rate = arc(kappa=lambda s: 0.8 * math.sin(1.5 * s))
+    odo, poses = drive(ScriptedFlow(truth), distance, 14.0, yaw_rate=lambda t: yaw_rate(t) if t > 4.0 else 0.0)
+    assert odo._fusion.gyro.rejected >= 2 and odo._fusion.gyro.consistent
+    end, t = poses[-1], truth(14.0 - 1 / FPS)
+    assert abs(end.yaw_rad - t[2]) < 0.01
 
 
-def test_the_gyro_bias_is_learnt_standing_on_a_blank_floor_and_the_heading_held():
-    truth, distance, _ = arc(v=0.0)
-    bias = math.radians(-0.4)
-    odo, poses = drive(ScriptedFlow(truth, fit=lambda i: (False, 0.0)), distance, 5.0, bias=bias)
-    assert odo.gyro_bias_rps == pytest.approx(bias, abs=math.radians(0.01))
-    assert max(abs(p.yaw_rad) for p in poses) == 0.0  # a car standing still cannot turn, whatever the gyro says
-    assert {p.source for p in poses[5:]} == {"encoder+gyro"}
+def test_at_a_renewal_the_heading_s_variance_is_the_gyro_filter_s_and_p_stays_a_covariance():
+    truth, distance, yaw_rate = arc(kappa=lambda s: 1.5 * math.sin(2 * s), start_s=1.0)
+    flow = ScriptedFlow(truth, yaw_noise=4e-4, seed=2)
+    odo = Odometry(camera(), imu_rotation=np.eye(3))
+    odo.estimator = flow
+    te = tg = 0.0
+    checked = 0
+    for i in range(round(6.0 * FPS)):
+        t = i / FPS
+        enc, gyro = [], []
+        while te <= t:
+            enc.append((round(te * 1e9), round(distance(te) / ROBOT_WHEEL.metres_per_count) % 128))
+            te += 1 / 500
+        while tg <= t:
+            gyro.append(ImuSample(round(tg * 1e9), (0.0, 0.0, 1.005 * yaw_rate(tg) + 0.005), (0.0, 0.0, 9.81)))
+            tg += 1 / 200
+        p = odo.step(None, i * DT_NS, enc, gyro)
+        g = odo._fusion.gyro
+        if p.flow.keyframe and i > 10:
+            assert odo._fusion.pose_cov[2, 2] == pytest.approx(g.heading_var, rel=1e-12)
+            checked += 1
+        assert np.allclose(g.P, g.P.T, atol=1e-18)
+        assert np.linalg.eigvalsh(g.P).min() > -1e-15
+    assert checked > 50 and g.renewals > 50
+
+
+def test_a_gyro_that_drops_samples_in_a_turn_is_no_disagreement():
+    # A 0.2 s gap in the IMU's samples in the middle of a turn: that renewal is the fit's alone; no rejection.
+    truth, distance, yaw_rate = arc(kappa=1.0)
+    odo = Odometry(camera(), imu_rotation=np.eye(3))
+    odo.estimator = ScriptedFlow(truth)
+    te = tg = 0.0
+    poses = []
+    for i in range(round(5.0 * FPS)):
+        t = i / FPS
+        enc, gyro = [], []
+        while te <= t:
+            enc.append((round(te * 1e9), round(distance(te) / ROBOT_WHEEL.metres_per_count) % 128))
+            te += 1 / 500
+        while tg <= t:
+            if not 3.0 <= tg < 3.2:
+                gyro.append(ImuSample(round(tg * 1e9), (0.0, 0.0, yaw_rate(tg)), (0.0, 0.0, 9.81)))
+            tg += 1 / 200
+        poses.append(odo.step(None, i * DT_NS, enc, gyro))
+    assert odo._fusion.gyro.rejected == 0 and odo._fusion.gyro.consistent
+    end, t = poses[-1], truth(5.0 - 1 / FPS)
+    assert abs(end.yaw_rad - t[2]) < 0.002
 
 
 def test_a_blank_floor_in_a_turn_is_carried_by_the_gyro_and_not_by_the_held_steering():

@@ -47,6 +47,7 @@ STEADY_FRAMES = 10
 # A gyro that disagrees with the flow's chain by 5σ this often (rejections decaying by 0.9 a keyframe renewal: two
 # within a few renewals) is not used for the heading while the floor is seen: a wrong mount, a stuck reading.
 REJECTIONS_MAX = 1.5
+REENABLE_RENEWALS = 100  # …and used again after this many renewals in a row that agree (3–10 s of driving)
 WEAK_QUALITY_MIN = 0.05  # a weak fit's covariance grows at most (flow_weak_quality / this)²
 
 
@@ -133,8 +134,11 @@ class GyroCalibration:
         self.chain = 0.0  # c: the flow's own heading at the current keyframe
         self.renewals = 0  # keyframe renewals where the gyro and the chain met
         self.rejected = 0  # …where the two disagreed by more than 5σ: the chain's heading taken
-        self.consistent = True  # False once the gyro has disagreed with the chain too often: then the chain alone
+        # False once the gyro has disagreed with the chain too often: the heading is then the chain's, and the
+        # dropouts hold the steering, until REENABLE_RENEWALS renewals in a row agree again.
+        self.consistent = True
         self._recent_rejections = 0.0  # rejections, decaying by 0.9 a renewal
+        self._clean = 0  # renewals in a row without a rejection
         self._turn = 0.0  # the gyro's turn since the keyframe, over _span seconds of driving
         self._span = 0.0
         self._whole = True  # every frame since the keyframe had a gyro reading
@@ -210,11 +214,11 @@ class GyroCalibration:
         self._whole = True
         x, P = self.x, self.P
         self.chain += flow_turn
-        if not whole or span <= 0.0 or not self.consistent:
+        if not whole or span <= 0.0:
             # No gyro to carry the heading: the fit's turn, whose error is then the heading's, not the chain's offset.
             x[0] += flow_turn
             P[0, 0] += flow_var
-            return float(x[0])
+            return self._heading_out()
         b, g = float(x[1]), float(x[2])
         s = 1.0 + g
         turn = (gturn - b * span) / s
@@ -240,18 +244,36 @@ class GyroCalibration:
             # disagreement. A gyro that disagrees again soon is not used for the heading any more (`consistent`).
             self.rejected += 1
             self._recent_rejections = self._recent_rejections * 0.9 + 1.0
-            if self._recent_rejections > REJECTIONS_MAX:
-                self.consistent = False
+            self._clean = 0
             x[0] += innov
             P[0, 0] += innov * innov
             self.P = P
-            return float(x[0])
+            if self.consistent and self._recent_rejections > REJECTIONS_MAX:
+                # From now the heading is the chain's, and the filter runs on in the shadow from the configured
+                # calibration again (what it learnt from a wrong gyro is wrong), the chain's heading its start.
+                self.consistent = False
+                p = self.p
+                self.x[1:3] = (p.gyro_bias_rps, p.gyro_scale - 1.0)
+                self.P[1:3, :] = self.P[:, 1:3] = 0.0
+                self.P[1, 1], self.P[2, 2] = p.gyro_bias_sigma_rps**2, p.gyro_scale_sigma**2
+                self.restart(self.chain, float(self.P[0, 0]))
+            return self._heading_out()
         self._recent_rejections *= 0.9
+        self._clean += 1
+        if not self.consistent and self._clean >= REENABLE_RENEWALS:
+            # Agreeing again for long: the gyro carries the heading again, from the chain's.
+            self.consistent = True
+            self.restart(self.chain, float(P[0, 0]))
+            return self.chain
         k = ph / S
         x += k * innov
         self.P = P - np.outer(k, ph)
         self.renewals += 1
-        return float(x[0])
+        return self._heading_out()
+
+    def _heading_out(self) -> float:
+        """The keyframe's heading: the filter's, or, while the gyro is not trusted, the chain's own."""
+        return float(self.x[0]) if self.consistent else self.chain
 
     def _standstill(self, gyro_turn: float, duration_s: float) -> None:
         """The wheel stood for duration_s: the heading held, the gyro's whole reading is its bias."""
@@ -402,7 +424,7 @@ class Fusion:
         self.pose = compose(self.kf, scaled)
         self._chain_step = math.hypot(self.pose[0] - before[0], self.pose[1] - before[1])
         self.pose_cov = _chain_cov(self.kf, self.kf_cov, scaled, rel_cov, lam, xy, yaw)
-        if renewal:
+        if renewal and self.gyro.consistent:
             # The heading's variance as the gyro's filter has it (the chain's sum of independent turns would not
             # know the gyro's calibration errors are the same from keyframe to keyframe); its correlation with the
             # position kept.
@@ -447,7 +469,7 @@ class Fusion:
         q = np.zeros((4, 4))
         if still:
             turn = 0.0  # an automobile-type chassis cannot turn on the spot
-        elif gyro_turn is not None and self.gyro is not None:
+        elif gyro_turn is not None and self.gyro_usable:
             turn = self.gyro.true_turn(gyro_turn, dt)
             # The calibration's bias error is coherent over the dropout (it is short against the time the bias
             # takes to wander); the heading's cross-covariance with the position it bends is left out.
@@ -509,6 +531,11 @@ class Fusion:
         self.memory.clear()
 
     # -- the gyro ---------------------------------------------------------------------------------------------
+    @property
+    def gyro_usable(self) -> bool:
+        """There is a gyro and it agrees with the floor (GyroCalibration.consistent)."""
+        return self.gyro is not None and self.gyro.consistent
+
     def gyro_frame(self, gyro_turn: float, dt: float, still: bool, tilt_rate: float = 0.0) -> None:
         """This frame's gyro turn over dt, before the frame's fit is chained; still: the wheel stands; tilt_rate:
         the chassis' recent roll and pitch rate, rms (rad/s)."""

@@ -106,7 +106,7 @@ class Odometry:
         self._floor_path = 0.0  # the flow's own distance along the heading, unscaled (for λ)…
         self._floor_scaled = 0.0  # …and scaled as it was chained (for slip: a new λ must not look like one)
         self._scale_wheel: tuple[int, float] | None = None  # the latest wheel sample used, for λ
-        self._heading = 0.0  # the chain's heading, unwrapped (for the windows' curvature)
+        self._heading = 0.0  # the fused heading, unwrapped (for the windows' curvature)
         self._floor_track = FloorTrack()  # the scaled floor path of recent trusted frames
         self._last_rel: tuple[float, float, float] | None = None
         self._scale = ScaleEstimator(self.wheel.metres_per_count)
@@ -175,7 +175,7 @@ class Odometry:
         if trusted:
             source = "fused" if wheel_ok and not slipping else "flow"
         else:
-            source = "encoder+gyro" if gyro_turn is not None else "encoder"
+            source = "encoder+gyro" if gyro_turn is not None and fu.gyro_usable else "encoder"
         x, y, yaw = fu.pose
         # Published: the chain's covariance, the view's offset, and the scale's: λ's uncertainty stretches the
         # path about its start.
