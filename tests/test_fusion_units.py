@@ -97,12 +97,14 @@ def assert_is_the_flow(poses, distance_m):
     assert gap <= 0.0005 * distance_m
 
 
-def drive(flow, distance, seconds, *, yaw_rate=None, bias=0.0, gyro_scale=1.0, wheel_scale=1.0, imu=True, **kw):
-    """Runs an Odometry over the script; returns (odometry, poses). Encoder at 500 Hz, gyro at 200 Hz."""
+def drive(flow, distance, seconds, *, yaw_rate=None, bias=0.0, gyro_scale=1.0, wheel_scale=1.0, imu=True,
+          gyro_gap=None, each=None, **kw):  # fmt: skip
+    """Runs an Odometry over the script; returns (odometry, poses). Encoder at 500 Hz, gyro at 200 Hz, none of its
+    samples in gyro_gap (t0, t1) when given; each(i, pose, odometry) after every frame when given."""
     odo = Odometry(camera(), imu_rotation=np.eye(3) if imu else None, **kw)
     odo.estimator = flow
     poses = []
-    te = te_next = 0.0
+    te_next = 0.0
     tg = 0.0
     for i in range(round(seconds * FPS)):
         t = i / FPS
@@ -112,11 +114,13 @@ def drive(flow, distance, seconds, *, yaw_rate=None, bias=0.0, gyro_scale=1.0, w
             enc.append((round(te_next * 1e9), pos))
             te_next += 1 / 500
         while tg <= t:
-            wz = gyro_scale * (yaw_rate(tg) if yaw_rate else 0.0) + bias
-            gyro.append(ImuSample(round(tg * 1e9), (0.0, 0.0, wz), (0.0, 0.0, 9.81)))
+            if gyro_gap is None or not gyro_gap[0] <= tg < gyro_gap[1]:
+                wz = gyro_scale * (yaw_rate(tg) if yaw_rate else 0.0) + bias
+                gyro.append(ImuSample(round(tg * 1e9), (0.0, 0.0, wz), (0.0, 0.0, 9.81)))
             tg += 1 / 200
         poses.append(odo.step(None, i * DT_NS, enc, gyro if imu else ()))
-    del te
+        if each is not None:
+            each(i, poses[-1], odo)
     return odo, poses
 
 
@@ -183,48 +187,25 @@ def test_a_gyro_that_agrees_again_carries_the_heading_again():
 
 def test_at_a_renewal_the_heading_s_variance_is_the_gyro_filter_s_and_p_stays_a_covariance():
     truth, distance, yaw_rate = arc(kappa=lambda s: 1.5 * math.sin(2 * s), start_s=1.0)
-    flow = ScriptedFlow(truth, yaw_noise=4e-4, seed=2)
-    odo = Odometry(camera(), imu_rotation=np.eye(3))
-    odo.estimator = flow
-    te = tg = 0.0
-    checked = 0
-    for i in range(round(6.0 * FPS)):
-        t = i / FPS
-        enc, gyro = [], []
-        while te <= t:
-            enc.append((round(te * 1e9), round(distance(te) / ROBOT_WHEEL.metres_per_count) % 128))
-            te += 1 / 500
-        while tg <= t:
-            gyro.append(ImuSample(round(tg * 1e9), (0.0, 0.0, 1.005 * yaw_rate(tg) + 0.005), (0.0, 0.0, 9.81)))
-            tg += 1 / 200
-        p = odo.step(None, i * DT_NS, enc, gyro)
+    checked = []
+
+    def check(i, p, odo):
         g = odo._fusion.gyro
         if p.flow.keyframe and i > 10:
             assert odo._fusion.pose_cov[2, 2] == pytest.approx(g.heading_var, rel=1e-12)
-            checked += 1
+            checked.append(i)
         assert np.allclose(g.P, g.P.T, atol=1e-18)
         assert np.linalg.eigvalsh(g.P).min() > -1e-15
-    assert checked > 50 and g.renewals > 50
+
+    odo, _ = drive(ScriptedFlow(truth, yaw_noise=4e-4, seed=2), distance, 6.0, yaw_rate=yaw_rate, bias=0.005,
+                   gyro_scale=1.005, each=check)  # fmt: skip
+    assert len(checked) > 50 and odo._fusion.gyro.renewals > 50
 
 
 def test_a_gyro_that_drops_samples_in_a_turn_is_no_disagreement():
     # A 0.2 s gap in the IMU's samples in the middle of a turn: that renewal is the fit's alone; no rejection.
     truth, distance, yaw_rate = arc(kappa=1.0)
-    odo = Odometry(camera(), imu_rotation=np.eye(3))
-    odo.estimator = ScriptedFlow(truth)
-    te = tg = 0.0
-    poses = []
-    for i in range(round(5.0 * FPS)):
-        t = i / FPS
-        enc, gyro = [], []
-        while te <= t:
-            enc.append((round(te * 1e9), round(distance(te) / ROBOT_WHEEL.metres_per_count) % 128))
-            te += 1 / 500
-        while tg <= t:
-            if not 3.0 <= tg < 3.2:
-                gyro.append(ImuSample(round(tg * 1e9), (0.0, 0.0, yaw_rate(tg)), (0.0, 0.0, 9.81)))
-            tg += 1 / 200
-        poses.append(odo.step(None, i * DT_NS, enc, gyro))
+    odo, poses = drive(ScriptedFlow(truth), distance, 5.0, yaw_rate=yaw_rate, gyro_gap=(3.0, 3.2))
     assert odo._fusion.gyro.rejected == 0 and odo._fusion.gyro.consistent
     end, t = poses[-1], truth(5.0 - 1 / FPS)
     assert abs(end.yaw_rad - t[2]) < 0.002

@@ -129,8 +129,9 @@ class GyroCalibration:
         self.p = p
         # The configured calibration (imu.gyro_bias_rps, imu.gyro_scale) is where the filter starts, with the noise
         # model's uncertainty about it (a power-on bias is not the one calibrated): it goes on learning from there.
-        self.x = np.array([0.0, p.gyro_bias_rps, p.gyro_scale - 1.0, 0.0, 0.0])  # θ, b, g, W, V
-        self.P = np.diag([0.0, p.gyro_bias_sigma_rps**2, p.gyro_scale_sigma**2, 0.0, 0.0])
+        self.x = np.zeros(5)  # θ, b, g, W, V
+        self.P = np.zeros((5, 5))
+        self._configured_calibration()
         self.chain = 0.0  # c: the flow's own heading at the current keyframe
         self.renewals = 0  # keyframe renewals where the gyro and the chain met
         self.rejected = 0  # …where the two disagreed by more than 5σ: the chain's heading taken
@@ -145,6 +146,13 @@ class GyroCalibration:
         self._still = [0.0, 0.0]  # gyro turn, seconds of a standstill segment
         self.tilt_rate = 0.0
 
+    def _configured_calibration(self) -> None:
+        """b and g back to the configured calibration, as unsure as the noise model says, uncorrelated."""
+        p = self.p
+        self.x[1:3] = (p.gyro_bias_rps, p.gyro_scale - 1.0)
+        self.P[1:3, :] = self.P[:, 1:3] = 0.0
+        self.P[1, 1], self.P[2, 2] = p.gyro_bias_sigma_rps**2, p.gyro_scale_sigma**2
+
     @property
     def bias(self) -> float:
         return float(self.x[1])
@@ -152,10 +160,6 @@ class GyroCalibration:
     @property
     def scale(self) -> float:
         return 1.0 + float(self.x[2])
-
-    @property
-    def heading(self) -> float:
-        return float(self.x[0])
 
     @property
     def heading_var(self) -> float:
@@ -252,10 +256,7 @@ class GyroCalibration:
                 # From now the heading is the chain's, and the filter runs on in the shadow from the configured
                 # calibration again (what it learnt from a wrong gyro is wrong), the chain's heading its start.
                 self.consistent = False
-                p = self.p
-                self.x[1:3] = (p.gyro_bias_rps, p.gyro_scale - 1.0)
-                self.P[1:3, :] = self.P[:, 1:3] = 0.0
-                self.P[1, 1], self.P[2, 2] = p.gyro_bias_sigma_rps**2, p.gyro_scale_sigma**2
+                self._configured_calibration()
                 self.restart(self.chain, float(self.P[0, 0]))
             return self._heading_out()
         self._recent_rejections *= 0.9
@@ -380,7 +381,6 @@ class Fusion:
         self._bridge = np.zeros(4)  # x, y, yaw, κ (the held steering, without a gyro)
         self._bridge_cov = np.zeros((4, 4))
         self._kappa_sigma = self.p.dropout_curvature_sigma
-        self._chain_step = 0.0
         self._kf_frames = 0  # frames chained since the keyframe
         self._quality = 1.0  # of the fit trusts() was last asked about: the one floor_seen chains
         self._kf_quality = 1.0  # of the fit that made the keyframe (0: taken on unseen floor)
@@ -422,7 +422,6 @@ class Fusion:
             scaled = (scaled[0] + k * ((c - 1.0) * mx - s * my), scaled[1] + k * (s * mx + (c - 1.0) * my), rel[2])
         before = self.pose
         self.pose = compose(self.kf, scaled)
-        self._chain_step = math.hypot(self.pose[0] - before[0], self.pose[1] - before[1])
         self.pose_cov = _chain_cov(self.kf, self.kf_cov, scaled, rel_cov, lam, xy, yaw)
         if renewal and self.gyro.consistent:
             # The heading's variance as the gyro's filter has it (the chain's sum of independent turns would not
