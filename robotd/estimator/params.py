@@ -50,6 +50,11 @@ class KeyframeParams(_Params):
     footprint_ratio: float = Field(1.3, ge=1)
     detect_retry_frames: int = Field(4, ge=0, description="on a blank floor, look for features this seldom")
     velocity_smoothing: float = Field(0.3, ge=0, lt=1, description="weight of the old velocity per frame")
+    # The chassis' lean curls the fits (robotd/estimator/flow/curl.py): the false turn per (lateral acceleration ×
+    # travel) is learnt from what each renewal's tilt left in its residuals, from zero with this prior (rad per m/s²
+    # per m; 0: off; a lean of 0.5° per m/s² seen from 0.2 m is about 0.03), a renewal's estimate being this noisy.
+    curl_gain_sigma: float = Field(0.01, ge=0)
+    curl_turn_sigma_rad: float = Field(0.0008, gt=0)
     flat_field: bool = Field(True, description="divide out the fixed illumination pattern (LED hot spot, vignetting)")
 
 

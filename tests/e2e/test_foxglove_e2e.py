@@ -76,12 +76,15 @@ def test_foxglove_shows_a_daemons_poses_imu_mounts_and_preview(imu_drive, tmp_pa
     assert got["pose"] == len(published) and got["gaps"] == 0  # the bridge kept up with the daemon
     assert got["imu"] > 0 and got["image"] > 0 and got["health"] > 0 and summary["malformed"] == 0
 
-    # Foxglove's poses are the daemon's: every one, in order, from the first after the subscription.
-    by_xy = {(p.x_m, p.y_m): i for i, p in enumerate(published)}
+    # Foxglove's poses are the daemon's: every one, in order, from the first after the subscription. (Matched as a
+    # run, not pose by pose: two poses in a row may share a position, a frame dead-reckoned with the wheel standing.)
+    xy = [(p.x_m, p.y_m) for p in published]
     shown = client.messages("/fgbot/pose")
     assert len(shown) > len(published) // (2 * LOOPS)
-    idx = [by_xy[(m.pose.position.x, m.pose.position.y)] for m in shown]
-    assert idx == list(range(idx[0], idx[0] + len(idx)))
+    shown_xy = [(m.pose.position.x, m.pose.position.y) for m in shown]
+    first = next((i for i, v in enumerate(xy) if xy[i : i + len(shown_xy)] == shown_xy), None)
+    assert first is not None, "Foxglove's poses are not a run of the daemon's"
+    idx = list(range(first, first + len(shown)))
     for m, i in zip(shown, idx, strict=True):
         o = m.pose.orientation
         assert m.frame_id == "odom" and quaternion_to_yaw(o.x, o.y, o.z, o.w) == pytest.approx(published[i].yaw_rad)

@@ -21,6 +21,7 @@ import numpy as np
 
 from robotd.estimator.camera_model import CameraModel
 from robotd.estimator.flow.base import FlowStep, Pose2
+from robotd.estimator.flow.curl import CurlGain, tilt_turn
 from robotd.estimator.flow.flatfield import FlatField
 from robotd.estimator.flow.motion import RigidRansac
 from robotd.estimator.params import KeyframeParams
@@ -160,6 +161,9 @@ class KeyframeFlow:
         self._vel: Pose2 = (0.0, 0.0, 0.0)
         self._t_ns: int | None = None
         self._detect_wait = 0
+        # The chassis' lean curls the fits: the curl's gain, learnt from what tilts leave in the renewals' residuals.
+        self._curl = CurlGain(self.p.curl_gain_sigma, self.p.curl_turn_sigma_rad)
+        self._fit_shape: tuple[float, float, float] | None = None  # the last fit's (tilt turn, centroid x, y)
         self._ransac = RigidRansac(seed=self._seed)
         if self._flat is not None:
             self._flat.reset()
@@ -318,6 +322,7 @@ class KeyframeFlow:
         dt = (t_ns - self._t_ns) * 1e-9
         self._t_ns = t_ns
         p = self.p
+        self._fit_shape = None
         prev_rel, prev_rel_cov = self._rel, self._rel_cov
         vx, vy, wz = self._vel
         predicted = compose(prev_rel, (vx * dt, vy * dt, wz * dt))
@@ -334,6 +339,8 @@ class KeyframeFlow:
             # Neighbouring tracks share much of their error (the same deformation, blur and light): the fit's
             # σ²(JᵀJ)⁻¹ would shrink as 1/n for any n, so at most INDEPENDENT_TRACKS are counted as independent.
             self._rel, self._rel_cov = fit.motion, fit.cov * max(1.0, inliers / INDEPENDENT_TRACKS)
+            curl_x = vx * wz * math.hypot(fit.motion[0], fit.motion[1])  # lateral acceleration × travel
+            self._rel = self._curl.uncurl(self._rel, curl_x, self._fit_centre(fit))
             valid = True
             wanted = QUALITY_INLIERS if full else min(QUALITY_INLIERS, 0.75 * self._sub_total)
             quality = self._quality(inliers, tracked, fit.rms_m, wanted)
@@ -367,7 +374,6 @@ class KeyframeFlow:
                 a * wz + (1 - a) * delta[2] / dt,
             )
 
-        measured_rel, measured_cov = self._rel, (self._rel_cov if valid else None)
         travel = math.hypot(self._rel[0], self._rel[1])
         over = max(travel / self._max_travel_m, abs(self._rel[2]) / p.max_keyframe_yaw_rad)
         renew = (
@@ -377,6 +383,14 @@ class KeyframeFlow:
             # (the prediction fell short of the limit) waits for the next one, unless the limit is well passed.
             or over > (FULL_AHEAD if full else 1.25)
         )
+        if renew and valid and self._fit_shape is not None:
+            # The renewal's fit stays in the chain: its tilt turn teaches the curl's gain, and the chain's heading takes
+            # the new gain's correction for all the renewals before (a turn at the keyframe's end).
+            back = self._curl.learn(self._fit_shape[0], curl_x)
+            if back:
+                self._rel = (self._rel[0], self._rel[1], self._rel[2] - back)
+                self._pose = compose(self._kf_pose, self._rel)
+        measured_rel, measured_cov = self._rel, (self._rel_cov if valid else None)
         became_keyframe = False
         if renew:
             if self._detect_wait > 0 and not valid:
@@ -494,7 +508,14 @@ class KeyframeFlow:
         )
         if fit is None or fit.count < p.min_inliers:
             return None, ig, p1g, tracked
+        self._fit_shape = tilt_turn(self._kf_floor[ig][fit.inliers], b[fit.inliers], fit.motion) if full else None
         return fit, ig, p1g, tracked
+
+    def _fit_centre(self, fit) -> tuple[float, float]:
+        """Where the fit's inliers sit in the keyframe (the curl turns the fit about them), from its shape if known."""
+        if self._fit_shape is not None:
+            return self._fit_shape[1], self._fit_shape[2]
+        return self._centre_floor
 
     def _keep(self, fit, ig: np.ndarray, p1g: np.ndarray, tried: np.ndarray, dt: float) -> None:
         """Inlier tracks live on with their pixel velocity for the next prediction, outliers are dropped, and
