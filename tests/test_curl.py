@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from robotd import recording
-from robotd.estimator.flow.curl import CurlGain, tilt_turn
+from robotd.estimator.flow.curl import CurlGain, curl_regressor, tilt_turn
 from robotd.estimator.flow.keyframe import KeyframeFlow
 from robotd.estimator.flow.motion import RigidRansac
 from robotd.estimator.params import KeyframeParams
@@ -32,13 +32,19 @@ def test_a_tilt_leaves_in_the_residuals_the_turn_it_gives_the_fit(direction, gra
     b = _footprint()
     t = 0.03 * np.array([math.cos(direction), math.sin(direction)])
     g = np.array(gradient) * 1e-2  # scale change per metre across the floor: a tilt of a few mrad
-    a = b + t + np.outer((b - b.mean(axis=0)) @ g, t)
+    d = b - b.mean(axis=0)
+    # A real camera's scale varies about its own foot, not about the points' centroid: an isotropic part too.
+    a = b + t + np.outer(d @ g, t) + 0.003 * d
     fit = RigidRansac().fit(a, b, threshold_m=1e-3)
     false_turn = fit.motion[2]  # the true motion does not turn
     assert abs(false_turn) > 1e-4  # 0.1–0.7 mrad here: as large as a fast drive's fit error
     turn, cx, cy = tilt_turn(a, b, fit.motion)
-    assert turn == pytest.approx(false_turn, rel=0.02)
+    assert turn == pytest.approx(false_turn, rel=0.03)
     assert (cx, cy) == pytest.approx(tuple(a.mean(axis=0)))
+    # Reversing through the same tilt reads the opposite turn, and so does the regressor of a reversing robot whose
+    # lean (it follows v·ω) is the same.
+    back = b - t + np.outer(d @ g, -t) + 0.003 * d
+    assert RigidRansac().fit(back, b, threshold_m=1e-3).motion[2] == pytest.approx(-false_turn, rel=0.05)
 
 
 def test_a_rigid_motion_or_a_uniform_scale_leaves_no_tilt_turn():
@@ -48,6 +54,14 @@ def test_a_rigid_motion_or_a_uniform_scale_leaves_no_tilt_turn():
     fit = RigidRansac().fit(a, b, threshold_m=1e-3)
     assert abs(tilt_turn(a, b, fit.motion)[0]) < 1e-9
     assert tilt_turn(a, b, (0.0, 0.0, 0.0)) is None  # no travel: nothing to tell
+
+
+def test_the_regressor_follows_the_lean_and_the_signed_travel():
+    # The lean follows the lateral acceleration v·ω; the false turn, the lean times the travel along the heading.
+    assert curl_regressor(1.0, 0.5, (0.03, 0.001, 0.01)) == pytest.approx(0.015)
+    assert curl_regressor(-1.0, 0.5, (-0.03, 0.001, 0.01)) == pytest.approx(0.015)  # reversing through the turn
+    assert curl_regressor(-1.0, -0.5, (-0.03, 0.0, -0.01)) == pytest.approx(-0.015)
+    assert curl_regressor(1.0, 0.0, (0.03, 0.0, 0.0)) == 0.0
 
 
 def test_uncurl_turns_the_motion_back_about_the_fit_points():
@@ -81,6 +95,15 @@ def test_the_gain_is_learnt_from_shears_that_follow_the_lateral_acceleration():
 def test_a_gain_sigma_of_zero_turns_it_off():
     gain = CurlGain(0.0, 8e-4)
     assert gain.learn(0.01, 0.05) == 0.0 and gain.gain == 0.0
+
+
+def test_a_renewal_that_cannot_tell_still_joins_the_chain_and_a_wild_one_is_held():
+    gain = CurlGain(0.01, 8e-4)
+    applied = gain.gain * 0.04 + gain.learn(None, 0.04)  # no tilt turn from this fit: the gain stays
+    assert gain.gain == 0.0 and applied == 0.0
+    applied += gain.gain * 0.04 + gain.learn(0.05, 0.04)  # 50 mrad: a fit gone wrong, held to 4σ (3.2 mrad)
+    assert 0.0 < gain.gain < 0.0032 * 0.04 / (0.04**2 + (8e-4 / 0.01) ** 2) + 1e-9
+    assert applied == pytest.approx(gain.gain * 0.08)  # both renewals carry the latest gain
 
 
 LEAN_ONLY = dict(height_amp_m=0.0, pitch_per_accel_deg=0.0, pitch_amp_deg=0.0, roll_amp_deg=0.0, floor_bump_rms_m=0.0)

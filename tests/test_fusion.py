@@ -177,10 +177,10 @@ def _worst_pct(rec, fusion, params=None):
     return 100 * worst / float(np.sum(np.hypot(*np.diff(ref.xy, axis=0).T)))
 
 
-# Since the flow takes the lean's curl out (flow/curl.py) the flow alone is ahead here: 0.566 % against the fused
-# 0.605 %. The worst error is along the track, the chassis' pitch while it brakes, and the gyro's scale was learnt
+# Since the flow takes the lean's curl out (flow/curl.py) the flow alone is ahead here: 0.564 % against the fused
+# 0.596 %. The worst error is along the track, the chassis' pitch while it brakes, and the gyro's scale was learnt
 # before the curl's gain had settled (docs/benchmarks.md, "Late on 2026-12-16").
-@pytest.mark.xfail(strict=True, reason="the flow alone 0.566 %, fused 0.605 % on this drive since the curl is out")
+@pytest.mark.xfail(strict=True, reason="the flow alone 0.564 %, fused 0.596 % on this drive since the curl is out")
 def test_fused_is_never_worse_than_the_flow_on_a_fast_bouncing_drive(fast_rough_drive):
     from robotd import recording
 
@@ -196,5 +196,5 @@ def test_taking_the_lean_out_of_the_flow_makes_the_fused_estimate_better_on_a_fa
     off = KeyframeParams(curl_gain_sigma=0.0)
     fused_before, flow_before = _worst_pct(rec, True, off), _worst_pct(rec, False, off)
     fused, flow = _worst_pct(rec, True), _worst_pct(rec, False)
-    # Measured: fused 0.965 % → 0.605 %, the flow alone 1.171 % → 0.566 %.
+    # Measured: fused 0.965 % → 0.596 %, the flow alone 1.171 % → 0.564 %.
     assert fused < 0.75 * fused_before and flow < 0.75 * flow_before

@@ -45,15 +45,24 @@ def tilt_turn(a: np.ndarray, b: np.ndarray, motion: Pose2) -> tuple[float, float
     r -= r.mean(axis=0)
     dd = d.T @ d
     det = dd[0, 0] * dd[1, 1] - dd[0, 1] * dd[1, 0]
-    if det <= 1e-12:
-        return None
+    if det <= 0.01 * (0.5 * (dd[0, 0] + dd[1, 1])) ** 2:
+        return None  # the points lie along a line: no gradient across it
     g = (r.T @ d) @ (np.array([[dd[1, 1], -dd[0, 1]], [-dd[1, 0], dd[0, 0]]]) / det)  # r ≈ G d: G[i, j] = ∂r_i/∂a_j
     u = np.array([tx, ty]) / travel
     v = np.array([-u[1], u[0]])
-    along = float(u @ g @ u)  # T·gᵀ in the travel's axes is [[|T| g_u, |T| g_v], [0, 0]]: its symmetric part
-    shear = 0.5 * float(u @ g @ v + v @ g @ u)  # gives |T| g_u = along and |T| g_v = 2 × shear
+    # T·gᵀ in the travel's axes is [[|T| g_u, |T| g_v], [0, 0]]: its symmetric part gives |T| g_u and |T| g_v. A
+    # real camera's scale varies about its own foot, which adds an isotropic part (g·T)·I: taken out by the
+    # difference of the diagonal.
+    along = float(u @ g @ u - v @ g @ v)
+    shear = 0.5 * float(u @ g @ v + v @ g @ u)
     pu, pv = d @ u, d @ v
     return float((along * (pu @ pv) + 2.0 * shear * (pv @ pv)) / (pu @ pu + pv @ pv)), float(ca[0]), float(ca[1])
+
+
+def curl_regressor(vx: float, wz: float, motion: Pose2) -> float:
+    """What a fit's false turn follows: the lean, as the lateral acceleration v·ω, times the travel along the
+    heading (signed: reversing through a turn leans the same way and travels the other)."""
+    return vx * wz * motion[0]
 
 
 class CurlGain:
@@ -77,15 +86,25 @@ class CurlGain:
         ex, ey = tx - centre[0], ty - centre[1]
         return (c * ex + s * ey + centre[0], -s * ex + c * ey + centre[1], yaw - d)
 
-    def learn(self, turn: float, x: float) -> float:
-        """A renewal's tilt turn (tilt_turn) and regressor: the heading the chain must take back for the gain's
-        change, for every renewal so far (rad)."""
+    @property
+    def variance(self) -> float:
+        """The gain's (its prior's and the renewals')."""
+        return 1.0 / self._sxx
+
+    def learn(self, turn: float | None, x: float) -> float:
+        """A renewal's tilt turn (tilt_turn; None when its fit could not tell, and it then only joins the chain) and
+        regressor: the heading the chain must take back for the gain's change, for every renewal so far (rad)."""
         if not self.enabled:
             return 0.0
+        self._chained += x
+        if turn is None:
+            return 0.0
+        # A turn far beyond the noise is a fit gone wrong (a few tracks, clustered), not a lean: held to 4σ.
+        limit = 4.0 / math.sqrt(self._w)
+        turn = min(limit, max(-limit, turn))
         self._sxx += self._w * x * x
         self._sxy += self._w * x * turn
         gain = self._sxy / self._sxx
-        self._chained += x
         back = (gain - self.gain) * self._chained
         self.gain = gain
         return back

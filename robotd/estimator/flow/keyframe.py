@@ -21,7 +21,7 @@ import numpy as np
 
 from robotd.estimator.camera_model import CameraModel
 from robotd.estimator.flow.base import FlowStep, Pose2
-from robotd.estimator.flow.curl import CurlGain, tilt_turn
+from robotd.estimator.flow.curl import CurlGain, curl_regressor, tilt_turn
 from robotd.estimator.flow.flatfield import FlatField
 from robotd.estimator.flow.motion import RigidRansac
 from robotd.estimator.params import KeyframeParams
@@ -339,8 +339,11 @@ class KeyframeFlow:
             # Neighbouring tracks share much of their error (the same deformation, blur and light): the fit's
             # σ²(JᵀJ)⁻¹ would shrink as 1/n for any n, so at most INDEPENDENT_TRACKS are counted as independent.
             self._rel, self._rel_cov = fit.motion, fit.cov * max(1.0, inliers / INDEPENDENT_TRACKS)
-            curl_x = vx * wz * math.hypot(fit.motion[0], fit.motion[1])  # lateral acceleration × travel
-            self._rel = self._curl.uncurl(self._rel, curl_x, self._fit_centre(fit))
+            curl_x = curl_regressor(vx, wz, fit.motion)
+            if self._curl.enabled and curl_x != 0.0:
+                self._rel = self._curl.uncurl(self._rel, curl_x, self._fit_centre(fit))
+                self._rel_cov = self._rel_cov.copy()
+                self._rel_cov[2, 2] += self._curl.variance * curl_x * curl_x  # the correction is as sure as the gain
             valid = True
             wanted = QUALITY_INLIERS if full else min(QUALITY_INLIERS, 0.75 * self._sub_total)
             quality = self._quality(inliers, tracked, fit.rms_m, wanted)
@@ -383,10 +386,11 @@ class KeyframeFlow:
             # (the prediction fell short of the limit) waits for the next one, unless the limit is well passed.
             or over > (FULL_AHEAD if full else 1.25)
         )
-        if renew and valid and self._fit_shape is not None:
+        if renew and valid and self._curl.enabled:
             # The renewal's fit stays in the chain: its tilt turn teaches the curl's gain, and the chain's heading takes
-            # the new gain's correction for all the renewals before (a turn at the keyframe's end).
-            back = self._curl.learn(self._fit_shape[0], curl_x)
+            # the new gain's correction for all the renewals before (a turn at the keyframe's end; left out of delta,
+            # which stays this frame's own motion against the last).
+            back = self._curl.learn(None if self._fit_shape is None else self._fit_shape[0], curl_x)
             if back:
                 self._rel = (self._rel[0], self._rel[1], self._rel[2] - back)
                 self._pose = compose(self._kf_pose, self._rel)
@@ -508,7 +512,8 @@ class KeyframeFlow:
         )
         if fit is None or fit.count < p.min_inliers:
             return None, ig, p1g, tracked
-        self._fit_shape = tilt_turn(self._kf_floor[ig][fit.inliers], b[fit.inliers], fit.motion) if full else None
+        if full and self._curl.enabled:
+            self._fit_shape = tilt_turn(self._kf_floor[ig][fit.inliers], b[fit.inliers], fit.motion)
         return fit, ig, p1g, tracked
 
     def _fit_centre(self, fit) -> tuple[float, float]:
