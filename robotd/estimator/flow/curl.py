@@ -99,9 +99,11 @@ class CurlGain:
         self._chained += x
         if turn is None:
             return 0.0
-        # A turn far beyond the noise is a fit gone wrong (a few tracks, clustered), not a lean: held to 4σ.
+        # A turn far beyond the noise about what the gain expects is a fit gone wrong (a few tracks, clustered), not
+        # a lean: held to 4σ of it.
         limit = 4.0 / math.sqrt(self._w)
-        turn = min(limit, max(-limit, turn))
+        expected = self.gain * x
+        turn = expected + min(limit, max(-limit, turn - expected))
         self._sxx += self._w * x * x
         self._sxy += self._w * x * turn
         gain = self._sxy / self._sxx

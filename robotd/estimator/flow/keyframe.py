@@ -342,8 +342,9 @@ class KeyframeFlow:
             curl_x = curl_regressor(vx, wz, fit.motion)
             if self._curl.enabled and curl_x != 0.0:
                 self._rel = self._curl.uncurl(self._rel, curl_x, self._fit_centre(fit))
-                self._rel_cov = self._rel_cov.copy()
-                self._rel_cov[2, 2] += self._curl.variance * curl_x * curl_x  # the correction is as sure as the gain
+                # The correction is as sure as the gain (counted afresh in each fit: the gain's error is common to
+                # them all, so over many renewals this says less than it is).
+                self._rel_cov[2, 2] += self._curl.variance * curl_x * curl_x  # (_rel_cov is this fit's own array)
             valid = True
             wanted = QUALITY_INLIERS if full else min(QUALITY_INLIERS, 0.75 * self._sub_total)
             quality = self._quality(inliers, tracked, fit.rms_m, wanted)
