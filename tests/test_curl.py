@@ -53,6 +53,10 @@ def test_a_rigid_motion_or_a_uniform_scale_leaves_no_tilt_turn():
     a = b @ np.array([[c, s], [-s, c]]) + (0.02, -0.004)
     fit = RigidRansac().fit(a, b, threshold_m=1e-3)
     assert abs(tilt_turn(a, b, fit.motion)[0]) < 1e-9
+    # A camera height a little off scales the whole view alike: that is the flow's scale, not a tilt.
+    scaled = a + 0.003 * (a - a.mean(axis=0))
+    fit = RigidRansac().fit(scaled, b, threshold_m=1e-3)
+    assert abs(fit.motion[2] - 0.05) < 1e-9 and abs(tilt_turn(scaled, b, fit.motion)[0]) < 1e-9
     assert tilt_turn(a, b, (0.0, 0.0, 0.0)) is None  # no travel: nothing to tell
 
 
@@ -75,7 +79,7 @@ def test_uncurl_turns_the_motion_back_about_the_fit_points():
     assert gain.uncurl(motion, 0.0, centre) == motion
 
 
-def test_the_gain_is_learnt_from_shears_that_follow_the_lateral_acceleration():
+def test_the_gain_is_learnt_from_tilt_turns_that_follow_the_lateral_acceleration():
     rng = np.random.default_rng(3)
     for true_gain in (0.0, 0.02):
         gain = CurlGain(0.01, 8e-4)
