@@ -167,20 +167,19 @@ def fast_rough_drive(tmp_path_factory):
     return out
 
 
-def _worst_pct(rec, fusion, params=None):
+def _worst_pct(rec, fusion, params=None, fusion_params=None):
     from robotd.offline.evaluate import relative_to_start, truth_at
     from robotd.offline.replay import run_odometry
 
-    _, _, steps = run_odometry(rec, fusion=fusion, params=params)
+    _, _, steps = run_odometry(rec, fusion=fusion, params=params, fusion_params=fusion_params)
     ref = relative_to_start(truth_at(rec.truth, rec.t_ns))
     worst = max(math.hypot(p.x_m - ref.xy[i, 0], p.y_m - ref.xy[i, 1]) for i, p, _ in steps)
     return 100 * worst / float(np.sum(np.hypot(*np.diff(ref.xy, axis=0).T)))
 
 
-# Since the flow takes the lean's curl out (flow/curl.py) the flow alone is ahead here: 0.564 % against the fused
-# 0.596 %. The worst error is along the track, the chassis' pitch while it brakes, and the gyro's scale was learnt
-# before the curl's gain had settled (docs/benchmarks.md, "Late on 2026-12-16").
-@pytest.mark.xfail(strict=True, reason="the flow alone 0.564 %, fused 0.596 % on this drive since the curl is out")
+# The worst error here is along the track: the chassis pitches as it speeds up and brakes, and the flow's scale
+# follows the pitch. Since the wheel carries the distance while the IMU sees the pitch (fusion.py, _with_wheel), the
+# fused estimate is ahead of the flow alone (measured: 0.367 % against 0.561 %; before, 0.596 %, behind).
 def test_fused_is_never_worse_than_the_flow_on_a_fast_bouncing_drive(fast_rough_drive):
     from robotd import recording
 
@@ -196,5 +195,16 @@ def test_taking_the_lean_out_of_the_flow_makes_the_fused_estimate_better_on_a_fa
     off = KeyframeParams(curl_gain_sigma=0.0)
     fused_before, flow_before = _worst_pct(rec, True, off), _worst_pct(rec, False, off)
     fused, flow = _worst_pct(rec, True), _worst_pct(rec, False)
-    # Measured: fused 0.965 % → 0.596 %, the flow alone 1.171 % → 0.564 %.
+    # Measured: fused 0.819 % → 0.367 %, the flow alone 1.171 % → 0.561 %.
     assert fused < 0.75 * fused_before and flow < 0.75 * flow_before
+
+
+def test_the_wheel_carries_the_distance_while_the_chassis_pitches_on_a_fast_bouncing_drive(fast_rough_drive):
+    from robotd import recording
+    from robotd.estimator.params import FusionParams
+
+    rec = recording.load(fast_rough_drive)
+    fused = _worst_pct(rec, True)
+    flow_only_distance = _worst_pct(rec, True, fusion_params=FusionParams(wheel_under_pitch=False))
+    # Measured: 0.367 % against 0.594 % with the flow's distance only.
+    assert fused < 0.8 * flow_only_distance

@@ -16,6 +16,7 @@ from robotd.estimator.camera_model import CameraModel, Intrinsics, Mount
 from robotd.estimator.flow import FlowStep
 from robotd.estimator.imu import ImuSample
 from robotd.estimator.odometry import Odometry
+from robotd.estimator.params import FusionParams
 from robotd.estimator.se2 import between, compose
 from robotd.estimator.wheel import ROBOT_WHEEL
 
@@ -62,8 +63,8 @@ class ScriptedFlow:
                         rel=rel, rel_cov=cov)  # fmt: skip
 
 
-def camera():
-    return CameraModel(320, 240, Intrinsics(317.4, 317.4, 159.5, 119.5), Mount(0.12, 0.0, 0.2, 0.0, 0.0))
+def camera(pitch_rad=0.0):
+    return CameraModel(320, 240, Intrinsics(317.4, 317.4, 159.5, 119.5), Mount(0.12, 0.0, 0.2, pitch_rad, 0.0))
 
 
 def arc(v=0.3, kappa=0.0, start_s=0.2):
@@ -98,10 +99,11 @@ def assert_is_the_flow(poses, distance_m):
 
 
 def drive(flow, distance, seconds, *, yaw_rate=None, bias=0.0, gyro_scale=1.0, wheel_scale=1.0, imu=True,
-          gyro_gap=None, each=None, **kw):  # fmt: skip
-    """Runs an Odometry over the script; returns (odometry, poses). Encoder at 500 Hz, gyro at 200 Hz, none of its
-    samples in gyro_gap (t0, t1) when given; each(i, pose, odometry) after every frame when given."""
-    odo = Odometry(camera(), imu_rotation=np.eye(3) if imu else None, **kw)
+          gyro_gap=None, each=None, pitch_rate=None, cam=None, **kw):  # fmt: skip
+    """Runs an Odometry over the script; returns (odometry, poses). Encoder at 500 Hz, gyro at 200 Hz (the chassis
+    pitching at pitch_rate(t) when given), none of its samples in gyro_gap (t0, t1) when given; each(i, pose,
+    odometry) after every frame when given."""
+    odo = Odometry(cam or camera(), imu_rotation=np.eye(3) if imu else None, **kw)
     odo.estimator = flow
     poses = []
     te_next = 0.0
@@ -116,7 +118,8 @@ def drive(flow, distance, seconds, *, yaw_rate=None, bias=0.0, gyro_scale=1.0, w
         while tg <= t:
             if gyro_gap is None or not gyro_gap[0] <= tg < gyro_gap[1]:
                 wz = gyro_scale * (yaw_rate(tg) if yaw_rate else 0.0) + bias
-                gyro.append(ImuSample(round(tg * 1e9), (0.0, 0.0, wz), (0.0, 0.0, 9.81)))
+                wy = pitch_rate(tg) if pitch_rate else 0.0
+                gyro.append(ImuSample(round(tg * 1e9), (0.0, wy, wz), (0.0, 0.0, 9.81)))
             tg += 1 / 200
         poses.append(odo.step(None, i * DT_NS, enc, gyro if imu else ()))
         if each is not None:
@@ -294,3 +297,50 @@ def test_a_gyro_that_goes_quiet_is_no_gyro():
     assert {p.source for p in poses[blank + 1 :]} == {"encoder"}
     end, t = poses[-1], truth((blank + 59) / FPS)
     assert abs(end.yaw_rad - t[2]) < math.radians(1.0)  # the held κ = 1 turn, not a frozen heading
+
+
+def pitching_drive(pitch_rad=0.035, lean=1.2):
+    """A straight run at 0.5 m/s whose chassis pitches by pitch_rad from 1.1 s to 1.9 s (as it would speeding up),
+    while the flow reads its distance short by lean × the pitch, as a pitched camera does (fusion.py, _with_wheel).
+    Returns (flow, distance, pitch_rate)."""
+    v = 0.5
+
+    def pitch(t):
+        return pitch_rad * min(max((t - 1.05) / 0.05, 0.0), 1.0) * min(max((1.95 - t) / 0.05, 0.0), 1.0)
+
+    def pitch_rate(t):
+        return (pitch(t + 1e-4) - pitch(t - 1e-4)) / 2e-4
+
+    ts = np.linspace(0.0, 10.0, 20001)
+    s = np.maximum(ts - 0.2, 0.0) * v
+    seen = np.concatenate([[0.0], np.cumsum(np.diff(s) * (1.0 - lean * np.array([pitch(t) for t in ts[1:]])))])
+
+    def truth(t):
+        return (float(np.interp(t, ts, seen)), 0.0, 0.0)
+
+    return ScriptedFlow(truth), (lambda t: float(np.interp(t, ts, s))), pitch_rate
+
+
+def test_while_the_chassis_pitches_the_wheel_carries_the_distance():
+    cam = camera(math.radians(15))  # the robot's camera, 15° forward: its scale moves 1.2 × the pitch
+    runs = {}
+    for carry in (True, False):
+        flow, distance, pitch_rate = pitching_drive()
+        _, poses = drive(flow, distance, 3.0, pitch_rate=pitch_rate, cam=cam,
+                         fusion_params=FusionParams(wheel_under_pitch=carry))  # fmt: skip
+        t = (len(poses) - 1) / FPS
+        runs[carry] = (distance(t) - poses[-1].x_m, poses[-1].cov[0, 0])
+    # Measured: 8.3 mm short with the wheel, 14.3 mm with the flow's distance only (the fits alone: 17.9 mm; the
+    # wheel's scale check takes some of it back).
+    assert runs[True][0] < 0.7 * runs[False][0]
+    # …and the chain's covariance says the distance is less sure meanwhile than the fits alone would
+    assert runs[True][1] > runs[False][1]
+
+
+def test_without_a_pitch_the_wheel_moves_the_distance_by_next_to_nothing():
+    runs = []
+    for carry in (True, False):
+        flow, distance, _ = pitching_drive(pitch_rad=0.0)
+        runs.append(drive(flow, distance, 3.0, fusion_params=FusionParams(wheel_under_pitch=carry))[1])
+    # The fits' own variance against the wheel's counts: a weight of 3 % here (real fits are surer: 0.1 %).
+    assert max(abs(a.x_m - b.x_m) for a, b in zip(*runs, strict=True)) < 5e-4

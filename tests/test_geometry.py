@@ -58,3 +58,14 @@ def test_rays_above_the_horizon_are_nan():
 def test_rolling_shutter_row_offsets():
     cam = CameraModel(320, 240, Intrinsics(1, 1, 0, 0), Mount(), readout_s=0.01)
     assert np.allclose(cam.row_time_offsets_s(np.array([0.0, 119.5, 239.0])), [-0.005, 0.0, 0.005])
+
+
+def test_the_floor_s_scale_per_pitch_follows_the_camera_s_tilt_and_lever():
+    # The footprint along x is h / cos²(tilt) per radian of view: pitching the body changes it by 2·tan(tilt) per
+    # radian, and by the height's share when the camera sits ahead of the pivot (it drops 0.12 m × the pitch from
+    # 0.2 m). The measure takes a 1 cm step from the centre's floor point, which adds about 0.05 straight down.
+    nadir, tilted = camera(), camera(pitch_deg=15)
+    at_camera = (0.12, 0.01, 0.2)
+    assert nadir.scale_per_pitch(at_camera) == pytest.approx(0.0, abs=0.06)
+    assert nadir.scale_per_pitch((0.0, 0.01, 0.2)) == pytest.approx(0.12 / 0.2, abs=0.06)
+    assert tilted.scale_per_pitch(at_camera) == pytest.approx(2 * math.tan(math.radians(15)), abs=0.06)

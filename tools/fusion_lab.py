@@ -176,7 +176,7 @@ def run_filter(rec: recording.Recording, steps: list, overrides: dict, use_imu: 
     ref = relative_to_start(truth_at(rec.truth, rec.t_ns))
     n = len(rec)
     xy, yaw, poses = np.empty((n, 2)), np.empty(n), np.empty((n, 3))
-    spent, inside, counted, invalid = 0.0, 0, 0, 0
+    spent, inside, below, counted, invalid = 0.0, 0, 0, 0, 0
     frames, stamps = rec.frames, rec.t_ns.tolist()
     for i in range(n):
         frame = np.array(frames[i])
@@ -194,6 +194,7 @@ def run_filter(rec: recording.Recording, steps: list, overrides: dict, use_imu: 
             if nees is not None:
                 counted += 1
                 inside += NEES_BAND[0] <= nees <= NEES_BAND[1]
+                below += nees < NEES_BAND[0]
     res = errors_along(xy, yaw, ref)
     filter_s = spent - (stand_in.spent if stand_in is not None else 0.0)
     res.update(
@@ -205,6 +206,7 @@ def run_filter(rec: recording.Recording, steps: list, overrides: dict, use_imu: 
             "ms_per_frame": round(1e3 * filter_s / n, 4),
             "nees_steps": counted,
             "nees_inside": inside,
+            "nees_below": below,
             "nees_in_band": round(inside / counted, 4) if counted else None,
             "flow_feedback": sorted(stand_in.feedback) if stand_in is not None else [],
         }
@@ -234,6 +236,7 @@ def lab_drive(args: tuple[str, dict, bool, bool]) -> dict:
         "nees_in_band": fused["nees_in_band"],
         "nees_steps": fused["nees_steps"],
         "nees_inside": fused["nees_inside"],
+        "nees_below": fused["nees_below"],  # under the band: the covariance claims more error than there is
         "slip_events": fused["slip_events"],
         "frames_without_flow": fused["frames_without_flow"],
         "filter_ms": fused["ms_per_frame"],

@@ -161,6 +161,32 @@ class CameraModel:
         pix, _ = cv2.projectPoints(cam.reshape(-1, 1, 3), rvec, rvec, self._k, self._d)
         return pix.reshape(-1, 2)
 
+    def tilted_floor(self, floor: np.ndarray, roll: float, pitch: float,
+                     pivot: tuple[float, float, float]) -> np.ndarray:  # fmt: skip
+        """Where the rays that the mount maps to the floor points (N, 2) meet the floor when the base is rolled and
+        pitched by small angles (rad, REP-103: right-handed about x and y, pitch nose down) about `pivot`, a point
+        of the base frame (x, y, z m): first order in the angles, exact in the perspective of each ray."""
+        m = self.mount
+        cx, cy, cz = m.x_m, m.y_m, m.height_m
+        ax, ay, az = cx - pivot[0], cy - pivot[1], cz - pivot[2]
+        # The camera's centre moves by ω × (centre − pivot), ω = (roll, pitch, 0); each ray r turns by ω × r.
+        c1x, c1y, c1z = cx + pitch * az, cy - roll * az, cz + roll * ay - pitch * ax
+        rx, ry = floor[:, 0] - cx, floor[:, 1] - cy
+        rz = -cz
+        r1x, r1y, r1z = rx + pitch * rz, ry - roll * rz, rz + roll * ry - pitch * rx
+        s = c1z / -r1z
+        return np.column_stack([c1x + s * r1x, c1y + s * r1y])
+
+    def scale_per_pitch(self, pivot: tuple[float, float, float]) -> float:
+        """How much the floor's scale along x at the image centre changes per radian of the base's pitch about
+        `pivot` (a share per rad, magnitude; 0 where the centre does not see the floor)."""
+        centre = self.pixel_to_floor(np.array([[self.intrinsics.cx, self.intrinsics.cy]]))
+        if not np.isfinite(centre).all():
+            return 0.0
+        pts, d = np.vstack([centre, centre + (0.01, 0.0)]), 1e-3
+        a, b = self.tilted_floor(pts, 0.0, d, pivot), self.tilted_floor(pts, 0.0, -d, pivot)
+        return abs(float(np.linalg.norm(a[1] - a[0]) - np.linalg.norm(b[1] - b[0]))) / (2 * d * 0.01)
+
     def metres_per_pixel(self, pixel: tuple[float, float] | None = None) -> float:
         """Floor distance covered by one pixel step at a pixel (default: the principal point)."""
         i = self.intrinsics

@@ -14,7 +14,9 @@ on every weak frame. Here the fit is the *input* that carries the pose, as the I
   composed along the chain.
 - **Wheel**: measures λ (robotd/estimator/scale.py) and is checked against the floor for slip (Slip): over a short
   window the two distances must agree, or the pose is flagged `slip` and the stretch is kept out of λ. Through a
-  dropout it carries the distance.
+  dropout it carries the distance. While the IMU sees the chassis pitch (speeding up, braking) the flow's scale
+  follows the pitch, and the wheel's distance since the keyframe weighs in by the two variances (_with_wheel);
+  at a steady speed, or on a chassis that does not pitch, it weighs next to nothing.
 - **Gyro**: a calibrated gyro is five to ten times surer of a keyframe's turn than the fit, so it carries the
   heading from renewal to renewal, and the flow's chain heading (the fits' turns summed) measures where it has
   got to: a Kalman filter on the heading, the gyro's bias and scale error, and the chain's random walk and view
@@ -364,6 +366,9 @@ class Fusion:
         # lever arm's swing in a turn. (0, 0): λ scales the base's motion, as before this was known.
         self.lever_m = (float(lever_m[0]), float(lever_m[1]))
         self.count_m = count_m
+        # The flow's scale change per radian of the chassis' pitch (Odometry sets it from the camera; 0: the wheel
+        # never carries the distance where the floor is seen).
+        self.pitch_scale = 0.0
         self.gyro = GyroCalibration(self.p) if gyro else None
         self.slip = Slip(self.p)
         self.kf = (0.0, 0.0, 0.0)  # the pose of the flow's current keyframe
@@ -387,9 +392,11 @@ class Fusion:
         self._dropout_s = 0.0  # seconds carried by the gyro in this dropout
 
     # -- the floor seen: the chain -----------------------------------------------------------------------------
-    def floor_seen(self, rel: tuple[float, float, float], rel_cov: np.ndarray, keyframe: bool,
-                   lam: float) -> float:  # fmt: skip
-        """Chains a fit; returns the change of heading since the last frame."""
+    def floor_seen(self, rel: tuple[float, float, float], rel_cov: np.ndarray, keyframe: bool, lam: float,
+                   wheel_m: float | None = None, pitch: float | None = None) -> float:  # fmt: skip
+        """Chains a fit; returns the change of heading since the last frame. wheel_m: the wheel's distance since
+        the keyframe (None: no wheel, or one that slips); pitch: the chassis' pitch as the IMU sees it (rad, about
+        its slow mean; None: no IMU)."""
         p = self.p
         travel = math.hypot(rel[0], rel[1])
         self._kf_frames += 1
@@ -420,6 +427,8 @@ class Fusion:
             mx, my = self.lever_m
             k = lam - 1.0
             scaled = (scaled[0] + k * ((c - 1.0) * mx - s * my), scaled[1] + k * (s * mx + (c - 1.0) * my), rel[2])
+        if wheel_m is not None and pitch is not None and self.pitch_scale > 0.0 and p.wheel_under_pitch:
+            scaled, rel_cov = self._with_wheel(scaled, rel_cov, lam, wheel_m, pitch)
         before = self.pose
         self.pose = compose(self.kf, scaled)
         self.pose_cov = _chain_cov(self.kf, self.kf_cov, scaled, rel_cov, lam, xy, yaw)
@@ -441,6 +450,35 @@ class Fusion:
         self._dropout_frames = 0
         self._seen_run += 1
         return wrap_angle(self.pose[2] - before[2])
+
+    def _with_wheel(self, scaled: tuple[float, float, float], rel_cov: np.ndarray, lam: float, wheel_m: float,
+                    pitch: float) -> tuple[tuple[float, float, float], np.ndarray]:  # fmt: skip
+        """The distance since the keyframe: the flow's and the wheel's, each weighted by its variance; with the
+        fit's covariance (a new array) holding the blend's variance along the way.
+
+        The flow's scale follows the camera's pitch: a chassis that pitches back as it speeds up and forward as it
+        brakes moves the floor it sees nearer or further, by pitch_scale × the pitch (about 1.2 for the default
+        camera: 4 % at 2°), and the chain keeps what the keyframes measured meanwhile. The IMU sees the pitch; at a
+        steady speed, or on a chassis that does not pitch, the wheel's counts weigh nothing against the flow."""
+        x, y, th = scaled
+        # The signed distance along the chord (a car-like base moves along its heading: the chord runs at half the
+        # turn), which the wheel's signed distance measures; the flow's direction of travel is kept.
+        ux, uy = math.cos(0.5 * th), math.sin(0.5 * th)
+        along = x * ux + y * uy
+        if abs(along) < 1e-9:
+            return scaled, rel_cov
+        fit_var = lam * lam * (ux * ux * rel_cov[0, 0] + 2 * ux * uy * rel_cov[0, 1] + uy * uy * rel_cov[1, 1])
+        flow_var = fit_var + (self.pitch_scale * pitch * along) ** 2
+        wheel_var = (self.p.wheel_scale_sigma * wheel_m) ** 2 + self.count_m * self.count_m / 6.0
+        k = (flow_var * wheel_m + wheel_var * along) / (flow_var + wheel_var) / along
+        # The fit's variance along the way becomes the blend's (in the fit's units: the chain multiplies by λ²).
+        extra = (flow_var * wheel_var / (flow_var + wheel_var) - fit_var) / (lam * lam)
+        cov = rel_cov.copy()
+        cov[0, 0] += extra * ux * ux
+        cov[0, 1] += extra * ux * uy
+        cov[1, 0] += extra * ux * uy
+        cov[1, 1] += extra * uy * uy
+        return (k * x, k * y, th), cov
 
     def trusts(self, valid: bool, quality: float) -> bool:
         """Whether this frame's fit is chained: always, except just after a real dropout, until the floor has

@@ -26,6 +26,13 @@ GYRO_GAP_NS = 100_000_000  # IMU samples further apart than this are a gap, not 
 STILL_NS = 150_000_000  # no count for this long (and no speed): standing still
 TILT_MEAN_S = 2.5  # the roll and pitch rates' slow mean (their bias and a slope's slow change) over this long…
 TILT_MS_S = 0.5  # …and how much they move about it, over this long
+# The chassis' pitch about its slow mean, from the pitch rate integrated with this leak: a pitch held longer than
+# this (a slope) is the floor's, which the camera sees tilted with it; one that comes and goes with speeding up
+# and braking is the suspension's, which moves the floor the camera sees.
+PITCH_HP_S = 1.0
+# …and averaged over this long: a bounce (2 Hz or so) scales the flow up and down by turns, which the chain averages
+# out; a pitch held for as long as the chassis speeds up or brakes it keeps.
+PITCH_LP_S = 0.25
 
 
 @dataclass(frozen=True)
@@ -90,6 +97,12 @@ class Odometry:
         lever = (self.camera.mount.x_m, self.camera.mount.y_m)
         self._fusion = Fusion(self._fusion_params, self.wheel.metres_per_count, gyro=self._yaw_axis is not None,
                               lever_m=lever)  # fmt: skip
+        # The flow's scale follows the chassis' pitch; it pitches about a point above the rear axle at about the
+        # camera's height (fusion.py, _with_wheel).
+        self._fusion.pitch_scale = self.camera.scale_per_pitch((0.0, 0.0, self.camera.mount.height_m))
+        self._pitch = 0.0  # the chassis' pitch about its slow mean, rad (PITCH_HP_S)
+        self._pitch_held = 0.0  # _pitch averaged over PITCH_LP_S
+        self._wheel_kf: float | None = None  # the wheel's distance at the flow's keyframe
         self._odometer = WheelOdometer(self.wheel)
         self._pending: deque[tuple[int, int]] = deque()
         self._wheel_track: deque[tuple[int, float]] = deque()  # (t_ns, distance) over WHEEL_SPEED_WINDOW_S
@@ -152,7 +165,12 @@ class Odometry:
             fu.gyro_interrupted()
         trusted = f.rel_cov is not None and fu.trusts(f.valid, f.quality)
         if trusted:
-            chain_turn = fu.floor_seen(f.rel, f.rel_cov, f.keyframe, self._lam)
+            wheel_m = pitch = None
+            if self._tilt_rows is not None and gyro_turn is not None:
+                pitch = self._pitch_held
+                if self._wheel_kf is not None and self._wheel_now is not None and not fu.slip.slipping:
+                    wheel_m = self._wheel_now - self._wheel_kf
+            chain_turn = fu.floor_seen(f.rel, f.rel_cov, f.keyframe, self._lam, wheel_m, pitch)
             fu.yaw_rate = f.velocity[2]
             vx = f.velocity[0] * self._lam
             step = 0.0
@@ -169,6 +187,8 @@ class Odometry:
             fu.floor_lost(ds, dt, gyro_turn, still, f.keyframe)
             vx = self._wheel_speed
             self._last_rel = (0.0, 0.0, 0.0) if f.keyframe else None
+        if f.keyframe:
+            self._wheel_kf = self._wheel_now
         wheel_ok = self._wheel_now is not None
         slipping = self._check_slip(t_ns, trusted)
         self._learn_scale(t_ns, trusted, slipping)
@@ -233,6 +253,8 @@ class Odometry:
         m[0] += u * (wx - m[0])
         m[1] += u * (wy - m[1])
         self._tilt_ms += min(1.0, h / TILT_MS_S) * ((wx - m[0]) ** 2 + (wy - m[1]) ** 2 - self._tilt_ms)
+        self._pitch += (wy - m[1]) * h - self._pitch * min(1.0, h / PITCH_HP_S)
+        self._pitch_held += min(1.0, h / PITCH_LP_S) * (self._pitch - self._pitch_held)
 
     def _advance_wheel(self, t_ns: int) -> float:
         """Feeds the samples old enough to be certain to have arrived; the wheel's distance since the last frame."""

@@ -78,6 +78,9 @@ class FusionParams(_Params):
     # The chassis pitches with acceleration and shifts the floor the camera sees by about its height × the pitch
     # (1° per m/s² and a few tenths of bounce on a small robot's tyres): what the wheel's scale check allows for.
     pitch_per_accel_rad: float = Field(0.0175, ge=0, description="rad per m/s² of forward acceleration")
+    # While the IMU sees the chassis pitch (speeding up, braking), the flow's scale follows the pitch and the wheel
+    # carries the distance in proportion (robotd/estimator/fusion.py, _with_wheel). False: the flow's distance only.
+    wheel_under_pitch: bool = Field(True, description="the wheel's distance weighs in while the chassis pitches")
     pitch_sigma_rad: float = Field(0.005, ge=0, description="rad: bounce and an uneven floor")
     # After a dropout longer than a few frames the floor's fits are chained again only after this many in a row
     # of at least this quality: the first fits of a returning floor crowd into its textured edge.
