@@ -299,10 +299,10 @@ def test_a_gyro_that_goes_quiet_is_no_gyro():
     assert abs(end.yaw_rad - t[2]) < math.radians(1.0)  # the held κ = 1 turn, not a frozen heading
 
 
-def pitching_drive(pitch_rad=0.035, lean=1.2):
+def pitching_drive(pitch_rad=0.035, lean=1.2, shift_m=0.0):
     """A straight run at 0.5 m/s whose chassis pitches by pitch_rad from 1.1 s to 1.9 s (as it would speeding up),
-    while the flow reads its distance short by lean × the pitch, as a pitched camera does (fusion.py, _with_wheel).
-    Returns (flow, distance, pitch_rate)."""
+    while the flow reads its distance short by lean × the pitch, as a pitched camera does (fusion.py, _with_wheel),
+    and sees its view shifted by shift_m per radian of the pitch. Returns (flow, distance, pitch_rate)."""
     v = 0.5
 
     def pitch(t):
@@ -316,7 +316,7 @@ def pitching_drive(pitch_rad=0.035, lean=1.2):
     seen = np.concatenate([[0.0], np.cumsum(np.diff(s) * (1.0 - lean * np.array([pitch(t) for t in ts[1:]])))])
 
     def truth(t):
-        return (float(np.interp(t, ts, seen)), 0.0, 0.0)
+        return (float(np.interp(t, ts, seen)) - shift_m * pitch(t), 0.0, 0.0)
 
     return ScriptedFlow(truth), (lambda t: float(np.interp(t, ts, s))), pitch_rate
 
@@ -344,3 +344,17 @@ def test_without_a_pitch_the_wheel_moves_the_distance_by_next_to_nothing():
         runs.append(drive(flow, distance, 3.0, fusion_params=FusionParams(wheel_under_pitch=carry))[1])
     # The fits' own variance against the wheel's counts: a weight of 3 % here (real fits are surer: 0.1 %).
     assert max(abs(a.x_m - b.x_m) for a, b in zip(*runs, strict=True)) < 5e-4
+
+
+def test_a_chassis_that_pitches_hard_is_no_slip():
+    # A hard pitch (3°) shifts the 15° camera's view by 12 mm within 50 ms: against the wheel over the slip window
+    # that is more than the tolerance (4 mm + 10 %), unless the IMU says the chassis pitched.
+    cam = camera(math.radians(15))
+    shift = cam.view_shift_per_pitch((0.0, 0.0, 0.2))
+    assert shift == pytest.approx(0.25, abs=0.02)
+    events = {}
+    for imu in (True, False):
+        flow, distance, pitch_rate = pitching_drive(pitch_rad=0.05, shift_m=shift)
+        odo, _ = drive(flow, distance, 3.0, pitch_rate=pitch_rate, cam=cam, imu=imu)
+        events[imu] = odo.slip_events
+    assert events == {True: 0, False: 1}

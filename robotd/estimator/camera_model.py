@@ -187,6 +187,16 @@ class CameraModel:
         a, b = self.tilted_floor(pts, 0.0, d, pivot), self.tilted_floor(pts, 0.0, -d, pivot)
         return abs(float(np.linalg.norm(a[1] - a[0]) - np.linalg.norm(b[1] - b[0]))) / (2 * d * 0.01)
 
+    def view_shift_per_pitch(self, pivot: tuple[float, float, float]) -> float:
+        """How far the floor point seen at the image centre moves per radian of the base's pitch about `pivot`
+        (m/rad, magnitude; 0 where the centre does not see the floor)."""
+        centre = self.pixel_to_floor(np.array([[self.intrinsics.cx, self.intrinsics.cy]]))
+        if not np.isfinite(centre).all():
+            return 0.0
+        d = 1e-3
+        a, b = self.tilted_floor(centre, 0.0, d, pivot), self.tilted_floor(centre, 0.0, -d, pivot)
+        return float(np.linalg.norm(a[0] - b[0])) / (2 * d)
+
     def metres_per_pixel(self, pixel: tuple[float, float] | None = None) -> float:
         """Floor distance covered by one pixel step at a pixel (default: the principal point)."""
         i = self.intrinsics

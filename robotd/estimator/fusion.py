@@ -303,23 +303,32 @@ class Slip:
         self.p = p
         self.slipping = False
         self.events = 0
-        self._window: deque[tuple[float, float, float]] = deque()
+        # The floor's distance moves with the chassis' pitch: its view by view_shift_m per radian of pitch change,
+        # its scale by scale_per_rad per radian (Odometry sets both from the camera; 0: not allowed for).
+        self.view_shift_m = 0.0
+        self.scale_per_rad = 0.0
+        self._window: deque[tuple[float, float, float, float]] = deque()
         self._last_t = -1e18
 
-    def check(self, t_s: float, wheel_m: float, floor_m: float | None) -> bool:
-        """Compares the wheel's distance now with the floor's (None: no floor to compare: cleared); True if slipping."""
+    def check(self, t_s: float, wheel_m: float, floor_m: float | None, pitch: float = 0.0) -> bool:
+        """Compares the wheel's distance now with the floor's (None: no floor to compare: cleared); True if slipping.
+        pitch: the chassis' pitch now as the IMU sees it (rad; 0 without one)."""
         p = self.p
         if floor_m is None:
             self._window.clear()
             return self.slipping
         w = self._window
-        w.append((t_s, wheel_m, floor_m))
+        w.append((t_s, wheel_m, floor_m, pitch))
         while w[0][0] < t_s - p.slip_window_s:
             w.popleft()
-        t0, w0, f0 = w[0]
+        t0, w0, f0, pitch0 = w[0]
         if t_s - t0 >= 0.5 * p.slip_window_s:
             dw, df = wheel_m - w0, floor_m - f0
-            if abs(dw - df) > p.slip_tol_m + p.slip_tol_frac * abs(df):
+            # A pitch that changes over the window shifts the floor's view; one that is held scales its distance
+            # (speeding up and braking): neither is the wheel's doing.
+            held = max(abs(pitch), abs(pitch0))
+            pitched = self.view_shift_m * abs(pitch - pitch0) + self.scale_per_rad * held * abs(df)
+            if abs(dw - df) > p.slip_tol_m + p.slip_tol_frac * abs(df) + pitched:
                 if not self.slipping:
                     self.events += 1
                 self.slipping = True

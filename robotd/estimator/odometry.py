@@ -99,7 +99,9 @@ class Odometry:
                               lever_m=lever)  # fmt: skip
         # The flow's scale follows the chassis' pitch; it pitches about a point above the rear axle at about the
         # camera's height (fusion.py, _with_wheel).
-        self._fusion.pitch_scale = self.camera.scale_per_pitch((0.0, 0.0, self.camera.mount.height_m))
+        pivot = (0.0, 0.0, self.camera.mount.height_m)
+        self._fusion.pitch_scale = self._fusion.slip.scale_per_rad = self.camera.scale_per_pitch(pivot)
+        self._fusion.slip.view_shift_m = self.camera.view_shift_per_pitch(pivot)
         self._pitch = 0.0  # the chassis' pitch about its slow mean, rad (PITCH_HP_S)
         self._pitch_held = 0.0  # _pitch averaged over PITCH_LP_S
         self._wheel_kf: float | None = None  # the wheel's distance at the flow's keyframe
@@ -305,7 +307,7 @@ class Odometry:
         t, wheel = self._scale_wheel
         at = hist.at(t)
         floor = None if at is None else at[0]
-        return slip.check(t * 1e-9, wheel, floor)
+        return slip.check(t * 1e-9, wheel, floor, self._pitch if self._tilt_rows is not None else 0.0)
 
     def _wheel_still(self, t_ns: int) -> bool:
         """No count for a while: the robot stands (an automobile-type chassis then cannot turn)."""
