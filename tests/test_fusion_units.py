@@ -358,3 +358,52 @@ def test_a_chassis_that_pitches_hard_is_no_slip():
         odo, _ = drive(flow, distance, 3.0, pitch_rate=pitch_rate, cam=cam, imu=imu)
         events[imu] = odo.slip_events
     assert events == {True: 0, False: 1}
+
+
+def test_an_encoder_wheel_off_the_centre_line_is_not_taken_for_the_base_in_a_turn():
+    # A rear wheel 7 cm left of the centre line rolls 7 % short on a 1 m radius left turn. While the chassis pitches
+    # the wheel weighs in, but only as far as its unknown offset (a prior of ±5 cm until turns of both signs teach
+    # it) lets it: the naive blend was 17 mm off here.
+    cam = camera(math.radians(15))
+    _, _, pitch_rate = pitching_drive(pitch_rad=0.035)
+    truth, distance, yaw_rate = arc(v=0.5, kappa=1.0)
+    _, poses = drive(ScriptedFlow(truth), lambda t: distance(t) * (1.0 - 1.0 * 0.07), 3.0, pitch_rate=pitch_rate,
+                     cam=cam, yaw_rate=yaw_rate)  # fmt: skip
+    worst = max(math.hypot(p.x_m - truth(i / FPS)[0], p.y_m - truth(i / FPS)[1]) for i, p in enumerate(poses))
+    pitched_m = 0.5 * 0.9  # the pitch's stretch: 0.9 s at 0.5 m/s
+    assert worst < 0.4 * 0.07 * pitched_m  # measured: 5.4 mm
+
+
+def test_a_wheel_that_spins_while_the_robot_stands_and_pitches_moves_nothing_sideways():
+    cam = camera(math.radians(15))
+    _, _, pitch_rate = pitching_drive(pitch_rad=0.035)
+    odo, poses = drive(ScriptedFlow(lambda t: (0.0, 0.0, 0.0)), lambda t: 0.5 * min(max(t - 1.0, 0.0), 1.0), 3.0,
+                       pitch_rate=pitch_rate, cam=cam)  # fmt: skip
+    assert odo.slip_events == 1
+    assert max(abs(p.y_m) for p in poses) == 0.0
+    assert max(abs(p.x_m) for p in poses) < 0.001  # measured: 0.23 mm, before Slip saw the spin
+
+
+def test_the_blend_keeps_the_fit_s_covariance_a_covariance():
+    from robotd.estimator.fusion import Fusion, WheelSinceKeyframe
+
+    fu = Fusion(FusionParams())
+    fu.pitch_scale = 1.2
+    # A weak fit: 1 mm along, its heading 0.9 correlated with it (the case that went negative before)
+    sx, syaw = 1e-3, 2e-3
+    cov = np.array([[sx * sx, 0.0, 0.9 * sx * syaw], [0.0, 1e-8, 0.0], [0.9 * sx * syaw, 0.0, syaw * syaw]])
+    for pitch in (0.0, 0.01, 0.05):
+        for lam in (1.0, 1.03):
+            moved, out = fu._with_wheel((0.018, 0.0005, 0.01), cov, lam, WheelSinceKeyframe(0.0195, 0.0, 0.05), pitch)
+            assert np.linalg.eigvalsh(out).min() > -1e-18
+            assert np.allclose(out, out.T)
+            assert 0.018 <= moved[0] <= 0.0195  # between the flow's distance (λ applied) and the wheel's
+    assert np.allclose(cov[0], [sx * sx, 0.0, 0.9 * sx * syaw])  # the fit's own array is left alone
+
+
+def test_an_encoder_wheel_off_the_centre_line_is_no_slip_on_a_tight_turn():
+    # On a 0.4 m circle a wheel 7 cm inside rolls 17.5 % short of the base: more than Slip's 4 mm + 10 % over its
+    # window at 0.5 m/s, unless the wheel's offset (and how little the circle can teach of it) is allowed for.
+    truth, distance, _ = arc(v=0.5, kappa=2.5)
+    odo, _ = drive(ScriptedFlow(truth), lambda t: distance(t) * (1.0 - 2.5 * 0.07), 3.0, imu=False)
+    assert odo.slip_events == 0

@@ -35,6 +35,7 @@ from __future__ import annotations
 
 import math
 from collections import deque
+from typing import NamedTuple
 
 import numpy as np
 
@@ -307,28 +308,35 @@ class Slip:
         # its scale by scale_per_rad per radian (Odometry sets both from the camera; 0: not allowed for).
         self.view_shift_m = 0.0
         self.scale_per_rad = 0.0
-        self._window: deque[tuple[float, float, float, float]] = deque()
+        # The encoder's wheel rolls y·Δθ less than the base over a turn Δθ, y its offset left of the centre line
+        # (Odometry sets it, and its uncertainty, from the scale's fit as it learns them).
+        self.wheel_offset_m = 0.0
+        self.wheel_offset_sigma_m = 0.0
+        self._window: deque[tuple[float, float, float, float, float]] = deque()
         self._last_t = -1e18
 
-    def check(self, t_s: float, wheel_m: float, floor_m: float | None, pitch: float = 0.0) -> bool:
+    def check(self, t_s: float, wheel_m: float, floor_m: float | None, pitch: float = 0.0,
+              heading: float = 0.0) -> bool:  # fmt: skip
         """Compares the wheel's distance now with the floor's (None: no floor to compare: cleared); True if slipping.
-        pitch: the chassis' pitch now as the IMU sees it (rad; 0 without one)."""
+        pitch: the chassis' pitch now as the IMU sees it (rad; 0 without one); heading: the path's, unwrapped."""
         p = self.p
         if floor_m is None:
             self._window.clear()
             return self.slipping
         w = self._window
-        w.append((t_s, wheel_m, floor_m, pitch))
+        w.append((t_s, wheel_m, floor_m, pitch, heading))
         while w[0][0] < t_s - p.slip_window_s:
             w.popleft()
-        t0, w0, f0, pitch0 = w[0]
+        t0, w0, f0, pitch0, heading0 = w[0]
         if t_s - t0 >= 0.5 * p.slip_window_s:
-            dw, df = wheel_m - w0, floor_m - f0
+            turn = heading - heading0
+            dw, df = wheel_m - w0, floor_m - f0 - self.wheel_offset_m * turn
             # A pitch that changes over the window shifts the floor's view; one that is held scales its distance
-            # (speeding up and braking): neither is the wheel's doing.
+            # (speeding up and braking): neither is the wheel's doing. Nor is the wheel's offset's uncertainty.
             held = max(abs(pitch), abs(pitch0))
             pitched = self.view_shift_m * abs(pitch - pitch0) + self.scale_per_rad * held * abs(df)
-            if abs(dw - df) > p.slip_tol_m + p.slip_tol_frac * abs(df) + pitched:
+            offset = 2.0 * self.wheel_offset_sigma_m * abs(turn)
+            if abs(dw - df) > p.slip_tol_m + p.slip_tol_frac * abs(df) + pitched + offset:
                 if not self.slipping:
                     self.events += 1
                 self.slipping = True
@@ -363,6 +371,15 @@ def _chain_cov(kf, kf_cov, rel, rel_cov, lam, xy, yaw) -> np.ndarray:
     t02, t12 = c * r02 - s * r12, s * r02 + c * r12
     return np.array([[q00 + t00, q01 + t01, q02 + t02], [q01 + t01, q11 + t11, q12 + t12],
                      [q02 + t02, q12 + t12, p22 + r22]])  # fmt: skip
+
+
+class WheelSinceKeyframe(NamedTuple):
+    """The encoder's wheel over the flow's keyframe so far: its distance (m, signed), and where it rolls, left of
+    the centre line (the scale's fit: robotd/estimator/scale.py)."""
+
+    distance_m: float
+    offset_m: float
+    offset_sigma_m: float
 
 
 class Fusion:
@@ -402,10 +419,10 @@ class Fusion:
 
     # -- the floor seen: the chain -----------------------------------------------------------------------------
     def floor_seen(self, rel: tuple[float, float, float], rel_cov: np.ndarray, keyframe: bool, lam: float,
-                   wheel_m: float | None = None, pitch: float | None = None) -> float:  # fmt: skip
-        """Chains a fit; returns the change of heading since the last frame. wheel_m: the wheel's distance since
-        the keyframe (None: no wheel, or one that slips); pitch: the chassis' pitch as the IMU sees it (rad, about
-        its slow mean; None: no IMU)."""
+                   wheel: WheelSinceKeyframe | None = None, pitch: float | None = None) -> float:  # fmt: skip
+        """Chains a fit; returns the change of heading since the last frame. wheel: the wheel since the keyframe
+        (None: no wheel, one that slips or slipped since, or none read yet at the keyframe); pitch: the chassis'
+        pitch as the IMU sees it (rad, about its slow mean; None: no IMU, or its readings stopped)."""
         p = self.p
         travel = math.hypot(rel[0], rel[1])
         self._kf_frames += 1
@@ -436,8 +453,8 @@ class Fusion:
             mx, my = self.lever_m
             k = lam - 1.0
             scaled = (scaled[0] + k * ((c - 1.0) * mx - s * my), scaled[1] + k * (s * mx + (c - 1.0) * my), rel[2])
-        if wheel_m is not None and pitch is not None and self.pitch_scale > 0.0 and p.wheel_under_pitch:
-            scaled, rel_cov = self._with_wheel(scaled, rel_cov, lam, wheel_m, pitch)
+        if wheel is not None and pitch is not None and self.pitch_scale > 0.0 and p.wheel_under_pitch:
+            scaled, rel_cov = self._with_wheel(scaled, rel_cov, lam, wheel, pitch)
         before = self.pose
         self.pose = compose(self.kf, scaled)
         self.pose_cov = _chain_cov(self.kf, self.kf_cov, scaled, rel_cov, lam, xy, yaw)
@@ -460,34 +477,54 @@ class Fusion:
         self._seen_run += 1
         return wrap_angle(self.pose[2] - before[2])
 
-    def _with_wheel(self, scaled: tuple[float, float, float], rel_cov: np.ndarray, lam: float, wheel_m: float,
-                    pitch: float) -> tuple[tuple[float, float, float], np.ndarray]:  # fmt: skip
+    def _with_wheel(
+        self,
+        scaled: tuple[float, float, float],
+        rel_cov: np.ndarray,
+        lam: float,
+        wheel: WheelSinceKeyframe,
+        pitch: float,
+    ) -> tuple[tuple[float, float, float], np.ndarray]:
         """The distance since the keyframe: the flow's and the wheel's, each weighted by its variance; with the
-        fit's covariance (a new array) holding the blend's variance along the way.
+        fit's covariance (a new array) carried through the blend.
 
         The flow's scale follows the camera's pitch: a chassis that pitches back as it speeds up and forward as it
         brakes moves the floor it sees nearer or further, by pitch_scale × the pitch (about 1.2 for the default
         camera: 4 % at 2°), and the chain keeps what the keyframes measured meanwhile. The IMU sees the pitch; at a
-        steady speed, or on a chassis that does not pitch, the wheel's counts weigh nothing against the flow."""
+        steady speed, or on a chassis that does not pitch, the wheel weighs as much as a strong fit's own variance
+        against its counts: next to nothing (more against a weak fit, whose covariance is inflated)."""
         x, y, th = scaled
         # The signed distance along the chord (a car-like base moves along its heading: the chord runs at half the
-        # turn), which the wheel's signed distance measures; the flow's direction of travel is kept.
+        # turn), which the wheel's signed distance measures; only that component moves.
         ux, uy = math.cos(0.5 * th), math.sin(0.5 * th)
         along = x * ux + y * uy
-        if abs(along) < 1e-9:
-            return scaled, rel_cov
-        fit_var = lam * lam * (ux * ux * rel_cov[0, 0] + 2 * ux * uy * rel_cov[0, 1] + uy * uy * rel_cov[1, 1])
-        flow_var = fit_var + (self.pitch_scale * pitch * along) ** 2
-        wheel_var = (self.p.wheel_scale_sigma * wheel_m) ** 2 + self.count_m * self.count_m / 6.0
-        k = (flow_var * wheel_m + wheel_var * along) / (flow_var + wheel_var) / along
-        # The fit's variance along the way becomes the blend's (in the fit's units: the chain multiplies by λ²).
-        extra = (flow_var * wheel_var / (flow_var + wheel_var) - fit_var) / (lam * lam)
-        cov = rel_cov.copy()
-        cov[0, 0] += extra * ux * ux
-        cov[0, 1] += extra * ux * uy
-        cov[1, 0] += extra * ux * uy
-        cov[1, 1] += extra * uy * uy
-        return (k * x, k * y, th), cov
+        # The covariance of `scaled` (the fit's, its translation times λ)…
+        s = rel_cov.copy()
+        s[:2, :] *= lam
+        s[:, :2] *= lam
+        fit_var = ux * ux * s[0, 0] + 2 * ux * uy * s[0, 1] + uy * uy * s[1, 1]
+        pitch_var = (self.pitch_scale * pitch * along) ** 2
+        # The encoder's wheel rolls (1 − κ·y) times the base's distance on a turn of curvature κ, y its offset from
+        # the centre line (as the scale's fit has learnt it, with its uncertainty).
+        kappa = th / along if abs(along) > 1e-6 else 0.0
+        base_m = wheel.distance_m / max(0.5, 1.0 - kappa * wheel.offset_m)
+        wheel_var = ((self.p.wheel_scale_sigma**2 + (kappa * wheel.offset_sigma_m) ** 2) * base_m * base_m
+                     + self.count_m * self.count_m / 6.0)  # fmt: skip
+        g = wheel_var / (fit_var + pitch_var + wheel_var)  # the flow's share
+        d = (1.0 - g) * (base_m - along)
+        # …through the blend: along ← g·along + (1 − g)·wheel, J = I − (1 − g)·uuᵀ on x, y; the pitch's and the
+        # wheel's own variances enter by their shares. Positive semi-definite by construction.
+        j = np.eye(3)
+        j[:2, :2] -= (1.0 - g) * np.array([[ux * ux, ux * uy], [ux * uy, uy * uy]])
+        s = j @ s @ j.T
+        q = g * g * pitch_var + (1.0 - g) ** 2 * wheel_var
+        s[0, 0] += q * ux * ux
+        s[0, 1] += q * ux * uy
+        s[1, 0] += q * ux * uy
+        s[1, 1] += q * uy * uy
+        s[:2, :] /= lam
+        s[:, :2] /= lam
+        return (x + d * ux, y + d * uy, th), s
 
     def trusts(self, valid: bool, quality: float) -> bool:
         """Whether this frame's fit is chained: always, except just after a real dropout, until the floor has

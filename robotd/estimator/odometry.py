@@ -16,7 +16,7 @@ import numpy as np
 
 from robotd.estimator.camera_model import CameraModel
 from robotd.estimator.flow import FlowEstimator, FlowStep, KeyframeParams, make_estimator
-from robotd.estimator.fusion import LAG_S, Fusion, FusionParams
+from robotd.estimator.fusion import LAG_S, Fusion, FusionParams, WheelSinceKeyframe
 from robotd.estimator.imu import ImuSample
 from robotd.estimator.scale import FloorTrack, ScaleEstimator
 from robotd.estimator.wheel import ROBOT_WHEEL, WheelEncoder, WheelOdometer
@@ -167,12 +167,16 @@ class Odometry:
             fu.gyro_interrupted()
         trusted = f.rel_cov is not None and fu.trusts(f.valid, f.quality)
         if trusted:
-            wheel_m = pitch = None
+            wheel = pitch = None
+            if fu.slip.slipping:
+                self._wheel_kf = None  # what it spun stays out until the next keyframe
             if self._tilt_rows is not None and gyro_turn is not None:
                 pitch = self._pitch_held
-                if self._wheel_kf is not None and self._wheel_now is not None and not fu.slip.slipping:
-                    wheel_m = self._wheel_now - self._wheel_kf
-            chain_turn = fu.floor_seen(f.rel, f.rel_cov, f.keyframe, self._lam, wheel_m, pitch)
+                if self._wheel_kf is not None and self._wheel_now is not None:
+                    sc = self._scale
+                    wheel = WheelSinceKeyframe(self._wheel_now - self._wheel_kf, sc.wheel_offset_m,
+                                               sc.wheel_offset_sigma_m)  # fmt: skip
+            chain_turn = fu.floor_seen(f.rel, f.rel_cov, f.keyframe, self._lam, wheel, pitch)
             fu.yaw_rate = f.velocity[2]
             vx = f.velocity[0] * self._lam
             step = 0.0
@@ -189,7 +193,10 @@ class Odometry:
             fu.floor_lost(ds, dt, gyro_turn, still, f.keyframe)
             vx = self._wheel_speed
             self._last_rel = (0.0, 0.0, 0.0) if f.keyframe else None
-        if f.keyframe:
+        if f.keyframe and not fu.slip.slipping:
+            self._wheel_kf = self._wheel_now
+        elif self._wheel_kf is None and self._wheel_now is not None and still and not self._wheel_track_moved():
+            # The start: the wheel's first readings come LAG_S after the first keyframe, which it has not left.
             self._wheel_kf = self._wheel_now
         wheel_ok = self._wheel_now is not None
         slipping = self._check_slip(t_ns, trusted)
@@ -298,16 +305,21 @@ class Odometry:
         old or more: compared with the frame's, an acceleration would look like a slip)."""
         hist = self._floor_track
         if trusted:
-            hist.add(t_ns, self._floor_scaled)
+            hist.add(t_ns, self._floor_scaled, self._heading)
         else:
             hist.clear()
         slip = self._fusion.slip
         if self._scale_wheel is None:
             return slip.slipping
+        slip.wheel_offset_m, slip.wheel_offset_sigma_m = self._scale.wheel_offset_m, self._scale.wheel_offset_sigma_m
         t, wheel = self._scale_wheel
         at = hist.at(t)
-        floor = None if at is None else at[0]
-        return slip.check(t * 1e-9, wheel, floor, self._pitch if self._tilt_rows is not None else 0.0)
+        floor, heading = (None, 0.0) if at is None else at
+        return slip.check(t * 1e-9, wheel, floor, self._pitch if self._tilt_rows is not None else 0.0, heading)
+
+    def _wheel_track_moved(self) -> bool:
+        """Whether the wheel's count has changed since its first reading."""
+        return self._wheel_moved_t is not None
 
     def _wheel_still(self, t_ns: int) -> bool:
         """No count for a while: the robot stands (an automobile-type chassis then cannot turn)."""

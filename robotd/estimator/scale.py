@@ -133,6 +133,7 @@ class ScaleEstimator:
         # window that holds its start was closed. And until the CURVATURE_SIDE windows after them have closed.
         self._pending: deque[_Window] = deque()
         self._fit_var = math.inf
+        self._offset_var = WHEEL_Y_M**2  # of b = −λ·y: its prior until turns teach it
         self._fresh_stretch = True
 
     @property
@@ -144,6 +145,11 @@ class ScaleEstimator:
     def wheel_offset_m(self) -> float:
         """y: how far left of the centre line the encoder's wheel rolls, as learnt (0.0 before any turn)."""
         return -self._fit[1] / self._fit[0]
+
+    @property
+    def wheel_offset_sigma_m(self) -> float:
+        """Standard error of `wheel_offset_m` (its prior, WHEEL_Y_M, before turns of both signs have taught it)."""
+        return math.sqrt(self._offset_var) / abs(self._fit[0])
 
     @property
     def sigma(self) -> float:
@@ -261,6 +267,7 @@ class ScaleEstimator:
                + b * b * self._kk)  # fmt: skip
         noise = (max(ssr, 0.0) + NOISE_PRIOR_WINDOWS) / (max(self._n - 2.0, 0.0) + NOISE_PRIOR_WINDOWS)
         self._fit_var = max(noise, 1.0) * kk / det
+        self._offset_var = max(noise, 1.0) * self._ff / det
 
     def _decide(self) -> None:
         off = self.scale - 1.0
