@@ -498,11 +498,8 @@ class Fusion:
         # turn), which the wheel's signed distance measures; only that component moves.
         ux, uy = math.cos(0.5 * th), math.sin(0.5 * th)
         along = x * ux + y * uy
-        # The covariance of `scaled` (the fit's, its translation times λ)…
-        s = rel_cov.copy()
-        s[:2, :] *= lam
-        s[:, :2] *= lam
-        fit_var = ux * ux * s[0, 0] + 2 * ux * uy * s[0, 1] + uy * uy * s[1, 1]
+        (c00, c01, c02), (_, c11, c12), (_, _, c22) = rel_cov.tolist()
+        fit_var = lam * lam * (ux * ux * c00 + 2 * ux * uy * c01 + uy * uy * c11)  # of `scaled`, along the way
         pitch_var = (self.pitch_scale * pitch * along) ** 2
         # The encoder's wheel rolls (1 − κ·y) times the base's distance on a turn of curvature κ, y its offset from
         # the centre line (as the scale's fit has learnt it, with its uncertainty).
@@ -511,20 +508,21 @@ class Fusion:
         wheel_var = ((self.p.wheel_scale_sigma**2 + (kappa * wheel.offset_sigma_m) ** 2) * base_m * base_m
                      + self.count_m * self.count_m / 6.0)  # fmt: skip
         g = wheel_var / (fit_var + pitch_var + wheel_var)  # the flow's share
-        d = (1.0 - g) * (base_m - along)
-        # …through the blend: along ← g·along + (1 − g)·wheel, J = I − (1 − g)·uuᵀ on x, y; the pitch's and the
-        # wheel's own variances enter by their shares. Positive semi-definite by construction.
-        j = np.eye(3)
-        j[:2, :2] -= (1.0 - g) * np.array([[ux * ux, ux * uy], [ux * uy, uy * uy]])
-        s = j @ s @ j.T
-        q = g * g * pitch_var + (1.0 - g) ** 2 * wheel_var
-        s[0, 0] += q * ux * ux
-        s[0, 1] += q * ux * uy
-        s[1, 0] += q * ux * uy
-        s[1, 1] += q * uy * uy
-        s[:2, :] /= lam
-        s[:, :2] /= lam
-        return (x + d * ux, y + d * uy, th), s
+        c = 1.0 - g
+        d = c * (base_m - along)
+        # The fit's covariance through the blend: along ← g·along + (1 − g)·wheel is J = I − (1 − g)·uuᵀ on x, y (it
+        # commutes with λ, so the fit's units stay), plus the pitch's and the wheel's own variances by their shares:
+        # J·P·Jᵀ + q·uuᵀ, positive semi-definite by construction. Written out: this runs every frame.
+        a00, a01, a11 = 1.0 - c * ux * ux, -c * ux * uy, 1.0 - c * uy * uy  # J's x, y block (symmetric)
+        t00, t01 = a00 * c00 + a01 * c01, a00 * c01 + a01 * c11  # A·P_xy
+        t10, t11 = a01 * c00 + a11 * c01, a01 * c01 + a11 * c11
+        q = (g * g * pitch_var + c * c * wheel_var) / (lam * lam)
+        p00 = t00 * a00 + t01 * a01 + q * ux * ux
+        p01 = t00 * a01 + t01 * a11 + q * ux * uy
+        p11 = t10 * a01 + t11 * a11 + q * uy * uy
+        p02, p12 = a00 * c02 + a01 * c12, a01 * c02 + a11 * c12
+        cov = np.array([[p00, p01, p02], [p01, p11, p12], [p02, p12, c22]])
+        return (x + d * ux, y + d * uy, th), cov
 
     def trusts(self, valid: bool, quality: float) -> bool:
         """Whether this frame's fit is chained: always, except just after a real dropout, until the floor has
