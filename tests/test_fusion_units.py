@@ -407,3 +407,15 @@ def test_an_encoder_wheel_off_the_centre_line_is_no_slip_on_a_tight_turn():
     truth, distance, _ = arc(v=0.5, kappa=2.5)
     odo, _ = drive(ScriptedFlow(truth), lambda t: distance(t) * (1.0 - 2.5 * 0.07), 3.0, imu=False)
     assert odo.slip_events == 0
+
+
+def test_a_wheel_that_spins_on_a_tight_turn_is_still_a_slip():
+    # The offset's allowance is held to what a rear wheel can be off: 8 cm of spin in half a second (32 %) on the
+    # 0.4 m circle is caught (with the offset's 2σ prior alone it took 12 cm; before the allowance, 5 cm).
+    truth, distance, _ = arc(v=0.5, kappa=2.5)
+
+    def spinning(t):
+        return distance(t) + 0.08 * min(max((t - 1.0) / 0.5, 0.0), 1.0)
+
+    odo, _ = drive(ScriptedFlow(truth), spinning, 3.0, imu=False)
+    assert odo.slip_events == 1

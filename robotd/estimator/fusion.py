@@ -40,6 +40,7 @@ from typing import NamedTuple
 import numpy as np
 
 from robotd.estimator.params import FusionParams
+from robotd.estimator.scale import WHEEL_Y_MAX_M
 from robotd.estimator.se2 import compose, wrap_angle
 from robotd.estimator.wheel import ROBOT_WHEEL
 
@@ -335,7 +336,8 @@ class Slip:
             # (speeding up and braking): neither is the wheel's doing. Nor is the wheel's offset's uncertainty.
             held = max(abs(pitch), abs(pitch0))
             pitched = self.view_shift_m * abs(pitch - pitch0) + self.scale_per_rad * held * abs(df)
-            offset = 2.0 * self.wheel_offset_sigma_m * abs(turn)
+            # (2σ, but no more than a rear wheel can be off what was learnt: a wide prior would hide real slips)
+            offset = min(2.0 * self.wheel_offset_sigma_m, WHEEL_Y_MAX_M + abs(self.wheel_offset_m)) * abs(turn)
             if abs(dw - df) > p.slip_tol_m + p.slip_tol_frac * abs(df) + pitched + offset:
                 if not self.slipping:
                     self.events += 1
@@ -489,8 +491,8 @@ class Fusion:
         fit's covariance (a new array) carried through the blend.
 
         The flow's scale follows the camera's pitch: a chassis that pitches back as it speeds up and forward as it
-        brakes moves the floor it sees nearer or further, by pitch_scale × the pitch (about 1.2 for the default
-        camera: 4 % at 2°), and the chain keeps what the keyframes measured meanwhile. The IMU sees the pitch; at a
+        brakes moves the floor it sees nearer or further, by pitch_scale × the pitch (about 1.2 for a camera 15°
+        ahead: 4 % at 2°), and the chain keeps what the keyframes measured meanwhile. The IMU sees the pitch; at a
         steady speed, or on a chassis that does not pitch, the wheel weighs as much as a strong fit's own variance
         against its counts: next to nothing (more against a weak fit, whose covariance is inflated)."""
         x, y, th = scaled

@@ -195,8 +195,10 @@ class Odometry:
             self._last_rel = (0.0, 0.0, 0.0) if f.keyframe else None
         if f.keyframe and not fu.slip.slipping:
             self._wheel_kf = self._wheel_now
-        elif self._wheel_kf is None and self._wheel_now is not None and still and not self._wheel_track_moved():
-            # The start: the wheel's first readings come LAG_S after the first keyframe, which it has not left.
+        elif (self._wheel_kf is None and self._wheel_now is not None and still and not self._wheel_track_moved()
+              and f.rel is not None and math.hypot(f.rel[0], f.rel[1]) < self.wheel.metres_per_count):  # fmt: skip
+            # The start: the wheel's first readings come LAG_S after the first keyframe, which neither it nor the
+            # flow has left (a worker restarted on the move has: it waits for the next keyframe).
             self._wheel_kf = self._wheel_now
         wheel_ok = self._wheel_now is not None
         slipping = self._check_slip(t_ns, trusted)
