@@ -419,3 +419,17 @@ def test_a_wheel_that_spins_on_a_tight_turn_is_still_a_slip():
 
     odo, _ = drive(ScriptedFlow(truth), spinning, 3.0, imu=False)
     assert odo.slip_events == 1
+
+
+def test_through_a_blank_turn_the_wheel_s_offset_is_taken_off_its_distance():
+    # An S-curve teaches the scale's fit where the encoder's wheel rolls (7 cm left); then 0.6 m of blank floor in
+    # a right turn, carried by the gyro and the wheel, whose distance on that turn is the base's less y·Δθ.
+    truth, distance, yaw_rate = arc(kappa=lambda s: 1.5 * math.sin(2 * s) if s < 2.5 else -1.5)
+    blank = (round((0.2 + 2.5 / 0.3) * FPS), round((0.2 + 3.1 / 0.3) * FPS))
+    end = blank[1] - 1
+    odo, poses = drive(ScriptedFlow(truth, fit=lambda i: (not blank[0] <= i < blank[1], 0.9)),
+                       lambda t: distance(t) - 0.07 * truth(t)[2], (end + 1) / FPS, yaw_rate=yaw_rate,
+                       bias=math.radians(0.3), gyro_scale=1.005)  # fmt: skip
+    assert odo._scale.wheel_offset_m == pytest.approx(0.07, abs=0.005)
+    p, t = poses[end], truth(end / FPS)
+    assert math.hypot(p.x_m - t[0], p.y_m - t[1]) < 0.01  # measured: 2.0 mm; 60 mm with the wheel taken as centred

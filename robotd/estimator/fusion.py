@@ -540,9 +540,11 @@ class Fusion:
         return self._strong >= self.p.return_frames
 
     # -- the floor lost: dead reckoning ------------------------------------------------------------------------
-    def floor_lost(self, ds: float, dt: float, gyro_turn: float | None, still: bool, keyframe: bool) -> None:
+    def floor_lost(self, ds: float, dt: float, gyro_turn: float | None, still: bool, keyframe: bool,
+                   wheel_offset: tuple[float, float] = (0.0, 0.0)) -> None:  # fmt: skip
         """ds: the wheel's distance since the last frame; gyro_turn: the gyro's integrated yaw rate over dt (None
-        without a gyro); still: the wheel has not turned lately."""
+        without a gyro); still: the wheel has not turned lately; wheel_offset: where the encoder's wheel rolls, left
+        of the centre line, and how sure that is (m: the scale's fit)."""
         p = self.p
         if not self.in_dropout:
             self._begin_dropout()
@@ -563,6 +565,9 @@ class Fusion:
             f[2, 3] = ds
             q[2, 2] = p.dropout_yaw_sigma**2 * abs(ds)
             q[3, 3] = self._kappa_sigma**2 * abs(ds)
+        # The encoder's wheel rolls y·turn less than the base in a turn (y left of the centre line).
+        y, y_sigma = wheel_offset
+        ds = ds + y * turn
         th = x[2] + 0.5 * turn
         c, s = math.cos(th), math.sin(th)
         x[0] += c * ds
@@ -570,7 +575,7 @@ class Fusion:
         x[2] = wrap_angle(x[2] + turn)
         f[0, 2], f[1, 2] = -s * ds, c * ds
         lateral = p.dropout_lateral_sigma**2 * abs(ds)
-        along = (p.wheel_scale_sigma * ds) ** 2
+        along = (p.wheel_scale_sigma * ds) ** 2 + (y_sigma * turn) ** 2
         q[0, 0] += along * c * c + lateral * s * s
         q[1, 1] += along * s * s + lateral * c * c
         q[0, 1] = q[1, 0] = (along - lateral) * s * c

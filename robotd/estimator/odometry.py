@@ -18,7 +18,7 @@ from robotd.estimator.camera_model import CameraModel
 from robotd.estimator.flow import FlowEstimator, FlowStep, KeyframeParams, make_estimator
 from robotd.estimator.fusion import LAG_S, Fusion, FusionParams, WheelSinceKeyframe
 from robotd.estimator.imu import ImuSample
-from robotd.estimator.scale import FloorTrack, ScaleEstimator
+from robotd.estimator.scale import WHEEL_Y_MAX_M, FloorTrack, ScaleEstimator
 from robotd.estimator.wheel import ROBOT_WHEEL, WheelEncoder, WheelOdometer
 
 WHEEL_SPEED_WINDOW_S = 0.05  # the wheel's own speed, which carries its latest reading forward to the frame
@@ -190,7 +190,12 @@ class Odometry:
             fu.memory.add(self._floor_path, fu.pose[2], f.quality)
             self._heading += chain_turn
         else:
-            fu.floor_lost(ds, dt, gyro_turn, still, f.keyframe)
+            # Where the encoder's wheel rolls, once the scale's fit puts it where a rear wheel can be (to 2σ: a rear
+            # wheel is half the track off, right at the limit).
+            sc = self._scale
+            plausible = abs(sc.wheel_offset_m) - 2.0 * sc.wheel_offset_sigma_m < WHEEL_Y_MAX_M
+            offset = (sc.wheel_offset_m, sc.wheel_offset_sigma_m) if plausible else (0.0, 0.0)
+            fu.floor_lost(ds, dt, gyro_turn, still, f.keyframe, offset)
             vx = self._wheel_speed
             self._last_rel = (0.0, 0.0, 0.0) if f.keyframe else None
         if f.keyframe and not fu.slip.slipping:
