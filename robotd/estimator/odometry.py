@@ -191,10 +191,10 @@ class Odometry:
             self._heading += chain_turn
         else:
             # Where the encoder's wheel rolls, once the scale's fit puts it where a rear wheel can be (to 2σ: a rear
-            # wheel is half the track off, right at the limit).
+            # wheel is half the track off, right at the limit); else anywhere a rear wheel can be.
             sc = self._scale
             plausible = abs(sc.wheel_offset_m) - 2.0 * sc.wheel_offset_sigma_m < WHEEL_Y_MAX_M
-            offset = (sc.wheel_offset_m, sc.wheel_offset_sigma_m) if plausible else (0.0, 0.0)
+            offset = (sc.wheel_offset_m, sc.wheel_offset_sigma_m) if plausible else (0.0, WHEEL_Y_MAX_M)
             fu.floor_lost(ds, dt, gyro_turn, still, f.keyframe, offset)
             vx = self._wheel_speed
             self._last_rel = (0.0, 0.0, 0.0) if f.keyframe else None
