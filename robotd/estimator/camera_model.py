@@ -177,25 +177,36 @@ class CameraModel:
         s = c1z / -r1z
         return np.column_stack([c1x + s * r1x, c1y + s * r1y])
 
+    _PITCH_STEP_RAD = 1e-3  # the ± pitch of the central differences below…
+    _PITCH_BASE_M = 0.01  # …and the floor step along x whose length they follow
+
+    def _pitched_centre(self, pivot: tuple[float, float, float]) -> tuple[np.ndarray, np.ndarray] | None:
+        """The floor point seen at the image centre and one _PITCH_BASE_M ahead of it, as tilted_floor moves them
+        with the base pitched by ±_PITCH_STEP_RAD about `pivot`; None where the centre does not see the floor."""
+        centre = self.pixel_to_floor(np.array([[self.intrinsics.cx, self.intrinsics.cy]]))
+        if not np.isfinite(centre).all():
+            return None
+        pts, d = np.vstack([centre, centre + (self._PITCH_BASE_M, 0.0)]), self._PITCH_STEP_RAD
+        return self.tilted_floor(pts, 0.0, d, pivot), self.tilted_floor(pts, 0.0, -d, pivot)
+
     def scale_per_pitch(self, pivot: tuple[float, float, float]) -> float:
         """How much the floor's scale along x at the image centre changes per radian of the base's pitch about
         `pivot` (a share per rad, magnitude; 0 where the centre does not see the floor)."""
-        centre = self.pixel_to_floor(np.array([[self.intrinsics.cx, self.intrinsics.cy]]))
-        if not np.isfinite(centre).all():
+        pitched = self._pitched_centre(pivot)
+        if pitched is None:
             return 0.0
-        pts, d = np.vstack([centre, centre + (0.01, 0.0)]), 1e-3
-        a, b = self.tilted_floor(pts, 0.0, d, pivot), self.tilted_floor(pts, 0.0, -d, pivot)
-        return abs(float(np.linalg.norm(a[1] - a[0]) - np.linalg.norm(b[1] - b[0]))) / (2 * d * 0.01)
+        a, b = pitched
+        span = float(np.linalg.norm(a[1] - a[0]) - np.linalg.norm(b[1] - b[0]))
+        return abs(span) / (2 * self._PITCH_STEP_RAD * self._PITCH_BASE_M)
 
     def view_shift_per_pitch(self, pivot: tuple[float, float, float]) -> float:
         """How far the floor point seen at the image centre moves per radian of the base's pitch about `pivot`
         (m/rad, magnitude; 0 where the centre does not see the floor)."""
-        centre = self.pixel_to_floor(np.array([[self.intrinsics.cx, self.intrinsics.cy]]))
-        if not np.isfinite(centre).all():
+        pitched = self._pitched_centre(pivot)
+        if pitched is None:
             return 0.0
-        d = 1e-3
-        a, b = self.tilted_floor(centre, 0.0, d, pivot), self.tilted_floor(centre, 0.0, -d, pivot)
-        return float(np.linalg.norm(a[0] - b[0])) / (2 * d)
+        a, b = pitched
+        return float(np.linalg.norm(a[0] - b[0])) / (2 * self._PITCH_STEP_RAD)
 
     def metres_per_pixel(self, pixel: tuple[float, float] | None = None) -> float:
         """Floor distance covered by one pixel step at a pixel (default: the principal point)."""

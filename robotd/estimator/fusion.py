@@ -309,17 +309,15 @@ class Slip:
         # its scale by scale_per_rad per radian (Odometry sets both from the camera; 0: not allowed for).
         self.view_shift_m = 0.0
         self.scale_per_rad = 0.0
-        # The encoder's wheel rolls y·Δθ less than the base over a turn Δθ, y its offset left of the centre line
-        # (Odometry sets it, and its uncertainty, from the scale's fit as it learns them).
-        self.wheel_offset_m = 0.0
-        self.wheel_offset_sigma_m = 0.0
         self._window: deque[tuple[float, float, float, float, float]] = deque()
         self._last_t = -1e18
 
-    def check(self, t_s: float, wheel_m: float, floor_m: float | None, pitch: float = 0.0,
-              heading: float = 0.0) -> bool:  # fmt: skip
+    def check(self, t_s: float, wheel_m: float, floor_m: float | None, pitch: float = 0.0, heading: float = 0.0,
+              wheel_offset: tuple[float, float] = (0.0, 0.0)) -> bool:  # fmt: skip
         """Compares the wheel's distance now with the floor's (None: no floor to compare: cleared); True if slipping.
-        pitch: the chassis' pitch now as the IMU sees it (rad; 0 without one); heading: the path's, unwrapped."""
+        pitch: the chassis' pitch now as the IMU sees it (rad; 0 without one); heading: the path's, unwrapped;
+        wheel_offset: where the encoder's wheel rolls, left of the centre line, and how sure that is (m: the scale's
+        fit). The wheel rolls y·Δθ less than the base over a turn Δθ."""
         p = self.p
         if floor_m is None:
             self._window.clear()
@@ -331,13 +329,14 @@ class Slip:
         t0, w0, f0, pitch0, heading0 = w[0]
         if t_s - t0 >= 0.5 * p.slip_window_s:
             turn = heading - heading0
-            dw, df = wheel_m - w0, floor_m - f0 - self.wheel_offset_m * turn
+            y, y_sigma = wheel_offset
+            dw, df = wheel_m - w0, floor_m - f0 - y * turn
             # A pitch that changes over the window shifts the floor's view; one that is held scales its distance
             # (speeding up and braking): neither is the wheel's doing. Nor is the wheel's offset's uncertainty.
             held = max(abs(pitch), abs(pitch0))
             pitched = self.view_shift_m * abs(pitch - pitch0) + self.scale_per_rad * held * abs(df)
             # (2σ, but no more than a rear wheel can be off what was learnt: a wide prior would hide real slips)
-            offset = min(2.0 * self.wheel_offset_sigma_m, WHEEL_Y_MAX_M + abs(self.wheel_offset_m)) * abs(turn)
+            offset = min(2.0 * y_sigma, WHEEL_Y_MAX_M + abs(y)) * abs(turn)
             if abs(dw - df) > p.slip_tol_m + p.slip_tol_frac * abs(df) + pitched + offset:
                 if not self.slipping:
                     self.events += 1

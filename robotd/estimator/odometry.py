@@ -200,7 +200,7 @@ class Odometry:
             self._last_rel = (0.0, 0.0, 0.0) if f.keyframe else None
         if f.keyframe and not fu.slip.slipping:
             self._wheel_kf = self._wheel_now
-        elif (self._wheel_kf is None and self._wheel_now is not None and still and not self._wheel_track_moved()
+        elif (self._wheel_kf is None and self._wheel_now is not None and still and self._wheel_moved_t is None
               and f.rel is not None and math.hypot(f.rel[0], f.rel[1]) < self.wheel.metres_per_count):  # fmt: skip
             # The start: the wheel's first readings come LAG_S after the first keyframe, which neither it nor the
             # flow has left (a worker restarted on the move has: it waits for the next keyframe).
@@ -318,15 +318,12 @@ class Odometry:
         slip = self._fusion.slip
         if self._scale_wheel is None:
             return slip.slipping
-        slip.wheel_offset_m, slip.wheel_offset_sigma_m = self._scale.wheel_offset_m, self._scale.wheel_offset_sigma_m
         t, wheel = self._scale_wheel
         at = hist.at(t)
         floor, heading = (None, 0.0) if at is None else at
-        return slip.check(t * 1e-9, wheel, floor, self._pitch if self._tilt_rows is not None else 0.0, heading)
-
-    def _wheel_track_moved(self) -> bool:
-        """Whether the wheel's count has changed since its first reading."""
-        return self._wheel_moved_t is not None
+        pitch = self._pitch if self._tilt_rows is not None else 0.0
+        offset = (self._scale.wheel_offset_m, self._scale.wheel_offset_sigma_m)
+        return slip.check(t * 1e-9, wheel, floor, pitch, heading, offset)
 
     def _wheel_still(self, t_ns: int) -> bool:
         """No count for a while: the robot stands (an automobile-type chassis then cannot turn)."""
