@@ -268,3 +268,66 @@ def test_nothing_is_applied_while_the_fit_puts_the_wheel_where_no_rear_wheel_can
     est = s_curve(wheel_y_m=0.12)
     assert est.wheel_offset_m > scale.WHEEL_Y_MAX_M and est.sigma < scale.MEASURED_SIGMA
     assert est.applied == 1.0
+
+
+def square(wheel_y_m: float, scale_off: float = 1.031, laps: float = 1.0) -> ScaleEstimator:
+    """A square driven at 0.5 m/s with four left corners of 0.29 m radius (κ 3.4 m⁻¹, sharp in and out, as the
+    simulator's square): 0.5 m straights between quarter arcs, the encoder wheel wheel_y_m left of the centre line,
+    the camera's scale scale_off."""
+    v, straight, radius = 0.5, 0.5, 0.29
+    arc = math.pi / 2 * radius
+    side = straight + arc
+
+    def heading(t):
+        s = v * t
+        corners, into = divmod(s, side)
+        return math.pi / 2 * (corners + min(max(into - straight, 0.0), arc) / arc)
+
+    est = ScaleEstimator()
+    feed_turning(est, lambda t: v * t, heading, scale=scale_off, wheel_y_m=wheel_y_m, floor_noise_m=0.0005,
+                 duration_s=laps * 4 * side / v)  # fmt: skip
+    return est
+
+
+@pytest.mark.parametrize("wheel_y_m", [-0.07, 0.07])
+def test_a_square_of_left_corners_tells_the_scale_from_the_offset(wheel_y_m):
+    # Turns of one sign only, sharp in and out. Through a corner the wheel 7 cm out rolls 24 % more or less than
+    # the centre: once beyond the ratio's bounds (every corner window rejected), and a curvature averaged over the
+    # corner's edges read the straights next to it as turning. Both made λ and y trade: the 3 % camera learnt
+    # 1.024 with y −3.5 cm (wheel right), or y +7.6 cm, past where a rear wheel can be, and nothing applied.
+    est = square(wheel_y_m)
+    assert est.scale == pytest.approx(1.031, abs=0.003)
+    assert est.wheel_offset_m == pytest.approx(wheel_y_m, abs=0.005)
+    assert est.applied == pytest.approx(1.031, abs=0.003)
+
+
+def test_the_offset_the_fusion_uses_is_the_one_that_goes_with_the_applied_scale():
+    # On a circle the fit knows λ·(1 − y·κ), not each: λ is not applied (it stays 1) and y alone is as unsure.
+    # The fusion predicts the wheel from the flow times the applied λ, so it takes y given λ = 1: that is known.
+    v, kappa = 0.25, 2.5
+    est = ScaleEstimator()
+    feed_turning(est, lambda t: v * t, lambda t: kappa * v * t, wheel_y_m=0.07, floor_noise_m=0.0005,
+                 duration_s=12.0)  # fmt: skip
+    assert est.applied == 1.0 and est.sigma > scale.MEASURED_SIGMA
+    y, y_sigma = est.wheel_offset
+    assert y == pytest.approx(0.07, abs=0.003) and y_sigma < 0.005
+    assert est.wheel_offset_sigma_m > 3 * y_sigma  # the fit's y alone: its marginal, far less sure
+
+
+def test_a_fit_that_turns_implausible_holds_the_applied_scale():
+    # A straight teaches a 3 % camera; then turns that need the wheel 12 cm off the centre line: not a fit to act
+    # on, and not a reason to forget the straight's λ either (dropping back to one rescales the whole path).
+    v = 0.25
+    y, amp, w = 0.12, 2.0, 2 * math.pi / 1.5
+
+    def heading(t):
+        return 0.0 if t < 8.0 else amp / w * (1.0 - math.cos(w * v * (t - 8.0)))
+
+    est = ScaleEstimator()
+    applied = []
+    feed(est, lambda t: v * t - y * heading(t), lambda t: v * t / 1.03, duration_s=20.0, heading=heading,
+         on_frame=lambda e: applied.append((e.applied, abs(e.wheel_offset_m) < scale.WHEEL_Y_MAX_M)))  # fmt: skip
+    at_turns = applied[round(8.0 * FPS)][0]
+    assert at_turns == pytest.approx(1.03, abs=0.003)
+    assert not applied[-1][1]  # the fit did go implausible…
+    assert all(a == pytest.approx(at_turns, abs=0.003) for a, _ in applied[round(8.0 * FPS) :])  # …and λ held

@@ -18,7 +18,7 @@ from robotd.estimator.camera_model import CameraModel
 from robotd.estimator.flow import FlowEstimator, FlowStep, KeyframeParams, make_estimator
 from robotd.estimator.fusion import LAG_S, Fusion, FusionParams, WheelSinceKeyframe
 from robotd.estimator.imu import ImuSample
-from robotd.estimator.scale import WHEEL_Y_MAX_M, FloorTrack, ScaleEstimator
+from robotd.estimator.scale import FloorTrack, ScaleEstimator
 from robotd.estimator.wheel import ROBOT_WHEEL, WheelEncoder, WheelOdometer
 
 WHEEL_SPEED_WINDOW_S = 0.05  # the wheel's own speed, which carries its latest reading forward to the frame
@@ -173,9 +173,7 @@ class Odometry:
             if self._tilt_rows is not None and gyro_turn is not None:
                 pitch = self._pitch_held
                 if self._wheel_kf is not None and self._wheel_now is not None:
-                    sc = self._scale
-                    wheel = WheelSinceKeyframe(self._wheel_now - self._wheel_kf, sc.wheel_offset_m,
-                                               sc.wheel_offset_sigma_m)  # fmt: skip
+                    wheel = WheelSinceKeyframe(self._wheel_now - self._wheel_kf, *self._scale.wheel_offset)
             chain_turn = fu.floor_seen(f.rel, f.rel_cov, f.keyframe, self._lam, wheel, pitch)
             fu.yaw_rate = f.velocity[2]
             vx = f.velocity[0] * self._lam
@@ -190,12 +188,7 @@ class Odometry:
             fu.memory.add(self._floor_path, fu.pose[2], f.quality)
             self._heading += chain_turn
         else:
-            # Where the encoder's wheel rolls, once the scale's fit puts it where a rear wheel can be (to 2σ: a rear
-            # wheel is half the track off, right at the limit); else anywhere a rear wheel can be.
-            sc = self._scale
-            plausible = abs(sc.wheel_offset_m) - 2.0 * sc.wheel_offset_sigma_m < WHEEL_Y_MAX_M
-            offset = (sc.wheel_offset_m, sc.wheel_offset_sigma_m) if plausible else (0.0, WHEEL_Y_MAX_M)
-            fu.floor_lost(ds, dt, gyro_turn, still, f.keyframe, offset)
+            fu.floor_lost(ds, dt, gyro_turn, still, f.keyframe, self._scale.wheel_offset)
             vx = self._wheel_speed
             self._last_rel = (0.0, 0.0, 0.0) if f.keyframe else None
         if f.keyframe and not fu.slip.slipping:
@@ -322,8 +315,7 @@ class Odometry:
         at = hist.at(t)
         floor, heading = (None, 0.0) if at is None else at
         pitch = self._pitch if self._tilt_rows is not None else 0.0
-        offset = (self._scale.wheel_offset_m, self._scale.wheel_offset_sigma_m)
-        return slip.check(t * 1e-9, wheel, floor, pitch, heading, offset)
+        return slip.check(t * 1e-9, wheel, floor, pitch, heading, self._scale.wheel_offset)
 
     def _wheel_still(self, t_ns: int) -> bool:
         """No count for a while: the robot stands (an automobile-type chassis then cannot turn)."""

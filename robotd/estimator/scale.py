@@ -17,7 +17,9 @@ well each explains the measured λ: the camera is calibrated (λ = 1 exactly: wh
 the measurement and from the wheel's own diameter, a fraction of a per cent off with tyre pressure and wear,
 `WHEEL_SIGMA`), or it is not (λ anywhere within ±`MISCALIBRATED_SIGMA`, a priori `MISCALIBRATED_PRIOR` likely).
 It is applied only once measured to ±MEASURED_SIGMA (a circle cannot tell λ from y: nothing is applied there),
-and while y is where a rear wheel can be (WHEEL_Y_MAX_M).
+and changed only while y is where a rear wheel can be (WHEEL_Y_MAX_M: a fit that is not holds λ where it was).
+The fusion predicts the wheel from the flow times the applied λ: the y it takes (`wheel_offset`) is the fit's y
+given that λ, which a circle knows well where it knows neither alone.
 A calibrated camera and a wheel within its tolerance keep the applied λ within a few hundredths of a per cent of
 one, so the fused estimate stays the flow's where the floor is seen; a camera height a few per cent off is caught
 within the first decimetres, and the path driven so far is rescaled with it (Odometry).
@@ -39,11 +41,17 @@ WINDOW_M = 0.05  # of floor per ratio term; contiguous windows telescope, so the
 # or, through a cut at 2.5 m⁻¹, kept exactly the windows whose Δflow came out long (the 0.4 m circle sits there).
 # The wider span's ends are other frames than the window's, and centred it does not lag a turning steering. On a
 # drive of constant curvature κ·Δf is then Δf times a constant: λ and y cannot be told apart, λ's σ says so, and
-# what is applied stays at one.
+# what is applied stays at one. But where the curvature jumps (a square's corners, sharp in and out) the span
+# smears a corner's turn onto the straights beside it, which read as turning with a wheel that rolls as on a
+# straight: y came out 7.8 cm for 7 and λ 1.8 % low. So where the windows of the span disagree by more than
+# TRANSITION_CURVATURE, a window takes its own Δθ/Δflow.
 CURVATURE_SIDE = 2
 # Tight turns count for less (a real tyre scrubs, and y's error enters as κ·y): a window's noise grows smoothly as
-# √(1 + (κ/TURN_CURVATURE)²); only what no car-like chassis can drive is left out.
-TURN_CURVATURE = 2.5  # 1/m
+# √(1 + (κ/TURN_CURVATURE)²); only what no car-like chassis can drive is left out. Measured on a 0.4 m circle
+# (κ 2.5) with the wheel 7 cm out: the windows' ratio scatters 2.2 %, against 1 % on a straight; at 2.5 m⁻¹ here
+# the fit was twice too sure and applied a λ 5 % off for a moment.
+TURN_CURVATURE = 1.0  # 1/m
+TRANSITION_CURVATURE = 1.0  # 1/m
 MAX_CURVATURE = 8.0  # 1/m: a 0.125 m radius, turning on the spot: the flow or the wheel has gone wrong
 WHEEL_Y_M = 0.05  # prior σ of the encoder wheel's offset from the centre line: a rear wheel is ±0.07 m (track 0.14)
 BOUNDS = (0.85, 1.18)  # ±15 % or so of camera height: beyond that, recalibrate (robotd calibrate)
@@ -134,6 +142,8 @@ class ScaleEstimator:
         self._pending: deque[_Window] = deque()
         self._fit_var = math.inf
         self._offset_var = WHEEL_Y_M**2  # of b = −λ·y: its prior until turns teach it
+        self._b_slope = 0.0  # b given a: b̂ − slope·(a − â)…
+        self._b_given_a_var = WHEEL_Y_M**2  # …with this variance
         self._fresh_stretch = True
 
     @property
@@ -150,6 +160,25 @@ class ScaleEstimator:
     def wheel_offset_sigma_m(self) -> float:
         """Standard error of `wheel_offset_m` (its prior, WHEEL_Y_M, before turns of both signs have taught it)."""
         return math.sqrt(self._offset_var) / abs(self._fit[0])
+
+    @property
+    def wheel_offset_plausible(self) -> bool:
+        """Whether the fit puts the wheel where a rear wheel can be, within WHEEL_Y_MAX_M of the centre line: λ is
+        acted on only then. (Strictly, not to 2σ: early in a drive of one turn's sign the fit is surer than it is
+        right, and λ 3.5 % off came with y 10 ± 1.3 cm.)"""
+        return abs(self.wheel_offset_m) < WHEEL_Y_MAX_M
+
+    @property
+    def wheel_offset(self) -> tuple[float, float]:
+        """(y, σ) for the fusion's blend, dead reckoning and slip check, which predict the wheel from the flow times
+        `applied`: so y given λ = `applied`, from the fit's joint distribution of the two. On a circle the fit
+        knows λ·(1 − y·κ) well and each alone badly; y alone, beside a λ not applied, would be as far off as λ
+        (5 cm for 5 %). Where even that puts the wheel further out than a rear wheel can be (WHEEL_Y_MAX_M, to
+        2σ), it is unknown: 0 ± WHEEL_Y_MAX_M."""
+        a = self.applied
+        y = -(self._fit[1] - self._b_slope * (a - self._fit[0])) / a
+        sigma = math.sqrt(self._b_given_a_var) / a
+        return (y, sigma) if abs(y) - 2.0 * sigma < WHEEL_Y_MAX_M else (0.0, WHEEL_Y_MAX_M)
 
     @property
     def sigma(self) -> float:
@@ -191,7 +220,11 @@ class ScaleEstimator:
         kappa = (heading - self._start[2]) / df  # the window's own: to throw out what no chassis drives
         self._start = (wheel_m, floor, heading)
         self._add_bound(floor, heading)
-        if dw * df <= 0 or not BOUNDS[0] <= dw / df <= BOUNDS[1] or abs(kappa) > MAX_CURVATURE:
+        # In a turn a wheel off the centre line rolls (1 − y·κ) times the centre's: up to a third more or less in a
+        # 0.2 m radius with the wheel 7 cm out, beyond BOUNDS; what no scale and no rear wheel explain is rejected.
+        turn = WHEEL_Y_MAX_M * abs(kappa)
+        plausible = BOUNDS[0] * (1.0 - turn) <= dw / df <= BOUNDS[1] * (1.0 + turn) if df else False
+        if dw * df <= 0 or not plausible or abs(kappa) > MAX_CURVATURE:
             self._fresh_stretch = True  # not a scale error: a slip the detector missed, or a stretch gone wrong
         else:
             sign = 1.0 if df > 0 else -1.0
@@ -229,7 +262,13 @@ class ScaleEstimator:
         f = [b.floor_m for b in around]
         net = f[-1] - f[0]
         travelled = sum(abs(b - a) for a, b in itertools.pairwise(f))
-        kappa = (around[-1].heading - around[0].heading) / net if abs(net) > 0.9 * travelled else math.inf
+        if abs(net) <= 0.9 * travelled:
+            return win.own_kappa
+        each = [(b.heading - a.heading) / (b.floor_m - a.floor_m) for a, b in itertools.pairwise(around)
+                if b.floor_m != a.floor_m]  # fmt: skip
+        if max(each) - min(each) > TRANSITION_CURVATURE:
+            return win.own_kappa
+        kappa = (around[-1].heading - around[0].heading) / net
         return kappa if abs(kappa) <= MAX_CURVATURE else win.own_kappa
 
     def _commit(self, w: float, f: float, kappa: float, fresh: bool) -> None:
@@ -268,6 +307,8 @@ class ScaleEstimator:
         noise = (max(ssr, 0.0) + NOISE_PRIOR_WINDOWS) / (max(self._n - 2.0, 0.0) + NOISE_PRIOR_WINDOWS)
         self._fit_var = max(noise, 1.0) * kk / det
         self._offset_var = max(noise, 1.0) * self._ff / det
+        self._b_slope = self._fk / kk
+        self._b_given_a_var = max(noise, 1.0) / kk
 
     def _decide(self) -> None:
         off = self.scale - 1.0
@@ -285,7 +326,9 @@ class ScaleEstimator:
         # that (the first decimetres, or turns that make λ and y inseparable: a circle, two turns alike, σ 0.1) the
         # mixture's mean would move λ by its prior's share alone, p·gain·off (0.4 % on two turns with λ̂ 10 % off),
         # and the flow's own scale stands.
-        weight = self.miscalibrated if self.sigma < MEASURED_SIGMA and abs(self.wheel_offset_m) < WHEEL_Y_MAX_M else 0.0
+        if self.sigma < MEASURED_SIGMA and not self.wheel_offset_plausible:
+            return  # a fit that puts the wheel where no rear wheel is is not one to act on: λ stays as it was
+        weight = self.miscalibrated if self.sigma < MEASURED_SIGMA else 0.0
         step = weight * gain * off
         # Below 0.01 % a scale is not worth applying: the fused pose then stays the flow's bit for bit.
         self.applied = 1.0 if abs(step) < 1e-4 else min(BOUNDS[1], max(BOUNDS[0], 1.0 + step))
