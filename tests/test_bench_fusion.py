@@ -27,6 +27,7 @@ def test_every_drive_has_every_effect_and_the_imu(drive: CatalogueDrive):
     assert s.imu is not None and s.imu == ImuSpec(mount_deg=s.imu.mount_deg)
     assert s.drop_rate == 0.02 and s.pitch_deg == 15.0 and s.effects.noise_sigma > 0 and s.effects.readout_s > 0
     assert 0.001 - 1e-9 <= abs(s.wheel_scale - 1.0) <= 0.002 + 1e-9
+    assert abs(s.wheel_y_m) == pytest.approx(0.07)  # a rear wheel carries the encoder
     assert (s.chassis is not None) == (drive.kind in ("bounce", "circle", "fast-bounce"))
     assert drive.floor_seen == (not drive.kind.startswith("blank"))
     assert drive.worst_target_pct == (0.5 if drive.kind == "blank-sbend" else 0.3)
@@ -95,7 +96,8 @@ def test_bench_renders_a_tiny_drive_once_and_tables_it(tmp_path: Path):
 
 def test_fingerprint_ignores_fields_at_their_default_and_sees_any_other_change():
     d = by_name("tuning", "long_59")
-    same = replace(d, spec=replace(d.spec, wheel_y_m=0.0, recorded_camera_height_m=None))
+    same = replace(d, spec=replace(d.spec, slips=(), recorded_camera_height_m=None))
     assert same.fingerprint() == d.fingerprint()
-    for changed in (replace(d.spec, wheel_y_m=0.07), replace(d.spec, seed=1), replace(d.spec, imu=ImuSpec())):
+    other_side = replace(d.spec, wheel_y_m=-d.spec.wheel_y_m)
+    for changed in (other_side, replace(d.spec, seed=1), replace(d.spec, imu=ImuSpec())):
         assert replace(d, spec=changed).fingerprint() != d.fingerprint()

@@ -11,8 +11,10 @@ reported (`robotd bench --fusion`), and change nothing because of what it shows.
 Every drive has every effect on (`SimSpec.with_all_effects()`: noise σ 2, 2 ms exposure, vignetting, 2 % gain
 jitter, ~10 % barrel distortion, 15° pitch, 5 ms rolling shutter, 2 % dropped frames, 50 µs timestamp jitter),
 the IMU (`ImuSpec()`: 200 Hz, gyro bias 0.1-0.5 °/s, 0.005 °/s/√Hz, ±0.5 % scale, accelerometer bias and noise;
-its mount turned on some drives, as recorded), and a wheel 0.1-0.2 % larger or smaller than the 58 mm the
-recording states (`SimSpec.wheel_scale`, drawn from the seed). 320×240. The kinds:
+its mount turned on some drives, as recorded), a wheel 0.1-0.2 % larger or smaller than the 58 mm the
+recording states (`SimSpec.wheel_scale`, drawn from the seed), and the encoder on a rear wheel, half the track
+(7 cm) left or right of the centre line, so that it rolls less or more than the base in a turn (`SimSpec.wheel_y_m`,
+drawn from the seed; the recording does not say which). 320×240. The kinds:
 
 - `clean`: the 3 m S-curve at 0.25 m/s.
 - `bounce`: the 1 m square at 0.25 m/s with chassis motion (`ChassisSpec()`: camera height ±2 mm at 1.3 Hz,
@@ -174,6 +176,12 @@ def _wheel_scale(seed: int) -> float:
     return round(1.0 + float(rng.choice([-1.0, 1.0])) * float(rng.uniform(0.001, 0.002)), 5)
 
 
+def _wheel_y(seed: int) -> float:
+    """The encoder's wheel: a rear wheel, left or right (half the track off the centre line), drawn from the seed."""
+    rng = np.random.default_rng([seed, 13])
+    return round(float(rng.choice([-1.0, 1.0])) * ChassisSpec().track_m / 2, 4)
+
+
 def _spec(set_name: str, kind: str, fps: float, seed: int) -> SimSpec:
     cfg = _SETS[set_name]
     textures = cfg["textures"][kind]
@@ -193,7 +201,7 @@ def _spec(set_name: str, kind: str, fps: float, seed: int) -> SimSpec:
     if kind in ("fast", "fast-bounce"):
         spec = replace(spec, effects=replace(spec.effects, exposure_s=0.003))
     imu = ImuSpec(mount_deg=cfg["imu_mounts"][k % 2])
-    return replace(spec, imu=imu, wheel_scale=_wheel_scale(seed))
+    return replace(spec, imu=imu, wheel_scale=_wheel_scale(seed), wheel_y_m=_wheel_y(seed))
 
 
 def catalogue(set_name: str) -> list[CatalogueDrive]:

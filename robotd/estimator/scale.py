@@ -58,7 +58,9 @@ BOUNDS = (0.85, 1.18)  # ±15 % or so of camera height: beyond that, recalibrate
 WHEEL_SIGMA = 0.005  # the wheel's diameter against the nominal (tyres): what a calibrated camera may disagree by
 MISCALIBRATED_SIGMA = 0.05  # how far off a miscalibrated camera's scale may be…
 MISCALIBRATED_PRIOR = 0.2  # …and how likely it is that it is, before the wheel has said anything
-MEASURED_SIGMA = MISCALIBRATED_SIGMA / 2  # λ is applied once measured to better than this…
+# λ is applied once measured to better than this (a little over a third of the miscalibration's spread: at half
+# it, 0.025, the first turns of a fast S with the wheel 7 cm off applied λ 1-3 % off, the fit surer than right)…
+MEASURED_SIGMA = 0.018
 WHEEL_Y_MAX_M = 0.07  # …and while the fit puts the wheel no further off the centre line than a rear wheel can be
 MEMORY_M = 20.0  # old stretches fade over this much floor
 # The flow's distance over one window against the wheel's, beyond the encoder's quantisation: 1 % (the chassis'
