@@ -377,8 +377,10 @@ def test_an_encoder_wheel_off_the_centre_line_is_not_taken_for_the_base_in_a_tur
 def test_a_wheel_that_spins_while_the_robot_stands_and_pitches_moves_nothing_sideways():
     cam = camera(math.radians(15))
     _, _, pitch_rate = pitching_drive(pitch_rad=0.035)
+    # (The scripted floor does not move with the pitch as a pitched camera's would: the view's correction, which
+    # would take that shift out, is off here, so that only the wheel's doing shows.)
     odo, poses = drive(ScriptedFlow(lambda t: (0.0, 0.0, 0.0)), lambda t: 0.5 * min(max(t - 1.0, 0.0), 1.0), 3.0,
-                       pitch_rate=pitch_rate, cam=cam)  # fmt: skip
+                       pitch_rate=pitch_rate, cam=cam, fusion_params=FusionParams(view_from_pitch=False))  # fmt: skip
     assert odo.slip_events == 1
     assert max(abs(p.y_m) for p in poses) == 0.0
     assert max(abs(p.x_m) for p in poses) < 0.001  # measured: 0.23 mm, before Slip saw the spin
@@ -433,3 +435,32 @@ def test_through_a_blank_turn_the_wheel_s_offset_is_taken_off_its_distance():
     assert odo._scale.wheel_offset_m == pytest.approx(0.07, abs=0.005)
     p, t = poses[end], truth(end / FPS)
     assert math.hypot(p.x_m - t[0], p.y_m - t[1]) < 0.01  # measured: 2.0 mm; 60 mm with the wheel taken as centred
+
+
+def test_the_pose_takes_out_the_view_a_pitch_shifts():
+    # A 2° pitch held for 0.8 s shifts the 15° camera's view by 9 mm: the chain's pose is that far behind until the
+    # pitch comes back. With an IMU the published pose takes the shift out, by the pitch as the IMU sees it (a
+    # band-pass: most of a held pitch at first, less as it is held).
+    cam = camera(math.radians(15))
+    shift = cam.view_shift_per_pitch((0.0, 0.0, 0.2))
+    behind = {}
+    for correct in (True, False):
+        flow, distance, pitch_rate = pitching_drive(lean=0.0, shift_m=shift)
+        _, poses = drive(flow, distance, 3.0, pitch_rate=pitch_rate, cam=cam,
+                         fusion_params=FusionParams(view_from_pitch=correct, wheel_under_pitch=False))  # fmt: skip
+        behind[correct] = [distance(i / FPS) - p.x_m for i, p in enumerate(poses)]
+    first, held = slice(round(1.15 * FPS), round(1.45 * FPS)), slice(round(1.15 * FPS), round(1.9 * FPS))
+    assert min(behind[False][held]) > 0.007
+    assert max(map(abs, behind[True][first])) < 0.4 * min(behind[False][first])  # measured: 2.8 of 7.5-8.6 mm
+    assert np.mean(np.abs(behind[True][held])) < 0.5 * np.mean(behind[False][held])  # 3.4 of 8.0 mm
+    # The price of the band-pass: once the pitch is back it reads the other way for a while (5.6 mm at most, 1.7
+    # mm still a second later), where the chain alone is right again.
+    after = slice(round(1.95 * FPS), None)
+    assert max(map(abs, behind[True][after])) < 0.75 * max(behind[False][held])
+    assert abs(behind[True][-1]) < 2.5e-3
+    # Without an IMU nothing changes.
+    flow, distance, _ = pitching_drive(lean=0.0, shift_m=shift)
+    _, plain = drive(flow, distance, 3.0, cam=cam, imu=False)
+    flow, distance, _ = pitching_drive(lean=0.0, shift_m=shift)
+    _, off = drive(flow, distance, 3.0, cam=cam, imu=False, fusion_params=FusionParams(view_from_pitch=False))
+    assert [p.x_m for p in plain] == [p.x_m for p in off]

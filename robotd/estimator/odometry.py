@@ -104,6 +104,7 @@ class Odometry:
         self._fusion.slip.view_shift_m = self.camera.view_shift_per_pitch(pivot)
         self._pitch = 0.0  # the chassis' pitch about its slow mean, rad (PITCH_HP_S)
         self._pitch_held = 0.0  # _pitch averaged over PITCH_LP_S
+        self._view_pitch = 0.0  # the pitch the chain's pose was last seen at (held through a dropout)
         self._wheel_kf: float | None = None  # the wheel's distance at the flow's keyframe
         self._odometer = WheelOdometer(self.wheel)
         self._pending: deque[tuple[int, int]] = deque()
@@ -206,6 +207,15 @@ class Odometry:
         else:
             source = "encoder+gyro" if gyro_turn is not None and fu.gyro_usable else "encoder"
         x, y, yaw = fu.pose
+        if self._tilt_rows is not None and gyro_turn is not None and self._fusion_params.view_from_pitch:
+            # The chain's pose is where the pitched view puts it: a nose-down pitch turns a downward camera's view
+            # back, and the floor seems to have come forward. Through a dropout the pose carries the shift of the
+            # last frame seen.
+            if trusted:
+                self._view_pitch = self._pitch
+            shift = fu.slip.view_shift_m * self._view_pitch
+            x += shift * math.cos(yaw)
+            y += shift * math.sin(yaw)
         # Published: the chain's covariance, the view's offset, and the scale's: λ's uncertainty stretches the
         # path about its start.
         cov = fu.pose_cov + fu.view_cov
