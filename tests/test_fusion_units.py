@@ -99,10 +99,10 @@ def assert_is_the_flow(poses, distance_m):
 
 
 def drive(flow, distance, seconds, *, yaw_rate=None, bias=0.0, gyro_scale=1.0, wheel_scale=1.0, imu=True,
-          gyro_gap=None, each=None, pitch_rate=None, cam=None, **kw):  # fmt: skip
+          gyro_gap=None, each=None, pitch_rate=None, roll_rate=None, cam=None, **kw):  # fmt: skip
     """Runs an Odometry over the script; returns (odometry, poses). Encoder at 500 Hz, gyro at 200 Hz (the chassis
-    pitching at pitch_rate(t) when given), none of its samples in gyro_gap (t0, t1) when given; each(i, pose,
-    odometry) after every frame when given."""
+    pitching at pitch_rate(t), rolling at roll_rate(t) when given), none of its samples in gyro_gap (t0, t1) when
+    given; each(i, pose, odometry) after every frame when given."""
     odo = Odometry(cam or camera(), imu_rotation=np.eye(3) if imu else None, **kw)
     odo.estimator = flow
     poses = []
@@ -118,8 +118,8 @@ def drive(flow, distance, seconds, *, yaw_rate=None, bias=0.0, gyro_scale=1.0, w
         while tg <= t:
             if gyro_gap is None or not gyro_gap[0] <= tg < gyro_gap[1]:
                 wz = gyro_scale * (yaw_rate(tg) if yaw_rate else 0.0) + bias
-                wy = pitch_rate(tg) if pitch_rate else 0.0
-                gyro.append(ImuSample(round(tg * 1e9), (0.0, wy, wz), (0.0, 0.0, 9.81)))
+                wx, wy = roll_rate(tg) if roll_rate else 0.0, pitch_rate(tg) if pitch_rate else 0.0
+                gyro.append(ImuSample(round(tg * 1e9), (wx, wy, wz), (0.0, 0.0, 9.81)))
             tg += 1 / 200
         poses.append(odo.step(None, i * DT_NS, enc, gyro if imu else ()))
         if each is not None:
@@ -380,7 +380,7 @@ def test_a_wheel_that_spins_while_the_robot_stands_and_pitches_moves_nothing_sid
     # (The scripted floor does not move with the pitch as a pitched camera's would: the view's correction, which
     # would take that shift out, is off here, so that only the wheel's doing shows.)
     odo, poses = drive(ScriptedFlow(lambda t: (0.0, 0.0, 0.0)), lambda t: 0.5 * min(max(t - 1.0, 0.0), 1.0), 3.0,
-                       pitch_rate=pitch_rate, cam=cam, fusion_params=FusionParams(view_from_pitch=False))  # fmt: skip
+                       pitch_rate=pitch_rate, cam=cam, fusion_params=FusionParams(view_from_tilt=False))  # fmt: skip
     assert odo.slip_events == 1
     assert max(abs(p.y_m) for p in poses) == 0.0
     assert max(abs(p.x_m) for p in poses) < 0.001  # measured: 0.23 mm, before Slip saw the spin
@@ -447,7 +447,7 @@ def test_the_pose_takes_out_the_view_a_pitch_shifts():
     for correct in (True, False):
         flow, distance, pitch_rate = pitching_drive(lean=0.0, shift_m=shift)
         _, poses = drive(flow, distance, 3.0, pitch_rate=pitch_rate, cam=cam,
-                         fusion_params=FusionParams(view_from_pitch=correct, wheel_under_pitch=False))  # fmt: skip
+                         fusion_params=FusionParams(view_from_tilt=correct, wheel_under_pitch=False))  # fmt: skip
         behind[correct] = [distance(i / FPS) - p.x_m for i, p in enumerate(poses)]
     first, held = slice(round(1.15 * FPS), round(1.45 * FPS)), slice(round(1.15 * FPS), round(1.9 * FPS))
     assert min(behind[False][held]) > 0.007
@@ -462,5 +462,34 @@ def test_the_pose_takes_out_the_view_a_pitch_shifts():
     flow, distance, _ = pitching_drive(lean=0.0, shift_m=shift)
     _, plain = drive(flow, distance, 3.0, cam=cam, imu=False)
     flow, distance, _ = pitching_drive(lean=0.0, shift_m=shift)
-    _, off = drive(flow, distance, 3.0, cam=cam, imu=False, fusion_params=FusionParams(view_from_pitch=False))
+    _, off = drive(flow, distance, 3.0, cam=cam, imu=False, fusion_params=FusionParams(view_from_tilt=False))
     assert [p.x_m for p in plain] == [p.x_m for p in off]
+
+
+def test_the_pose_takes_out_the_view_a_roll_shifts():
+    # A roll to the right (1.5° for 0.8 s, as in a turn's lean) turns the view left by the camera's height × the
+    # roll: 5 mm, which the chain reads as the robot 5 mm left. The published pose takes it out.
+    cam = camera(math.radians(15))
+    h = cam.view_shift_per_tilt((0.0, 0.0, 0.2))[1, 0]
+    assert h == pytest.approx(0.2, abs=1e-3)
+    roll_rad, v = math.radians(1.5), 0.5
+
+    def roll(t):
+        return roll_rad * min(max((t - 1.05) / 0.05, 0.0), 1.0) * min(max((1.95 - t) / 0.05, 0.0), 1.0)
+
+    def roll_rate(t):
+        return (roll(t + 1e-4) - roll(t - 1e-4)) / 2e-4
+
+    def distance(t):
+        return max(t - 0.2, 0.0) * v
+
+    left = {}
+    for correct in (True, False):
+        flow = ScriptedFlow(lambda t: (distance(t), h * roll(t), 0.0))
+        _, poses = drive(flow, distance, 3.0, roll_rate=roll_rate, cam=cam,
+                         fusion_params=FusionParams(view_from_tilt=correct))  # fmt: skip
+        left[correct] = np.array([p.y_m for p in poses])
+    first = slice(round(1.15 * FPS), round(1.45 * FPS))
+    assert left[False][first].min() > 0.004
+    # Measured: 0.5 mm at first, 2.2 mm after 0.3 s (the band-pass fades a held roll as it does a pitch).
+    assert np.abs(left[True][first]).max() < 0.5 * left[False][first].min()

@@ -69,3 +69,16 @@ def test_the_floor_s_scale_per_pitch_follows_the_camera_s_tilt_and_lever():
     assert nadir.scale_per_pitch(at_camera) == pytest.approx(0.0, abs=0.06)
     assert nadir.scale_per_pitch((0.0, 0.01, 0.2)) == pytest.approx(0.12 / 0.2, abs=0.06)
     assert tilted.scale_per_pitch(at_camera) == pytest.approx(2 * math.tan(math.radians(15)), abs=0.06)
+
+
+def test_the_view_a_tilt_shifts_follows_the_rays_and_the_lever():
+    # The centre's ray, h·tan(α) ahead, turns with a nose-down pitch p by h(1 + tan²α)·p back along the floor; a
+    # camera 0.12 m ahead of the pivot also drops 0.12·p, which moves its view back by 0.12·tan(α)·p more. A roll
+    # r (right side down) turns the ray left by h·r; the camera, 1 cm left of the pivot, rises 0.01·r with it, and
+    # its view moves 0.01·tan(α)·r ahead.
+    h = 0.2
+    for deg in (0.0, 15.0):
+        t = math.tan(math.radians(deg))
+        tilt = camera(pitch_deg=deg).view_shift_per_tilt((0.0, 0.0, h))
+        assert tilt == pytest.approx(np.array([[0.01 * t, -(h * (1 + t * t) + 0.12 * t)], [h, 0.0]]), abs=1e-4)
+    assert camera(pitch_deg=15).view_shift_per_pitch((0.0, 0.0, h)) == pytest.approx(0.2466, abs=1e-4)

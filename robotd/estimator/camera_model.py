@@ -199,14 +199,22 @@ class CameraModel:
         span = float(np.linalg.norm(a[1] - a[0]) - np.linalg.norm(b[1] - b[0]))
         return abs(span) / (2 * self._PITCH_STEP_RAD * self._PITCH_BASE_M)
 
+    def view_shift_per_tilt(self, pivot: tuple[float, float, float]) -> np.ndarray:
+        """How the floor point seen at the image centre moves (x, y m in the base frame) per radian of the base's
+        roll and of its pitch about `pivot`: a 2×2 (columns roll, pitch; zeros where the centre does not see the
+        floor). A nose-down pitch turns a downward camera's view back, a roll to the right turns it left."""
+        centre = self.pixel_to_floor(np.array([[self.intrinsics.cx, self.intrinsics.cy]]))
+        if not np.isfinite(centre).all():
+            return np.zeros((2, 2))
+        d = self._PITCH_STEP_RAD
+        cols = [self.tilted_floor(centre, r, p, pivot)[0] - self.tilted_floor(centre, -r, -p, pivot)[0]
+                for r, p in ((d, 0.0), (0.0, d))]  # fmt: skip
+        return np.column_stack(cols) / (2 * d)
+
     def view_shift_per_pitch(self, pivot: tuple[float, float, float]) -> float:
         """How far the floor point seen at the image centre moves per radian of the base's pitch about `pivot`
         (m/rad, magnitude; 0 where the centre does not see the floor)."""
-        pitched = self._pitched_centre(pivot)
-        if pitched is None:
-            return 0.0
-        a, b = pitched
-        return float(np.linalg.norm(a[0] - b[0])) / (2 * self._PITCH_STEP_RAD)
+        return float(np.linalg.norm(self.view_shift_per_tilt(pivot)[:, 1]))
 
     def metres_per_pixel(self, pixel: tuple[float, float] | None = None) -> float:
         """Floor distance covered by one pixel step at a pixel (default: the principal point)."""

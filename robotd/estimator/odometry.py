@@ -102,9 +102,12 @@ class Odometry:
         pivot = (0.0, 0.0, self.camera.mount.height_m)
         self._fusion.pitch_scale = self._fusion.slip.scale_per_rad = self.camera.scale_per_pitch(pivot)
         self._fusion.slip.view_shift_m = self.camera.view_shift_per_pitch(pivot)
+        tilt = self.camera.view_shift_per_tilt(pivot).tolist()
+        (self._view_roll_x, self._view_pitch_x), (self._view_roll_y, self._view_pitch_y) = tilt
         self._pitch = 0.0  # the chassis' pitch about its slow mean, rad (PITCH_HP_S)
+        self._roll = 0.0  # …and its roll, alike
         self._pitch_held = 0.0  # _pitch averaged over PITCH_LP_S
-        self._view_pitch = 0.0  # the pitch the chain's pose was last seen at (held through a dropout)
+        self._view_tilt = (0.0, 0.0)  # the roll and pitch the chain's pose was last seen at (held through a dropout)
         self._wheel_kf: float | None = None  # the wheel's distance at the flow's keyframe
         self._odometer = WheelOdometer(self.wheel)
         self._pending: deque[tuple[int, int]] = deque()
@@ -207,15 +210,18 @@ class Odometry:
         else:
             source = "encoder+gyro" if gyro_turn is not None and fu.gyro_usable else "encoder"
         x, y, yaw = fu.pose
-        if self._tilt_rows is not None and gyro_turn is not None and self._fusion_params.view_from_pitch:
-            # The chain's pose is where the pitched view puts it: a nose-down pitch turns a downward camera's view
-            # back, and the floor seems to have come forward. Through a dropout the pose carries the shift of the
-            # last frame seen.
+        if self._tilt_rows is not None and gyro_turn is not None and self._fusion_params.view_from_tilt:
+            # The chain's pose is where the tilted view puts it: a nose-down pitch turns a downward camera's view
+            # back (the floor seems to have come forward), a roll to the right turns it left. Through a dropout
+            # the pose carries the shift of the last frame seen.
             if trusted:
-                self._view_pitch = self._pitch
-            shift = fu.slip.view_shift_m * self._view_pitch
-            x += shift * math.cos(yaw)
-            y += shift * math.sin(yaw)
+                self._view_tilt = (self._roll, self._pitch)
+            roll, pitch = self._view_tilt
+            dx = self._view_roll_x * roll + self._view_pitch_x * pitch
+            dy = self._view_roll_y * roll + self._view_pitch_y * pitch
+            c, s = math.cos(yaw), math.sin(yaw)
+            x -= c * dx - s * dy
+            y -= s * dx + c * dy
         # Published: the chain's covariance, the view's offset, and the scale's: λ's uncertainty stretches the
         # path about its start.
         cov = fu.pose_cov + fu.view_cov
@@ -272,7 +278,9 @@ class Odometry:
         m[0] += u * (wx - m[0])
         m[1] += u * (wy - m[1])
         self._tilt_ms += min(1.0, h / TILT_MS_S) * ((wx - m[0]) ** 2 + (wy - m[1]) ** 2 - self._tilt_ms)
-        self._pitch += (wy - m[1]) * h - self._pitch * min(1.0, h / PITCH_HP_S)
+        leak = min(1.0, h / PITCH_HP_S)
+        self._pitch += (wy - m[1]) * h - self._pitch * leak
+        self._roll += (wx - m[0]) * h - self._roll * leak
         self._pitch_held += min(1.0, h / PITCH_LP_S) * (self._pitch - self._pitch_held)
 
     def _advance_wheel(self, t_ns: int) -> float:

@@ -81,9 +81,10 @@ class FusionParams(_Params):
     # While the IMU sees the chassis pitch (speeding up, braking), the flow's scale follows the pitch and the wheel
     # carries the distance in proportion (robotd/estimator/fusion.py, _with_wheel). False: the flow's distance only.
     wheel_under_pitch: bool = Field(True, description="the wheel's distance weighs in while the chassis pitches")
-    # With an IMU: the pitch moves the floor the camera sees by view_shift_per_pitch × the pitch (4 mm at 1° for a
-    # camera 15° ahead), and the chain's pose with it until the pitch comes back; the published pose takes it out.
-    view_from_pitch: bool = Field(True, description="the pose corrected for the view's shift by the chassis' pitch")
+    # With an IMU: the pitch and roll move the floor the camera sees (CameraModel.view_shift_per_tilt: 4.3 mm at 1°
+    # of pitch for a camera 15° ahead, 3.5 mm at 1° of roll), and the chain's pose with it until they come back;
+    # the published pose takes it out.
+    view_from_tilt: bool = Field(True, description="the pose corrected for the view's shift by the chassis' tilt")
     pitch_sigma_rad: float = Field(0.005, ge=0, description="rad: bounce and an uneven floor")
     # After a dropout longer than a few frames the floor's fits are chained again only after this many in a row
     # of at least this quality: the first fits of a returning floor crowd into its textured edge.
