@@ -438,32 +438,53 @@ def test_through_a_blank_turn_the_wheel_s_offset_is_taken_off_its_distance():
 
 
 def test_the_pose_takes_out_the_view_a_pitch_shifts():
-    # A 2° pitch held for 0.8 s shifts the 15° camera's view by 9 mm: the chain's pose is that far behind until the
+    # A 2° pitch held for 0.8 s shifts the 15° camera's view by 8.6 mm: the chain's pose is that far behind until the
     # pitch comes back. With an IMU the published pose takes the shift out, by the pitch as the IMU sees it (a
-    # band-pass: most of a held pitch at first, less as it is held).
+    # band-pass: most of a held pitch at first, less as it is held, and the other way for a while after it).
+    # The shipped settings (the wheel carries the distance while the chassis pitches, too).
     cam = camera(math.radians(15))
     shift = cam.view_shift_per_pitch((0.0, 0.0, 0.2))
     behind = {}
     for correct in (True, False):
         flow, distance, pitch_rate = pitching_drive(lean=0.0, shift_m=shift)
         _, poses = drive(flow, distance, 3.0, pitch_rate=pitch_rate, cam=cam,
-                         fusion_params=FusionParams(view_from_tilt=correct, wheel_under_pitch=False))  # fmt: skip
-        behind[correct] = [distance(i / FPS) - p.x_m for i, p in enumerate(poses)]
-    first, held = slice(round(1.15 * FPS), round(1.45 * FPS)), slice(round(1.15 * FPS), round(1.9 * FPS))
-    assert min(behind[False][held]) > 0.007
-    assert max(map(abs, behind[True][first])) < 0.4 * min(behind[False][first])  # measured: 2.8 of 7.5-8.6 mm
-    assert np.mean(np.abs(behind[True][held])) < 0.5 * np.mean(behind[False][held])  # 3.4 of 8.0 mm
-    # The price of the band-pass: once the pitch is back it reads the other way for a while (5.6 mm at most, 1.7
-    # mm still a second later), where the chain alone is right again.
-    after = slice(round(1.95 * FPS), None)
-    assert max(map(abs, behind[True][after])) < 0.75 * max(behind[False][held])
-    assert abs(behind[True][-1]) < 2.5e-3
+                         fusion_params=FusionParams(view_from_tilt=correct))  # fmt: skip
+        behind[correct] = np.array([distance(i / FPS) - p.x_m for i, p in enumerate(poses)])
+    held, after = slice(round(1.15 * FPS), round(1.9 * FPS)), slice(round(1.95 * FPS), None)
+    fixed, chain = behind[True], behind[False]
+    assert chain[held].min() > 0.006  # measured: 7.6 mm on average
+    assert np.abs(fixed[held]).mean() < 0.5 * chain[held].mean()  # measured: 3.0 mm
+    # The worst along the whole drive is less (5.1 and 6.7 mm the other way after it, against 8.6)…
+    assert np.abs(fixed).max() < 0.85 * np.abs(chain).max()
+    # …but the band-pass's other way is the price: 6.7 mm after the pitch, 2.8 mm a second later (1.4 and 1.1 mm
+    # without the correction). With the flow's scale leaning as well (1.2 × the pitch), the worst is 16.7 mm
+    # against 17.6, and 13.5 mm at the end against 11.8.
+    assert np.abs(fixed[after]).max() < 0.85 * chain[held].max()
+    assert abs(fixed[-1]) < 3.5e-3
     # Without an IMU nothing changes.
     flow, distance, _ = pitching_drive(lean=0.0, shift_m=shift)
     _, plain = drive(flow, distance, 3.0, cam=cam, imu=False)
     flow, distance, _ = pitching_drive(lean=0.0, shift_m=shift)
     _, off = drive(flow, distance, 3.0, cam=cam, imu=False, fusion_params=FusionParams(view_from_tilt=False))
     assert [p.x_m for p in plain] == [p.x_m for p in off]
+
+
+def test_a_dropout_through_a_pitch_leaves_no_view_shift_behind():
+    # The floor lost from 0.95 s to 1.25 s, across the pitch's onset: the dead reckoning carries the shift of the
+    # last frame seen (none), the returning floor's keyframe is taken at the pitch of then, and the chain keeps
+    # the difference for good (7.5 mm; the correction once left 7.7): taken out at the floor's return.
+    cam = camera(math.radians(15))
+    shift = cam.view_shift_per_pitch((0.0, 0.0, 0.2))
+    end = {}
+    for correct in (True, False):
+        flow, distance, pitch_rate = pitching_drive(lean=0.0, shift_m=shift)
+        flow.fit = lambda i: (not 0.95 * FPS <= i < 1.25 * FPS, 0.9)
+        _, poses = drive(flow, distance, 6.0, pitch_rate=pitch_rate, cam=cam,
+                         fusion_params=FusionParams(view_from_tilt=correct, wheel_under_pitch=False))  # fmt: skip
+        assert poses[round(1.1 * FPS)].source != "fused"  # the floor was lost
+        end[correct] = distance((len(poses) - 1) / FPS) - poses[-1].x_m
+    assert abs(end[False]) > 0.006
+    assert abs(end[True]) < 0.25 * abs(end[False])  # measured: 1.1 of 7.5 mm
 
 
 def test_the_pose_takes_out_the_view_a_roll_shifts():

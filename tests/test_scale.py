@@ -309,7 +309,7 @@ def test_the_offset_the_fusion_uses_is_the_one_that_goes_with_the_applied_scale(
     feed_turning(est, lambda t: v * t, lambda t: kappa * v * t, wheel_y_m=0.07, floor_noise_m=0.0005,
                  duration_s=12.0)  # fmt: skip
     assert est.applied == 1.0 and est.sigma > scale.MEASURED_SIGMA
-    y, y_sigma = est.wheel_offset
+    y, y_sigma = est.wheel_offset_at(est.applied)
     assert y == pytest.approx(0.07, abs=0.003) and y_sigma < 0.005
     assert est.wheel_offset_sigma_m > 3 * y_sigma  # the fit's y alone: its marginal, far less sure
 
@@ -331,3 +331,16 @@ def test_a_fit_that_turns_implausible_holds_the_applied_scale():
     assert at_turns == pytest.approx(1.03, abs=0.003)
     assert not applied[-1][1]  # the fit did go implausible…
     assert all(a == pytest.approx(at_turns, abs=0.003) for a, _ in applied[round(8.0 * FPS) :])  # …and λ held
+
+
+def test_a_wheel_off_the_centre_line_is_learnt_backwards_too():
+    # The same S reversed: the wheel still rolls s − y·θ, and y is where it was (its sign once flipped: −0.069).
+    v, amp, w = 0.25, 2.0, 2 * math.pi / 1.5
+
+    def heading(t):
+        return amp / w * (1.0 - math.cos(w * v * t))
+
+    est = ScaleEstimator()
+    feed_turning(est, lambda t: -v * t, heading, scale=1.04, wheel_y_m=0.07, floor_noise_m=0.0005, duration_s=16.0)
+    assert est.wheel_offset_m == pytest.approx(0.07, abs=0.007)
+    assert est.scale == pytest.approx(1.04, abs=0.003)

@@ -107,7 +107,9 @@ class Odometry:
         self._pitch = 0.0  # the chassis' pitch about its slow mean, rad (PITCH_HP_S)
         self._roll = 0.0  # …and its roll, alike
         self._pitch_held = 0.0  # _pitch averaged over PITCH_LP_S
-        self._view_tilt = (0.0, 0.0)  # the roll and pitch the chain's pose was last seen at (held through a dropout)
+        self._view_shift = (0.0, 0.0)  # the view's shift by the tilt at the last frame seen (odometry frame)…
+        self._view_baked = (0.0, 0.0)  # …and what dropouts left of it in the chain
+        self._view_lost = False  # frames not chained since the last that was
         self._wheel_kf: float | None = None  # the wheel's distance at the flow's keyframe
         self._odometer = WheelOdometer(self.wheel)
         self._pending: deque[tuple[int, int]] = deque()
@@ -177,7 +179,8 @@ class Odometry:
             if self._tilt_rows is not None and gyro_turn is not None:
                 pitch = self._pitch_held
                 if self._wheel_kf is not None and self._wheel_now is not None:
-                    wheel = WheelSinceKeyframe(self._wheel_now - self._wheel_kf, *self._scale.wheel_offset)
+                    offset = self._scale.wheel_offset_at(self._lam)
+                    wheel = WheelSinceKeyframe(self._wheel_now - self._wheel_kf, *offset)
             chain_turn = fu.floor_seen(f.rel, f.rel_cov, f.keyframe, self._lam, wheel, pitch)
             fu.yaw_rate = f.velocity[2]
             vx = f.velocity[0] * self._lam
@@ -192,7 +195,7 @@ class Odometry:
             fu.memory.add(self._floor_path, fu.pose[2], f.quality)
             self._heading += chain_turn
         else:
-            fu.floor_lost(ds, dt, gyro_turn, still, f.keyframe, self._scale.wheel_offset)
+            fu.floor_lost(ds, dt, gyro_turn, still, f.keyframe, self._scale.wheel_offset_at(self._lam))
             vx = self._wheel_speed
             self._last_rel = (0.0, 0.0, 0.0) if f.keyframe else None
         if f.keyframe and not fu.slip.slipping:
@@ -210,18 +213,8 @@ class Odometry:
         else:
             source = "encoder+gyro" if gyro_turn is not None and fu.gyro_usable else "encoder"
         x, y, yaw = fu.pose
-        if self._tilt_rows is not None and gyro_turn is not None and self._fusion_params.view_from_tilt:
-            # The chain's pose is where the tilted view puts it: a nose-down pitch turns a downward camera's view
-            # back (the floor seems to have come forward), a roll to the right turns it left. Through a dropout
-            # the pose carries the shift of the last frame seen.
-            if trusted:
-                self._view_tilt = (self._roll, self._pitch)
-            roll, pitch = self._view_tilt
-            dx = self._view_roll_x * roll + self._view_pitch_x * pitch
-            dy = self._view_roll_y * roll + self._view_pitch_y * pitch
-            c, s = math.cos(yaw), math.sin(yaw)
-            x -= c * dx - s * dy
-            y -= s * dx + c * dy
+        if self._tilt_rows is not None and self._fusion_params.view_from_tilt:
+            x, y = self._untilted(x, y, yaw, trusted, gyro_turn is not None)
         # Published: the chain's covariance, the view's offset, and the scale's: λ's uncertainty stretches the
         # path about its start.
         cov = fu.pose_cov + fu.view_cov
@@ -232,6 +225,27 @@ class Odometry:
             cov[:2, :2] += ((v * (x * x), v * xy), (v * xy, v * (y * y)))
         quality = f.quality if trusted else 0.0
         return OdometryPose(t_ns, x, y, yaw, vx, fu.yaw_rate, cov, quality, source, f, slipping)
+
+    def _untilted(self, x: float, y: float, yaw: float, trusted: bool, tilt_fresh: bool) -> tuple[float, float]:
+        """The chain's position less the view's shift by the chassis' tilt. The chain's pose is where the tilted view
+        puts it: a nose-down pitch turns a downward camera's view back (the floor seems to have come forward), a
+        roll to the right turns it left, by the shift of the tilt now, since the chain telescopes. A dead reckoning
+        carries the shift of the last frame seen; the floor's first fit after it is chained from the keyframe the
+        returning floor gives, at the tilt of then: the difference stays in the chain, and is taken out for good.
+        While the IMU's readings stop, the last shift is held."""
+        if trusted and tilt_fresh:
+            dx = self._view_roll_x * self._roll + self._view_pitch_x * self._pitch
+            dy = self._view_roll_y * self._roll + self._view_pitch_y * self._pitch
+            c, s = math.cos(yaw), math.sin(yaw)
+            now = (c * dx - s * dy, s * dx + c * dy)  # in the odometry frame
+            if self._view_lost:
+                held = self._view_shift
+                self._view_baked = (self._view_baked[0] + held[0] - now[0], self._view_baked[1] + held[1] - now[1])
+                self._view_lost = False
+            self._view_shift = now
+        elif not trusted:
+            self._view_lost = True
+        return x - self._view_shift[0] - self._view_baked[0], y - self._view_shift[1] - self._view_baked[1]
 
     # -- inputs ----------------------------------------------------------------------------------------------------
     def _integrate_gyro(self, samples: Iterable[ImuSample], t_ns: int) -> float | None:
@@ -333,7 +347,7 @@ class Odometry:
         at = hist.at(t)
         floor, heading = (None, 0.0) if at is None else at
         pitch = self._pitch if self._tilt_rows is not None else 0.0
-        return slip.check(t * 1e-9, wheel, floor, pitch, heading, self._scale.wheel_offset)
+        return slip.check(t * 1e-9, wheel, floor, pitch, heading, self._scale.wheel_offset_at(self._lam))
 
     def _wheel_still(self, t_ns: int) -> bool:
         """No count for a while: the robot stands (an automobile-type chassis then cannot turn)."""

@@ -18,7 +18,7 @@ the measurement and from the wheel's own diameter, a fraction of a per cent off 
 `WHEEL_SIGMA`), or it is not (λ anywhere within ±`MISCALIBRATED_SIGMA`, a priori `MISCALIBRATED_PRIOR` likely).
 It is applied only once measured to ±MEASURED_SIGMA (a circle cannot tell λ from y: nothing is applied there),
 and changed only while y is where a rear wheel can be (WHEEL_Y_MAX_M: a fit that is not holds λ where it was).
-The fusion predicts the wheel from the flow times the applied λ: the y it takes (`wheel_offset`) is the fit's y
+The fusion predicts the wheel from the flow times the applied λ: the y it takes (`wheel_offset_at`) is the fit's y
 given that λ, which a circle knows well where it knows neither alone.
 A calibrated camera and a wheel within its tolerance keep the applied λ within a few hundredths of a per cent of
 one, so the fused estimate stays the flow's where the floor is seen; a camera height a few per cent off is caught
@@ -87,11 +87,10 @@ class _Window(NamedTuple):
     t_ns: int
     wheel_m: float  # |Δwheel|
     floor_m: float  # |Δflow|
-    sign: float  # of Δflow: backwards is -1
     fresh: bool  # the first of a stretch
     stretch: int
     end: int  # _Bound.n where it ends
-    own_kappa: float  # Δθ/Δflow over the window alone
+    own_kappa: float  # Δθ/Δflow over the window alone (signed Δflow: the curvature of the path, either way)
 
 
 class FloorTrack:
@@ -166,20 +165,20 @@ class ScaleEstimator:
     @property
     def wheel_offset_plausible(self) -> bool:
         """Whether the fit puts the wheel where a rear wheel can be, within WHEEL_Y_MAX_M of the centre line: λ is
-        acted on only then. (Strictly, not to 2σ: early in a drive of one turn's sign the fit is surer than it is
-        right, and λ 3.5 % off came with y 10 ± 1.3 cm.)"""
+        acted on only then. Strictly, not to 2σ nor with a margin: early in a drive of one turn's sign the fit is
+        surer than it is right (λ 3.5 % off came with y 10 ± 1.3 cm), and a cut at 8.5 cm let such fits through
+        (tuning drives' mean worst error 0.144 → 0.148 %, 0.171 at 10 cm). A fit that scatters about a rear wheel's
+        own 7 cm is then held about every other window: held, not dropped."""
         return abs(self.wheel_offset_m) < WHEEL_Y_MAX_M
 
-    @property
-    def wheel_offset(self) -> tuple[float, float]:
+    def wheel_offset_at(self, lam: float) -> tuple[float, float]:
         """(y, σ) for the fusion's blend, dead reckoning and slip check, which predict the wheel from the flow times
-        `applied`: so y given λ = `applied`, from the fit's joint distribution of the two. On a circle the fit
-        knows λ·(1 − y·κ) well and each alone badly; y alone, beside a λ not applied, would be as far off as λ
-        (5 cm for 5 %). Where even that puts the wheel further out than a rear wheel can be (WHEEL_Y_MAX_M, to
-        2σ), it is unknown: 0 ± WHEEL_Y_MAX_M."""
-        a = self.applied
-        y = -(self._fit[1] - self._b_slope * (a - self._fit[0])) / a
-        sigma = math.sqrt(self._b_given_a_var) / a
+        lam (the λ the odometry applies: `applied`, or 1 with the online scale off): so y given λ = lam, from the
+        fit's joint distribution of the two. On a circle the fit knows λ·(1 − y·κ) well and each alone badly; y
+        alone, beside a λ not applied, would be as far off as λ (5 cm for 5 %). Where even that puts the wheel
+        further out than a rear wheel can be (WHEEL_Y_MAX_M, to 2σ), it is unknown: 0 ± WHEEL_Y_MAX_M."""
+        y = -(self._fit[1] - self._b_slope * (lam - self._fit[0])) / lam
+        sigma = math.sqrt(self._b_given_a_var) / lam
         return (y, sigma) if abs(y) - 2.0 * sigma < WHEEL_Y_MAX_M else (0.0, WHEEL_Y_MAX_M)
 
     @property
@@ -229,8 +228,7 @@ class ScaleEstimator:
         if dw * df <= 0 or not plausible or abs(kappa) > MAX_CURVATURE:
             self._fresh_stretch = True  # not a scale error: a slip the detector missed, or a stretch gone wrong
         else:
-            sign = 1.0 if df > 0 else -1.0
-            self._pending.append(_Window(t_ns, abs(dw), abs(df), sign, self._fresh_stretch, self._stretch,
+            self._pending.append(_Window(t_ns, abs(dw), abs(df), self._fresh_stretch, self._stretch,
                                          self._n_bounds - 1, kappa))  # fmt: skip
             self._fresh_stretch = False
         changed = False
@@ -239,7 +237,7 @@ class ScaleEstimator:
             if win.stretch == self._stretch and self._n_bounds - 1 < win.end + CURVATURE_SIDE:
                 break  # the windows after it are still to come
             self._pending.popleft()
-            self._commit(win.wheel_m, win.floor_m, win.sign * self._curvature(win), win.fresh)
+            self._commit(win.wheel_m, win.floor_m, self._curvature(win), win.fresh)
             changed = True
         return changed
 
@@ -324,16 +322,16 @@ class ScaleEstimator:
         odds = MISCALIBRATED_PRIOR / (1.0 - MISCALIBRATED_PRIOR) * math.exp(min(log_odds, 50.0))
         self.miscalibrated = odds / (1.0 + odds)
         gain = MISCALIBRATED_SIGMA**2 / far  # the posterior mean of λ if miscalibrated
-        # Applied only once λ is measured to within half the spread of the miscalibration it is tested for: before
-        # that (the first decimetres, or turns that make λ and y inseparable: a circle, two turns alike, σ 0.1) the
-        # mixture's mean would move λ by its prior's share alone, p·gain·off (0.4 % on two turns with λ̂ 10 % off),
-        # and the flow's own scale stands.
-        if self.sigma < MEASURED_SIGMA and not self.wheel_offset_plausible:
-            return  # a fit that puts the wheel where no rear wheel is is not one to act on: λ stays as it was
-        weight = self.miscalibrated if self.sigma < MEASURED_SIGMA else 0.0
-        step = weight * gain * off
-        # Below 0.01 % a scale is not worth applying: the fused pose then stays the flow's bit for bit.
-        self.applied = 1.0 if abs(step) < 1e-4 else min(BOUNDS[1], max(BOUNDS[0], 1.0 + step))
+        # Applied only once λ is measured to MEASURED_SIGMA: before that (the first decimetres, or turns that make λ
+        # and y inseparable: a circle, two turns alike, σ 0.1) the mixture's mean would move λ by its prior's share
+        # alone, p·gain·off (0.4 % on two turns with λ̂ 10 % off), and the flow's own scale stands. A fit that puts
+        # the wheel where no rear wheel is is not one to act on: λ stays as it was (its variance is the mixture's
+        # about it, as below).
+        if not (self.sigma < MEASURED_SIGMA and not self.wheel_offset_plausible):
+            weight = self.miscalibrated if self.sigma < MEASURED_SIGMA else 0.0
+            step = weight * gain * off
+            # Below 0.01 % a scale is not worth applying: the fused pose then stays the flow's bit for bit.
+            self.applied = 1.0 if abs(step) < 1e-4 else min(BOUNDS[1], max(BOUNDS[0], 1.0 + step))
         # The mixture's variance about what is applied: the calibrated camera's λ is one, the other's is the
         # measured λ pulled towards one by its prior.
         m1 = 1.0 + gain * off
