@@ -81,7 +81,8 @@ estimator:
     return_frames: 3          # ...this many times in a row
     wheel_scale_sigma: 0.005  # the wheel's circumference known to this share (dead reckoning)
     wheel_under_pitch: true   # with an IMU: the wheel carries the distance while the chassis pitches (docs/estimator.md)
-    view_from_tilt: true      # with an IMU: the pose takes out the view's shift by the chassis' pitch and roll
+    view_from_tilt: true      # with an IMU: the pose takes out the view's shift by the chassis' pitch and roll...
+    tilt_pivot_height_m: null # ...about a point this high above the rear axle (null: the camera's height)
     dropout_curvature_sigma: 0.005  # 1/m per √m a held steering may wander through a dropout without a gyro
     gyro_noise_rps_rthz: 1.5e-4     # the gyro's rate noise density (data sheet), with margin
     gyro_bias_sigma_rps: 0.01       # its bias before it is learnt (0.57 °/s)

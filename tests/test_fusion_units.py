@@ -514,3 +514,8 @@ def test_the_pose_takes_out_the_view_a_roll_shifts():
     assert left[False][first].min() > 0.004
     # Measured: 0.5 mm at first, 2.2 mm after 0.3 s (the band-pass fades a held roll as it does a pitch).
     assert np.abs(left[True][first]).max() < 0.5 * left[False][first].min()
+    # A chassis that rolls about a point on the floor carries the camera sideways with the roll: no shift to take out.
+    flow = ScriptedFlow(lambda t: (distance(t), h * roll(t), 0.0))
+    _, poses = drive(flow, distance, 3.0, roll_rate=roll_rate, cam=cam,
+                     fusion_params=FusionParams(tilt_pivot_height_m=0.0))  # fmt: skip
+    assert np.abs(np.array([p.y_m for p in poses]) - left[False]).max() < 1e-6

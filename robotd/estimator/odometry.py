@@ -97,9 +97,10 @@ class Odometry:
         lever = (self.camera.mount.x_m, self.camera.mount.y_m)
         self._fusion = Fusion(self._fusion_params, self.wheel.metres_per_count, gyro=self._yaw_axis is not None,
                               lever_m=lever)  # fmt: skip
-        # The flow's scale follows the chassis' pitch; it pitches about a point above the rear axle at about the
-        # camera's height (fusion.py, _with_wheel).
-        pivot = (0.0, 0.0, self.camera.mount.height_m)
+        # The flow's scale follows the chassis' pitch; it pitches about a point above the rear axle, at the camera's
+        # height unless told (fusion.py, _with_wheel).
+        pivot_z = self._fusion_params.tilt_pivot_height_m
+        pivot = (0.0, 0.0, self.camera.mount.height_m if pivot_z is None else pivot_z)
         self._fusion.pitch_scale = self._fusion.slip.scale_per_rad = self.camera.scale_per_pitch(pivot)
         self._fusion.slip.view_shift_m = self.camera.view_shift_per_pitch(pivot)
         tilt = self.camera.view_shift_per_tilt(pivot).tolist()

@@ -85,6 +85,10 @@ class FusionParams(_Params):
     # of pitch for a camera 15° ahead, 3.5 mm at 1° of roll), and the chain's pose with it until they come back;
     # the published pose takes it out.
     view_from_tilt: bool = Field(True, description="the pose corrected for the view's shift by the chassis' tilt")
+    # Where the chassis pitches and rolls about, above the rear axle's centre: the camera's height when not given
+    # (the simulator's chassis). A chassis on stiff tyres without suspension tilts nearer the floor, where the
+    # camera moves with the tilt and its view shifts less (docs/estimator.md).
+    tilt_pivot_height_m: float | None = Field(None, ge=0, description="m above the floor; null: the camera's height")
     pitch_sigma_rad: float = Field(0.005, ge=0, description="rad: bounce and an uneven floor")
     # After a dropout longer than a few frames the floor's fits are chained again only after this many in a row
     # of at least this quality: the first fits of a returning floor crowd into its textured edge.
