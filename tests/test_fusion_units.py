@@ -54,13 +54,13 @@ class ScriptedFlow:
         rel = (rel[0] + self._rng.normal(0, self.noise), rel[1] + self._rng.normal(0, self.noise), rel[2])
         if self.yaw_noise:
             rel = (rel[0], rel[1], rel[2] + self._rng.normal(0, self.yaw_noise))
-        self.pose = compose(self.kf_est, rel)
+        before, self.pose = self.pose, compose(self.kf_est, rel)
         renew = math.hypot(rel[0], rel[1]) > self.renew_m
         if renew:
             self.kf_true, self.kf_est = true, self.pose
         cov = np.diag([1e-8, 1e-8, max(1e-6, self.yaw_noise**2)])
-        return FlowStep(t_ns, self.pose, cov, (0, 0, 0), cov, (0.3, 0.0, 0.0), quality, True, keyframe=renew,
-                        rel=rel, rel_cov=cov)  # fmt: skip
+        return FlowStep(t_ns, self.pose, cov, between(before, self.pose), cov, (0.3, 0.0, 0.0), quality, True,
+                        keyframe=renew, rel=rel, rel_cov=cov)  # fmt: skip
 
 
 def camera(pitch_rad=0.0):
@@ -469,6 +469,21 @@ def test_the_pose_takes_out_the_view_a_pitch_shifts():
     assert [p.x_m for p in plain] == [p.x_m for p in off]
 
 
+def test_a_pitch_that_does_not_shift_the_view_teaches_the_gain_so():
+    # A chassis that pitches about its tyres' contact carries the camera with the pitch, and the view does not
+    # shift; the geometry's prior (a pivot at the camera's height) says 0.25 m/rad. The flow's steps along against
+    # the wheel's show no shift, and the gain learnt from them puts the pose within a few millimetres where the
+    # prior alone would take 8.6 mm off a 2° pitch.
+    cam = camera(math.radians(15))
+    flow, distance, pitch_rate = pitching_drive(lean=0.0, shift_m=0.0)
+    odo, poses = drive(flow, distance, 3.0, pitch_rate=pitch_rate, cam=cam)
+    assert odo._pitch_view.prior == pytest.approx(-0.2466, abs=1e-3)
+    assert abs(odo._view_pitch_x) < 0.05  # measured: −0.031
+    held = slice(round(1.2 * FPS), round(1.9 * FPS))
+    # Measured: 2.5 mm at most (0.4 without the correction; 8.6 with the prior's gain).
+    assert max(abs(distance(i / FPS) - p.x_m) for i, p in list(enumerate(poses))[held]) < 0.004
+
+
 def test_a_dropout_through_a_pitch_leaves_no_view_shift_behind():
     # The floor lost from 0.95 s to 1.25 s, across the pitch's onset: the dead reckoning carries the shift of the
     # last frame seen (none), the returning floor's keyframe is taken at the pitch of then, and the chain keeps
@@ -514,8 +529,21 @@ def test_the_pose_takes_out_the_view_a_roll_shifts():
     assert left[False][first].min() > 0.004
     # Measured: 0.5 mm at first, 2.2 mm after 0.3 s (the band-pass fades a held roll as it does a pitch).
     assert np.abs(left[True][first]).max() < 0.5 * left[False][first].min()
-    # A chassis that rolls about a point on the floor carries the camera sideways with the roll: no shift to take out.
+    # A chassis said to roll about a point on the floor (which carries the camera sideways with the roll: no view
+    # shift) whose view does shift: the flow's sideways steps teach the gain anyway, from the roll's first step.
     flow = ScriptedFlow(lambda t: (distance(t), h * roll(t), 0.0))
-    _, poses = drive(flow, distance, 3.0, roll_rate=roll_rate, cam=cam,
-                     fusion_params=FusionParams(tilt_pivot_height_m=0.0))  # fmt: skip
-    assert np.abs(np.array([p.y_m for p in poses]) - left[False]).max() < 1e-6
+    odo, poses = drive(flow, distance, 3.0, roll_rate=roll_rate, cam=cam,
+                       fusion_params=FusionParams(tilt_pivot_height_m=0.0))  # fmt: skip
+    assert odo._roll_view.prior == pytest.approx(0.0, abs=1e-6) and odo._view_roll_y == pytest.approx(h, abs=0.01)
+    assert np.abs(np.array([p.y_m for p in poses])[first]).max() < 0.5 * left[False][first].min()
+    # The other way round: the geometry's prior (the camera's height) on a chassis whose view the roll does not
+    # shift (it rolls about the floor): the fixed gain would put the pose 5 mm right; the learnt one, next to none.
+    flow = ScriptedFlow(lambda t: (distance(t), 0.0, 0.0))
+    odo, poses = drive(flow, distance, 3.0, roll_rate=roll_rate, cam=cam)
+    assert odo._view_roll_y < 0.02
+    assert max(abs(p.y_m) for p in poses[round(1.15 * FPS) :]) < 0.5e-3
+    # …and one that is right about it (no shift in the flow): nothing is taken out, the prior stands.
+    flow = ScriptedFlow(lambda t: (distance(t), 0.0, 0.0))
+    odo, poses = drive(flow, distance, 3.0, roll_rate=roll_rate, cam=cam,
+                       fusion_params=FusionParams(tilt_pivot_height_m=0.0))  # fmt: skip
+    assert max(abs(p.y_m) for p in poses) < 1e-4

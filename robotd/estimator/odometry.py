@@ -33,6 +33,30 @@ PITCH_HP_S = 1.0
 # …and averaged over this long: a bounce (2 Hz or so) scales the flow up and down by turns, which the chain averages
 # out; a pitch held for as long as the chassis speeds up or brakes it keeps.
 PITCH_LP_S = 0.25
+# The view's shift per radian of roll and of pitch is learnt (ViewGain) about the geometry's prior, this sure of it:
+# a pivot anywhere from the floor to twice the camera's height.
+VIEW_GAIN_PRIOR_M = 0.1
+
+
+class ViewGain:
+    """A gain learnt by least squares from a prior (VIEW_GAIN_PRIOR_M sure of it): the view's shift per radian of a
+    tilt, from each frame's tilt change and the step it shows; the steps' noise is followed as they come."""
+
+    NOISE_RATE = 0.01  # a frame's share in the noise's running mean
+
+    def __init__(self, prior: float, noise_m: float) -> None:
+        self.prior, self.gain = prior, prior
+        self._noise = noise_m * noise_m
+        self._sxx = self._sxy = 0.0
+
+    def update(self, tilt_step: float, shift_m: float) -> float:
+        r = shift_m - self.gain * tilt_step
+        self._noise += self.NOISE_RATE * (r * r - self._noise)
+        self._sxx += tilt_step * tilt_step
+        self._sxy += tilt_step * shift_m
+        weight = self._noise / (VIEW_GAIN_PRIOR_M * VIEW_GAIN_PRIOR_M)
+        self.gain = (self._sxy + self.prior * weight) / (self._sxx + weight)
+        return self.gain
 
 
 @dataclass(frozen=True)
@@ -105,6 +129,12 @@ class Odometry:
         self._fusion.slip.view_shift_m = self.camera.view_shift_per_pitch(pivot)
         tilt = self.camera.view_shift_per_tilt(pivot).tolist()
         (self._view_roll_x, self._view_pitch_x), (self._view_roll_y, self._view_pitch_y) = tilt
+        # The two that matter, learnt (_learn_view): the sideways shift per radian of roll from the flow's sideways
+        # steps (0.03-0.2 mm a frame of noise on the tuning drives), the shift along per radian of pitch from the
+        # flow's steps along against the wheel's (about 1 mm).
+        self._roll_view = ViewGain(self._view_roll_y, noise_m=1e-4)
+        self._pitch_view = ViewGain(self._view_pitch_x, noise_m=1e-3)
+        self._tilt_prev = (0.0, 0.0)
         self._pitch = 0.0  # the chassis' pitch about its slow mean, rad (PITCH_HP_S)
         self._roll = 0.0  # …and its roll, alike
         self._pitch_held = 0.0  # _pitch averaged over PITCH_LP_S
@@ -215,6 +245,8 @@ class Odometry:
             source = "encoder+gyro" if gyro_turn is not None and fu.gyro_usable else "encoder"
         x, y, yaw = fu.pose
         if self._tilt_rows is not None and self._fusion_params.view_from_tilt:
+            if gyro_turn is not None:
+                self._learn_view(f.delta if trusted and f.valid else None, ds if wheel_ok and not slipping else None)
             x, y = self._untilted(x, y, yaw, trusted, gyro_turn is not None)
         # Published: the chain's covariance, the view's offset, and the scale's: λ's uncertainty stretches the
         # path about its start.
@@ -226,6 +258,21 @@ class Odometry:
             cov[:2, :2] += ((v * (x * x), v * xy), (v * xy, v * (y * y)))
         quality = f.quality if trusted else 0.0
         return OdometryPose(t_ns, x, y, yaw, vx, fu.yaw_rate, cov, quality, source, f, slipping)
+
+    def _learn_view(self, delta: tuple[float, float, float] | None, wheel_step_m: float | None) -> None:
+        """The view's shift per radian of roll and of pitch, learnt from what the tilt's change does to the flow's
+        step since the last frame: a car-like base does not move sideways, so the flow's sideways step is the
+        roll's doing (and noise); the wheel does not see the view, so the flow's step along less the wheel's is
+        the pitch's (and noise: the wheel's counts). The pivot is a guess: the simulator's chassis tilts about a
+        point at the camera's height, as the prior has it; one nearer the floor carries the camera with the tilt,
+        and its view hardly shifts."""
+        (roll0, pitch0), (roll, pitch) = self._tilt_prev, (self._roll, self._pitch)
+        self._tilt_prev = (roll, pitch)
+        if delta is None:
+            return
+        self._view_roll_y = self._roll_view.update(roll - roll0, delta[1])
+        if wheel_step_m is not None:  # (without a wheel, or while it slips, the pitch's gain stays as it is)
+            self._view_pitch_x = self._pitch_view.update(pitch - pitch0, delta[0] * self._lam - wheel_step_m)
 
     def _untilted(self, x: float, y: float, yaw: float, trusted: bool, tilt_fresh: bool) -> tuple[float, float]:
         """The chain's position less the view's shift by the chassis' tilt. The chain's pose is where the tilted view
