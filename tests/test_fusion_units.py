@@ -472,16 +472,17 @@ def test_the_pose_takes_out_the_view_a_pitch_shifts():
 def test_a_pitch_that_does_not_shift_the_view_teaches_the_gain_so():
     # A chassis that pitches about its tyres' contact carries the camera with the pitch, and the view does not
     # shift; the geometry's prior (a pivot at the camera's height) says 0.25 m/rad. The flow's steps along against
-    # the wheel's show no shift, and the gain learnt from them puts the pose within a few millimetres where the
-    # prior alone would take 8.6 mm off a 2° pitch.
+    # the wheel's show no shift, and the gain learnt from them (from its prior, ±0.05 m/rad: the wheel's counts are
+    # a noisy witness) takes off less than the prior alone would: 8.6 mm off a 2° pitch.
     cam = camera(math.radians(15))
     flow, distance, pitch_rate = pitching_drive(lean=0.0, shift_m=0.0)
     odo, poses = drive(flow, distance, 3.0, pitch_rate=pitch_rate, cam=cam)
-    assert odo._pitch_view.prior == pytest.approx(-0.2466, abs=1e-3)
-    assert abs(odo._view_pitch_x) < 0.05  # measured: −0.031
+    prior = odo._pitch_view.prior
+    assert prior == pytest.approx(-0.2466, abs=1e-3)
+    assert abs(odo._view_pitch_x) < 0.6 * abs(prior)  # measured: −0.111
     held = slice(round(1.2 * FPS), round(1.9 * FPS))
-    # Measured: 2.5 mm at most (0.4 without the correction; 8.6 with the prior's gain).
-    assert max(abs(distance(i / FPS) - p.x_m) for i, p in list(enumerate(poses))[held]) < 0.004
+    # Measured: 5.1 mm at most (0.4 without the correction).
+    assert max(abs(distance(i / FPS) - p.x_m) for i, p in list(enumerate(poses))[held]) < 0.7 * abs(prior) * 0.035
 
 
 def test_a_dropout_through_a_pitch_leaves_no_view_shift_behind():

@@ -34,8 +34,11 @@ PITCH_HP_S = 1.0
 # out; a pitch held for as long as the chassis speeds up or brakes it keeps.
 PITCH_LP_S = 0.25
 # The view's shift per radian of roll and of pitch is learnt (ViewGain) about the geometry's prior, this sure of it:
-# a pivot anywhere from the floor to twice the camera's height.
+# a pivot anywhere from the floor to twice the camera's height. The pitch's is learnt from a noisier signal (the
+# wheel's counts) and held closer: at 0.1 the tuning set's fast bouncing S at 58.9 fps lost 0.04 points to the
+# noise; at 0.05 it loses 0.006, and a pivot on the floor is still mostly found (the probes in docs/estimator.md).
 VIEW_GAIN_PRIOR_M = 0.1
+PITCH_VIEW_PRIOR_M = 0.05
 
 
 class ViewGain:
@@ -44,8 +47,8 @@ class ViewGain:
 
     NOISE_RATE = 0.01  # a frame's share in the noise's running mean
 
-    def __init__(self, prior: float, noise_m: float) -> None:
-        self.prior, self.gain = prior, prior
+    def __init__(self, prior: float, noise_m: float, prior_sigma: float = VIEW_GAIN_PRIOR_M) -> None:
+        self.prior, self.gain, self._prior_var = prior, prior, prior_sigma * prior_sigma
         self._noise = noise_m * noise_m
         self._sxx = self._sxy = 0.0
 
@@ -54,7 +57,7 @@ class ViewGain:
         self._noise += self.NOISE_RATE * (r * r - self._noise)
         self._sxx += tilt_step * tilt_step
         self._sxy += tilt_step * shift_m
-        weight = self._noise / (VIEW_GAIN_PRIOR_M * VIEW_GAIN_PRIOR_M)
+        weight = self._noise / self._prior_var
         self.gain = (self._sxy + self.prior * weight) / (self._sxx + weight)
         return self.gain
 
@@ -133,7 +136,7 @@ class Odometry:
         # steps (0.03-0.2 mm a frame of noise on the tuning drives), the shift along per radian of pitch from the
         # flow's steps along against the wheel's (about 1 mm).
         self._roll_view = ViewGain(self._view_roll_y, noise_m=1e-4)
-        self._pitch_view = ViewGain(self._view_pitch_x, noise_m=1e-3)
+        self._pitch_view = ViewGain(self._view_pitch_x, noise_m=1e-3, prior_sigma=PITCH_VIEW_PRIOR_M)
         self._tilt_prev = (0.0, 0.0)
         self._pitch = 0.0  # the chassis' pitch about its slow mean, rad (PITCH_HP_S)
         self._roll = 0.0  # …and its roll, alike
