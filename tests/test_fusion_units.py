@@ -469,20 +469,22 @@ def test_the_pose_takes_out_the_view_a_pitch_shifts():
     assert [p.x_m for p in plain] == [p.x_m for p in off]
 
 
-def test_a_pitch_that_does_not_shift_the_view_teaches_the_gain_so():
-    # A chassis that pitches about its tyres' contact carries the camera with the pitch, and the view does not
-    # shift; the geometry's prior (a pivot at the camera's height) says 0.25 m/rad. The flow's steps along against
-    # the wheel's show no shift, and the gain learnt from them (from its prior, ±0.05 m/rad: the wheel's counts are
-    # a noisy witness) takes off less than the prior alone would: 8.6 mm off a 2° pitch.
+def test_a_chassis_that_pitches_about_the_floor_is_told_so():
+    # A chassis that pitches about its tyres' contact carries the camera with the pitch, and the view hardly
+    # shifts (0.047 m/rad for this camera, against 0.25 about a point at the camera's height). The pitch's gain
+    # is the geometry's, not learnt (its only witness, the wheel, biased it), so the pivot is configured: with it
+    # the correction takes off what the view did shift; with the default it would take off 8.6 mm it did not.
     cam = camera(math.radians(15))
-    flow, distance, pitch_rate = pitching_drive(lean=0.0, shift_m=0.0)
-    odo, poses = drive(flow, distance, 3.0, pitch_rate=pitch_rate, cam=cam)
-    prior = odo._pitch_view.prior
-    assert prior == pytest.approx(-0.2466, abs=1e-3)
-    assert abs(odo._view_pitch_x) < 0.6 * abs(prior)  # measured: −0.111
+    floor_shift = cam.view_shift_per_pitch((0.0, 0.0, 0.0))
+    assert floor_shift == pytest.approx(0.047, abs=1e-3)
     held = slice(round(1.2 * FPS), round(1.9 * FPS))
-    # Measured: 5.1 mm at most (0.4 without the correction).
-    assert max(abs(distance(i / FPS) - p.x_m) for i, p in list(enumerate(poses))[held]) < 0.7 * abs(prior) * 0.035
+    worst = {}
+    for pivot in (0.0, None):
+        flow, distance, pitch_rate = pitching_drive(lean=0.0, shift_m=floor_shift)
+        _, poses = drive(flow, distance, 3.0, pitch_rate=pitch_rate, cam=cam,
+                         fusion_params=FusionParams(tilt_pivot_height_m=pivot))  # fmt: skip
+        worst[pivot] = max(abs(distance(i / FPS) - p.x_m) for i, p in list(enumerate(poses))[held])
+    assert worst[None] > 0.005 and worst[0.0] < 0.3 * worst[None]  # measured: 1.4 mm against 7 mm
 
 
 def test_a_dropout_through_a_pitch_leaves_no_view_shift_behind():

@@ -33,32 +33,33 @@ PITCH_HP_S = 1.0
 # …and averaged over this long: a bounce (2 Hz or so) scales the flow up and down by turns, which the chain averages
 # out; a pitch held for as long as the chassis speeds up or brakes it keeps.
 PITCH_LP_S = 0.25
-# The view's shift per radian of roll and of pitch is learnt (ViewGain) about the geometry's prior, this sure of it:
-# a pivot anywhere from the floor to twice the camera's height. The pitch's is learnt from a noisier signal (the
-# wheel's counts) and held closer: at 0.1 the tuning set's fast bouncing S at 58.9 fps lost 0.04 points to the
-# noise; at 0.05 it loses 0.006, and a pivot on the floor is still mostly found (the probes in docs/estimator.md).
-VIEW_GAIN_PRIOR_M = 0.1
-PITCH_VIEW_PRIOR_M = 0.05
+# The view's sideways shift per radian of roll is learnt (ViewGain) about the geometry's prior, this sure of it: a
+# pivot anywhere from the floor to twice the camera's height.
+ROLL_VIEW_PRIOR_M = 0.1
 
 
 class ViewGain:
-    """A gain learnt by least squares from a prior (VIEW_GAIN_PRIOR_M sure of it): the view's shift per radian of a
-    tilt, from each frame's tilt change and the step it shows; the steps' noise is followed as they come."""
+    """A gain learnt by weighted least squares from a prior (prior_sigma sure of it): the view's shift per radian of
+    a tilt, from each frame's tilt change and the step it shows. The steps' noise is followed as they come, never
+    below noise_m (standing still it would collapse, and the next glitch would count for everything); a step more
+    than GATE_SIGMAS off the fit is left out."""
 
     NOISE_RATE = 0.01  # a frame's share in the noise's running mean
+    GATE_SIGMAS = 4.0
 
-    def __init__(self, prior: float, noise_m: float, prior_sigma: float = VIEW_GAIN_PRIOR_M) -> None:
-        self.prior, self.gain, self._prior_var = prior, prior, prior_sigma * prior_sigma
-        self._noise = noise_m * noise_m
-        self._sxx = self._sxy = 0.0
+    def __init__(self, prior: float, noise_m: float, prior_sigma: float) -> None:
+        self.prior = self.gain = prior
+        self._floor = self._noise = noise_m * noise_m
+        self._sxx, self._sxy = 1.0 / prior_sigma**2, prior / prior_sigma**2  # the prior, as a pseudo-observation
 
     def update(self, tilt_step: float, shift_m: float) -> float:
         r = shift_m - self.gain * tilt_step
-        self._noise += self.NOISE_RATE * (r * r - self._noise)
-        self._sxx += tilt_step * tilt_step
-        self._sxy += tilt_step * shift_m
-        weight = self._noise / self._prior_var
-        self.gain = (self._sxy + self.prior * weight) / (self._sxx + weight)
+        if r * r > self.GATE_SIGMAS**2 * (self._noise + tilt_step * tilt_step / self._sxx):  # (the gain's own doubt)
+            return self.gain
+        self._noise = max(self._floor, self._noise + self.NOISE_RATE * (r * r - self._noise))
+        self._sxx += tilt_step * tilt_step / self._noise
+        self._sxy += tilt_step * shift_m / self._noise
+        self.gain = self._sxy / self._sxx
         return self.gain
 
 
@@ -132,12 +133,13 @@ class Odometry:
         self._fusion.slip.view_shift_m = self.camera.view_shift_per_pitch(pivot)
         tilt = self.camera.view_shift_per_tilt(pivot).tolist()
         (self._view_roll_x, self._view_pitch_x), (self._view_roll_y, self._view_pitch_y) = tilt
-        # The two that matter, learnt (_learn_view): the sideways shift per radian of roll from the flow's sideways
-        # steps (0.03-0.2 mm a frame of noise on the tuning drives), the shift along per radian of pitch from the
-        # flow's steps along against the wheel's (about 1 mm).
-        self._roll_view = ViewGain(self._view_roll_y, noise_m=1e-4)
-        self._pitch_view = ViewGain(self._view_pitch_x, noise_m=1e-3, prior_sigma=PITCH_VIEW_PRIOR_M)
-        self._tilt_prev = (0.0, 0.0)
+        # The roll's sideways gain is learnt from the flow's sideways steps (_learn_roll_view: 0.03-0.2 mm a frame of
+        # noise on the tuning drives). The pitch's stays the geometry's: its only witness is the wheel, whose counts
+        # (1 mm a frame) and extrapolation to the frame (which follows the acceleration, as the pitch does) biased it.
+        self._roll_view = ViewGain(self._view_roll_y, noise_m=1e-4, prior_sigma=ROLL_VIEW_PRIOR_M)
+        self._roll_prev = 0.0
+        self._roll_turned = 0.0  # the roll rate about its mean, integrated without a leak (for the gain's steps)
+        self._tilt_rate = (0.0, 0.0)  # the roll and pitch rates about their means at the latest IMU sample
         self._pitch = 0.0  # the chassis' pitch about its slow mean, rad (PITCH_HP_S)
         self._roll = 0.0  # …and its roll, alike
         self._pitch_held = 0.0  # _pitch averaged over PITCH_LP_S
@@ -248,9 +250,10 @@ class Odometry:
             source = "encoder+gyro" if gyro_turn is not None and fu.gyro_usable else "encoder"
         x, y, yaw = fu.pose
         if self._tilt_rows is not None and self._fusion_params.view_from_tilt:
+            tilt, turned = self._tilt_at(t_ns)
             if gyro_turn is not None:
-                self._learn_view(f.delta if trusted and f.valid else None, ds if wheel_ok and not slipping else None)
-            x, y = self._untilted(x, y, yaw, trusted, gyro_turn is not None)
+                self._learn_roll_view(turned, f.delta if trusted and f.valid and not still else None)
+            x, y = self._untilted(x, y, yaw, tilt, trusted, gyro_turn is not None)
         # Published: the chain's covariance, the view's offset, and the scale's: λ's uncertainty stretches the
         # path about its start.
         cov = fu.pose_cov + fu.view_cov
@@ -262,22 +265,31 @@ class Odometry:
         quality = f.quality if trusted else 0.0
         return OdometryPose(t_ns, x, y, yaw, vx, fu.yaw_rate, cov, quality, source, f, slipping)
 
-    def _learn_view(self, delta: tuple[float, float, float] | None, wheel_step_m: float | None) -> None:
-        """The view's shift per radian of roll and of pitch, learnt from what the tilt's change does to the flow's
-        step since the last frame: a car-like base does not move sideways, so the flow's sideways step is the
-        roll's doing (and noise); the wheel does not see the view, so the flow's step along less the wheel's is
-        the pitch's (and noise: the wheel's counts). The pivot is a guess: the simulator's chassis tilts about a
-        point at the camera's height, as the prior has it; one nearer the floor carries the camera with the tilt,
-        and its view hardly shifts."""
-        (roll0, pitch0), (roll, pitch) = self._tilt_prev, (self._roll, self._pitch)
-        self._tilt_prev = (roll, pitch)
+    def _tilt_at(self, t_ns: int) -> tuple[tuple[float, float], float]:
+        """The band-passed roll and pitch carried from the latest IMU sample to the frame's time at their rates
+        (a frame falls between samples: uncarried, a frame's tilt step is 0.95 correlated with the true one, and a
+        gain learnt from them came out 8 % short); and the roll integrated without the band-pass's leak, alike (a
+        held roll that the leak lets go is no change of the view)."""
+        h = 0.0 if self._gyro_last is None else (t_ns - self._gyro_last[0]) * 1e-9
+        rate_r, rate_p = self._tilt_rate
+        return (self._roll + rate_r * h, self._pitch + rate_p * h), self._roll_turned + rate_r * h
+
+    def _learn_roll_view(self, roll: float, delta: tuple[float, float, float] | None) -> None:
+        """The view's sideways shift per radian of roll, learnt from the flow's step since the last frame: a
+        car-like base does not move sideways, so the flow's sideways step, less what the arc of a turn puts there
+        (the step along × tan(half the turn)), is the roll's doing and noise. The pivot is a guess: the simulator's
+        chassis rolls about a point at the camera's height, as the prior has it; a small car's roll centre sits
+        nearer the floor, where the camera moves with the roll and its view hardly shifts. Standing still (the
+        steps are then the noise alone) it is not taught."""
+        step = roll - self._roll_prev
+        self._roll_prev = roll
         if delta is None:
             return
-        self._view_roll_y = self._roll_view.update(roll - roll0, delta[1])
-        if wheel_step_m is not None:  # (without a wheel, or while it slips, the pitch's gain stays as it is)
-            self._view_pitch_x = self._pitch_view.update(pitch - pitch0, delta[0] * self._lam - wheel_step_m)
+        sideways = delta[1] - delta[0] * math.tan(0.5 * delta[2])
+        self._view_roll_y = self._roll_view.update(step, sideways)
 
-    def _untilted(self, x: float, y: float, yaw: float, trusted: bool, tilt_fresh: bool) -> tuple[float, float]:
+    def _untilted(self, x: float, y: float, yaw: float, tilt: tuple[float, float], trusted: bool,
+                  tilt_fresh: bool) -> tuple[float, float]:  # fmt: skip
         """The chain's position less the view's shift by the chassis' tilt. The chain's pose is where the tilted view
         puts it: a nose-down pitch turns a downward camera's view back (the floor seems to have come forward), a
         roll to the right turns it left, by the shift of the tilt now, since the chain telescopes. A dead reckoning
@@ -285,8 +297,9 @@ class Odometry:
         returning floor gives, at the tilt of then: the difference stays in the chain, and is taken out for good.
         While the IMU's readings stop, the last shift is held."""
         if trusted and tilt_fresh:
-            dx = self._view_roll_x * self._roll + self._view_pitch_x * self._pitch
-            dy = self._view_roll_y * self._roll + self._view_pitch_y * self._pitch
+            roll, pitch = tilt
+            dx = self._view_roll_x * roll + self._view_pitch_x * pitch
+            dy = self._view_roll_y * roll + self._view_pitch_y * pitch
             c, s = math.cos(yaw), math.sin(yaw)
             now = (c * dx - s * dy, s * dx + c * dy)  # in the odometry frame
             if self._view_lost:
@@ -346,6 +359,8 @@ class Odometry:
         leak = min(1.0, h / PITCH_HP_S)
         self._pitch += (wy - m[1]) * h - self._pitch * leak
         self._roll += (wx - m[0]) * h - self._roll * leak
+        self._tilt_rate = (wx - m[0], wy - m[1])
+        self._roll_turned += (wx - m[0]) * h
         self._pitch_held += min(1.0, h / PITCH_LP_S) * (self._pitch - self._pitch_held)
 
     def _advance_wheel(self, t_ns: int) -> float:
