@@ -180,11 +180,16 @@ class CameraModel:
     _PITCH_STEP_RAD = 1e-3  # the ± pitch of the central differences below…
     _PITCH_BASE_M = 0.01  # …and the floor step along x whose length they follow
 
+    def _centre_floor(self) -> np.ndarray | None:
+        """The floor point (1, 2) seen at the image centre; None where the centre does not see the floor."""
+        centre = self.pixel_to_floor(np.array([[self.intrinsics.cx, self.intrinsics.cy]]))
+        return centre if np.isfinite(centre).all() else None
+
     def _pitched_centre(self, pivot: tuple[float, float, float]) -> tuple[np.ndarray, np.ndarray] | None:
         """The floor point seen at the image centre and one _PITCH_BASE_M ahead of it, as tilted_floor moves them
         with the base pitched by ±_PITCH_STEP_RAD about `pivot`; None where the centre does not see the floor."""
-        centre = self.pixel_to_floor(np.array([[self.intrinsics.cx, self.intrinsics.cy]]))
-        if not np.isfinite(centre).all():
+        centre = self._centre_floor()
+        if centre is None:
             return None
         pts, d = np.vstack([centre, centre + (self._PITCH_BASE_M, 0.0)]), self._PITCH_STEP_RAD
         return self.tilted_floor(pts, 0.0, d, pivot), self.tilted_floor(pts, 0.0, -d, pivot)
@@ -203,8 +208,8 @@ class CameraModel:
         """How the floor point seen at the image centre moves (x, y m in the base frame) per radian of the base's
         roll and of its pitch about `pivot`: a 2×2 (columns roll, pitch; zeros where the centre does not see the
         floor). A nose-down pitch turns a downward camera's view back, a roll to the right turns it left."""
-        centre = self.pixel_to_floor(np.array([[self.intrinsics.cx, self.intrinsics.cy]]))
-        if not np.isfinite(centre).all():
+        centre = self._centre_floor()
+        if centre is None:
             return np.zeros((2, 2))
         d = self._PITCH_STEP_RAD
         cols = [self.tilted_floor(centre, r, p, pivot)[0] - self.tilted_floor(centre, -r, -p, pivot)[0]

@@ -224,8 +224,8 @@ class ScaleEstimator:
         # In a turn a wheel off the centre line rolls (1 − y·κ) times the centre's: up to a third more or less in a
         # 0.2 m radius with the wheel 7 cm out, beyond BOUNDS; what no scale and no rear wheel explain is rejected.
         turn = WHEEL_Y_MAX_M * abs(kappa)
-        plausible = BOUNDS[0] * (1.0 - turn) <= dw / df <= BOUNDS[1] * (1.0 + turn) if df else False
-        if dw * df <= 0 or not plausible or abs(kappa) > MAX_CURVATURE:
+        in_bounds = BOUNDS[0] * (1.0 - turn) <= dw / df <= BOUNDS[1] * (1.0 + turn)
+        if dw * df <= 0 or not in_bounds or abs(kappa) > MAX_CURVATURE:
             self._fresh_stretch = True  # not a scale error: a slip the detector missed, or a stretch gone wrong
         else:
             self._pending.append(_Window(t_ns, abs(dw), abs(df), self._fresh_stretch, self._stretch,
@@ -327,8 +327,9 @@ class ScaleEstimator:
         # alone, p·gain·off (0.4 % on two turns with λ̂ 10 % off), and the flow's own scale stands. A fit that puts
         # the wheel where no rear wheel is is not one to act on: λ stays as it was (its variance is the mixture's
         # about it, as below).
-        if not (self.sigma < MEASURED_SIGMA and not self.wheel_offset_plausible):
-            weight = self.miscalibrated if self.sigma < MEASURED_SIGMA else 0.0
+        measured = self.sigma < MEASURED_SIGMA
+        if not measured or self.wheel_offset_plausible:
+            weight = self.miscalibrated if measured else 0.0
             step = weight * gain * off
             # Below 0.01 % a scale is not worth applying: the fused pose then stays the flow's bit for bit.
             self.applied = 1.0 if abs(step) < 1e-4 else min(BOUNDS[1], max(BOUNDS[0], 1.0 + step))
