@@ -6,8 +6,9 @@ from pathlib import Path
 import pytest
 
 from robotd.bench import drives
-from robotd.bench.drives import FPS, HELD_OUT, KINDS, TUNING, CatalogueDrive, by_name
+from robotd.bench.drives import FPS, FRESH, HELD_OUT, KINDS, TUNING, CatalogueDrive, by_name
 from robotd.bench.fusion import TARGETS, main, table, verdict
+from robotd.sim.chassis import ChassisSpec
 from robotd.sim.imu import ImuSpec
 
 
@@ -33,8 +34,25 @@ def test_every_drive_has_every_effect_and_the_imu(drive: CatalogueDrive):
     assert drive.worst_target_pct == (0.5 if drive.kind == "blank-sbend" else 0.3)
 
 
+def test_the_fresh_set_has_new_seeds_new_floors_and_a_varied_chassis():
+    used = {d.spec.seed for d in TUNING + HELD_OUT}
+    assert not used & {d.spec.seed for d in FRESH} and len({d.spec.seed for d in FRESH}) == len(FRESH)
+    floors = {t for d in FRESH for t in d.spec.textures}
+    assert set(drives.FRESH_ONLY_TEXTURES) <= floors and not floors & set(drives.TUNING_TEXTURES)
+    assert {d.spec.pitch_deg for d in FRESH} == set(drives.FRESH_PITCHES_DEG)  # straight down among them
+    default = ChassisSpec()
+    for d in FRESH:
+        s = d.spec
+        assert s.imu is not None and s.drop_rate == 0.02 and s.effects.readout_s > 0 and abs(s.wheel_y_m) > 0
+        if s.chassis is None:
+            continue
+        ratios = [getattr(s.chassis, n) / getattr(default, n) for n in drives._VARIED_CHASSIS]
+        assert all(0.7 - 1e-9 <= r <= 1.3 + 1e-9 for r in ratios) and max(abs(r - 1) for r in ratios) > 0.05
+        assert s.chassis.pivot_height_m == default.pivot_height_m  # (the filter's documented assumption)
+
+
 def test_the_kinds_are_what_the_issue_asks():
-    for set_name in ("tuning", "heldout"):
+    for set_name in ("tuning", "heldout", "fresh"):
         names = {d.name for d in drives.catalogue(set_name) if not d.mc}
         assert names == {f"{k}_{f}" for k in KINDS for f in FPS}
         fast = by_name(set_name, "fast_120").spec

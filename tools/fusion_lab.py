@@ -25,7 +25,7 @@ over the path length), fused end and worst, fused - flow (worst, percentage poin
 NEES inside its 95 % band (robotd.bench.fusion's pose_nees and NEES_BAND; frames after the 10th), slip events,
 frames without flow, and the filter's ms per frame (Odometry.step's CPU time, time.thread_time, less the cached
 flow's; the flow's own, measured when it was cached, beside it). Drives run in
-parallel processes, two at most. A set name (tuning, heldout) means its rendered drives under --root.
+parallel processes, two at most. A set name (tuning, heldout, fresh) means its rendered drives under --root.
 """
 
 from __future__ import annotations
@@ -296,7 +296,7 @@ def _table(rows: list[dict]) -> str:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
                                  formatter_class=argparse.RawDescriptionHelpFormatter)  # fmt: skip
-    ap.add_argument("recordings", nargs="+", help="recording directories, or a set name: tuning, heldout")
+    ap.add_argument("recordings", nargs="+", help="recording directories, or a set name: tuning, heldout, fresh")
     ap.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                     help="a FusionParams field (repeatable)")  # fmt: skip
     ap.add_argument("--no-imu", action="store_true", help="neither IMU samples nor the IMU's mount to the filter")
@@ -311,8 +311,8 @@ def main(argv: list[str] | None = None) -> int:
     paths: list[Path] = []
     for item in args.recordings:
         if item in SETS:
-            if item == "heldout":
-                print("fusion_lab: HELD_OUT drives are for reported figures only; do not tune on them",
+            if item != "tuning":
+                print(f"fusion_lab: {item} drives are for reported figures only; do not tune on them",
                       file=sys.stderr)  # fmt: skip
             kinds = set(args.kinds.split(",")) if args.kinds else None
             keep = {d.name for d in catalogue(item) if (kinds is None or d.kind in kinds) and not (args.no_mc and d.mc)}

@@ -7,6 +7,11 @@ reported (`robotd bench --fusion`), and change nothing because of what it shows.
 - TUNING floors: gravel, grass, chelsea, coins, astronaut (the floors the flow estimator was tuned on, and the
   ones docs/research/fusion-findings.md looked at); seeds 1200-1299.
 - HELD_OUT floors: brick, moon, coffee, rocket, camera, hubble_deep_field; seeds 2200-2299.
+- FRESH, a second held-out set made on 2026-12-17 once HELD_OUT had been run after too many changes to be blind:
+  seeds 3200-3299, two floors no run had seen (immunohistochemistry, page) with HELD_OUT's, and each drive's
+  chassis levels (every amplitude, frequency and gain ±30 %) and camera pitch (0, 10, 15 or 20°, the robot's own
+  mount being 0) drawn from its seed, so that it is not the simulator the filter was tuned on. Rendered and run
+  once for the session's figures; like HELD_OUT, nothing is to be tuned on it.
 
 Every drive has every effect on (`SimSpec.with_all_effects()`: noise σ 2, 2 ms exposure, vignetting, 2 % gain
 jitter, ~10 % barrel distortion, 15° pitch, 5 ms rolling shutter, 2 % dropped frames, 50 µs timestamp jitter),
@@ -39,7 +44,7 @@ Monte-Carlo repeats of two kinds, `fast_<fps>_mc<k>` and `bounce_<fps>_mc<k>` (k
 same floors), for consistency figures pooled over runs. The flow sees the floor throughout on every kind but the
 two `blank-*` ones (`CatalogueDrive.floor_seen`).
 
-Rendering (`python -m robotd.bench.drives render tuning|heldout [--root /work/drives]`) skips drives already
+Rendering (`python -m robotd.bench.drives render tuning|heldout|fresh [--root /work/drives]`) skips drives already
 rendered with the same spec, renders into `<name>.partial` and renames, and writes `READY_<SET>` under the root,
 a line per drive, once the set's main drives are there (the Monte-Carlo ones are appended as they finish).
 Each drive's catalogue.json holds its spec, frame count and render time. Measured on 2026-12-16 on the shared
@@ -71,7 +76,7 @@ from robotd.sim.imu import ImuSpec
 from robotd.sim.simulate import SimSpec, Slip, simulate
 
 DEFAULT_ROOT = Path("/work/drives")
-SETS = ("tuning", "heldout")
+SETS = ("tuning", "heldout", "fresh")
 KINDS = ("clean", "bounce", "fast", "long", "height3", "blank-slip", "blank-sbend", "circle", "fast-bounce")
 FPS = {"59": 58.9, "120": 120.0}
 MONTE_CARLO_KINDS = ("fast", "bounce")
@@ -79,6 +84,7 @@ MONTE_CARLO_RUNS = 4
 
 TUNING_TEXTURES = ("gravel", "grass", "chelsea", "coins", "astronaut")
 HELD_OUT_TEXTURES = ("brick", "moon", "coffee", "rocket", "camera", "hubble_deep_field")
+FRESH_ONLY_TEXTURES = ("immunohistochemistry", "page")  # floors no run of the estimator saw before FRESH's
 
 # Per set: the seed base, the floors of each kind, the IMU mounts used (alternating by kind), the camera height
 # the height3 recording claims, where blank-slip's blank stretch and slip are, and blank-sbend's blank stretch.
@@ -121,6 +127,27 @@ _SETS = {
         # The steering reverses 5 cm past the band's centre.
         "sbend_band": Band(1.15, 1.75),
     },
+    "fresh": {
+        "seed": 3200,
+        "textures": {
+            "clean": ("immunohistochemistry", "page"),
+            "bounce": ("page", "brick"),
+            "fast": ("immunohistochemistry", "moon"),
+            "long": ("page", "camera"),
+            "height3": ("coffee", "immunohistochemistry"),
+            "blank-slip": ("rocket", "page"),
+            "blank-sbend": ("hubble_deep_field", "immunohistochemistry"),
+            "circle": ("brick", "page"),
+            "fast-bounce": ("immunohistochemistry", "coffee"),
+        },
+        "imu_mounts": ((0.0, 0.0, 180.0), (180.0, 0.0, 90.0)),
+        "recorded_height_m": 0.194,
+        "blank_slip": (Band(0.9, 1.5), Slip(1.9, 2.3, 0.11)),
+        # The steering reverses 5 cm before the band's centre.
+        "sbend_band": Band(1.25, 1.85),
+        # Each drive's chassis levels and camera pitch drawn from its seed (_varied), not the issue's levels.
+        "varied": True,
+    },
 }
 TRUE_HEIGHT_M = 0.20
 
@@ -129,7 +156,7 @@ TRUE_HEIGHT_M = 0.20
 class CatalogueDrive:
     name: str  # e.g. "clean_59", "fast_120_mc2"
     kind: str
-    set: str  # "tuning" | "heldout"
+    set: str  # "tuning" | "heldout" | "fresh"
     spec: SimSpec
     mc: int = 0  # 0: the kind's main drive; 1..: a Monte-Carlo repeat (another seed, the same floors)
 
@@ -182,6 +209,27 @@ def _wheel_y(seed: int) -> float:
     return round(float(rng.choice([-1.0, 1.0])) * ChassisSpec().track_m / 2, 4)
 
 
+# FRESH's draws: each chassis level (amplitude, frequency, per-acceleration gain, suspension) a factor within
+# ±VARY of the issue's, and the camera's pitch one of these (the robot's own mount looks straight down).
+VARY = 0.3
+FRESH_PITCHES_DEG = (0.0, 10.0, 15.0, 20.0)
+_VARIED_CHASSIS = ("height_amp_m", "height_hz", "pitch_per_accel_deg", "pitch_amp_deg", "pitch_hz", "roll_amp_deg",
+                   "roll_hz", "roll_per_accel_deg", "suspension_hz", "floor_bump_rms_m")  # fmt: skip
+
+
+def _varied(spec: SimSpec, seed: int) -> SimSpec:
+    """spec with its chassis levels and camera pitch drawn from the seed (FRESH): a simulator whose habits are not
+    exactly the ones the filter was tuned on."""
+    rng = np.random.default_rng([seed, 14])
+    pitch = float(rng.choice(FRESH_PITCHES_DEG))
+    factors = rng.uniform(1.0 - VARY, 1.0 + VARY, len(_VARIED_CHASSIS))
+    chassis = spec.chassis
+    if chassis is not None:
+        chassis = replace(chassis, **{n: round(getattr(chassis, n) * float(f), 6)
+                                      for n, f in zip(_VARIED_CHASSIS, factors, strict=True)})  # fmt: skip
+    return replace(spec, pitch_deg=pitch, chassis=chassis)
+
+
 def _spec(set_name: str, kind: str, fps: float, seed: int) -> SimSpec:
     cfg = _SETS[set_name]
     textures = cfg["textures"][kind]
@@ -201,7 +249,8 @@ def _spec(set_name: str, kind: str, fps: float, seed: int) -> SimSpec:
     if kind in ("fast", "fast-bounce"):
         spec = replace(spec, effects=replace(spec.effects, exposure_s=0.003))
     imu = ImuSpec(mount_deg=cfg["imu_mounts"][k % 2])
-    return replace(spec, imu=imu, wheel_scale=_wheel_scale(seed), wheel_y_m=_wheel_y(seed))
+    spec = replace(spec, imu=imu, wheel_scale=_wheel_scale(seed), wheel_y_m=_wheel_y(seed))
+    return _varied(spec, seed) if cfg.get("varied") else spec
 
 
 def catalogue(set_name: str) -> list[CatalogueDrive]:
@@ -225,13 +274,16 @@ def catalogue(set_name: str) -> list[CatalogueDrive]:
 
 TUNING = catalogue("tuning")
 HELD_OUT = catalogue("heldout")
+FRESH = catalogue("fresh")
 
 
 def _check_disjoint() -> None:
-    tun, held = set(TUNING_TEXTURES), set(HELD_OUT_TEXTURES)
-    assert not tun & held and tun | held == set(TEXTURES)
+    tun, held, fresh = set(TUNING_TEXTURES), set(HELD_OUT_TEXTURES), set(FRESH_ONLY_TEXTURES)
+    assert not tun & held and not (tun | held) & fresh and tun | held | fresh == set(TEXTURES)
     assert all(set(d.spec.textures) <= tun for d in TUNING) and all(set(d.spec.textures) <= held for d in HELD_OUT)
-    assert not {d.spec.seed for d in TUNING} & {d.spec.seed for d in HELD_OUT}
+    assert all(set(d.spec.textures) <= held | fresh for d in FRESH)
+    seeds = [{d.spec.seed for d in s} for s in (TUNING, HELD_OUT, FRESH)]
+    assert not seeds[0] & seeds[1] and not (seeds[0] | seeds[1]) & seeds[2]
 
 
 _check_disjoint()
@@ -330,7 +382,7 @@ def render(set_name: str, root: Path | None = None, jobs: int = 2) -> list[dict]
 
 
 def resolve(arg: str, root: Path | None = None) -> list[Path]:
-    """A set name (tuning, heldout) as its rendered drives' directories under root, or a recording directory."""
+    """A set name (tuning, heldout, fresh) as its rendered drives' directories under root, or a recording directory."""
     root = DEFAULT_ROOT if root is None else root
     if arg in SETS:
         return [root / arg / d.name for d in catalogue(arg) if (root / arg / d.name / "truth.tum").exists()]

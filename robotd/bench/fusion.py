@@ -48,7 +48,7 @@ from pathlib import Path
 import numpy as np
 
 from robotd import recording
-from robotd.bench.drives import HELD_OUT, KINDS, CatalogueDrive, render_into
+from robotd.bench.drives import HELD_OUT, KINDS, CatalogueDrive, catalogue, render_into
 from robotd.estimator.se2 import wrap_angle
 from robotd.offline.evaluate import compare, relative_to_start, truth_at
 from robotd.offline.replay import run_odometry
@@ -445,12 +445,14 @@ def _cli(argv: list[str] | None = None) -> int:
     ap.add_argument("--legacy", action="store_true", help="the table before issue 12")
     ap.add_argument("--kinds", help="only these kinds (comma-separated)")
     ap.add_argument("--no-mc", action="store_true", help="leave out the Monte-Carlo repeats")
+    ap.add_argument("--set", default="heldout", choices=("heldout", "fresh"),
+                    help="the held-out set (default heldout; fresh: the second, made 2026-12-17)")  # fmt: skip
     args = ap.parse_args(argv)
     if args.legacy:
         print(legacy_main(args.workdir))
         return 0
     kinds = set(args.kinds.split(",")) if args.kinds else set(KINDS)
-    print(main(args.workdir, [d for d in HELD_OUT if d.kind in kinds and not (args.no_mc and d.mc)]))
+    print(main(args.workdir, [d for d in catalogue(args.set) if d.kind in kinds and not (args.no_mc and d.mc)]))
     return 0
 
 

@@ -18,6 +18,7 @@ import numpy as np
 TEXTURES = (
     *("gravel", "brick", "grass", "moon", "coffee", "astronaut"),
     *("rocket", "camera", "hubble_deep_field", "chelsea", "coins"),
+    *("immunohistochemistry", "page"),
 )
 PAD = 2  # replicated border around each atlas tile, so bilinear sampling never bleeds into a neighbour
 
