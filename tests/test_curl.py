@@ -96,6 +96,26 @@ def test_the_gain_is_learnt_from_tilt_turns_that_follow_the_lateral_acceleration
         assert gain.gain == pytest.approx(true_gain, abs=0.004)
 
 
+def test_one_way_turns_whose_tilt_turns_lean_the_wrong_way_learn_no_gain():
+    # A square's corners, all to the left at 0.5 m/s, with no chassis motion: the renewals' tilt turns hold a small
+    # bias against the turn (measured on probe drives: a fitted gain of -0.006 to -0.011). A body leans out of
+    # its turns, so a negative gain is no lean: it stays at zero and the chain is not turned by it.
+    rng = np.random.default_rng(5)
+    gain = CurlGain(0.01, 8e-4)
+    applied = 0.0
+    for k in range(150):
+        x = 0.022 if k % 3 == 0 else 0.0  # the corners' renewals; the straights' regressor is zero
+        applied += gain.gain * x
+        applied += gain.learn(-0.01 * x + rng.normal(0.0, 5e-4), x)
+        assert gain.gain >= 0.0
+    assert gain.gain == 0.0 and applied == 0.0
+    # …while a lean that follows the turn is still learnt after it (the wrong-way evidence weighs against it: 0.015).
+    for k in range(300):
+        x = 0.03 * math.sin(k / 12.0)
+        gain.learn(0.02 * x + rng.normal(0.0, 8e-4), x)
+    assert 0.01 < gain.gain < 0.025
+
+
 def test_a_gain_sigma_of_zero_turns_it_off():
     gain = CurlGain(0.0, 8e-4)
     assert gain.learn(0.01, 0.05) == 0.0 and gain.gain == 0.0
