@@ -448,6 +448,8 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--markdown", action="store_true", help="print the table as Markdown")
     b.add_argument("--table4", action="store_true", help="repeat the ARES paper's Table 4 (1, 3, 5 m drives)")
     b.add_argument("--fusion", action="store_true", help="fused against flow alone, slips, dropouts, consistency")
+    b.add_argument("--set", dest="drive_set", choices=("heldout", "fresh"), default="heldout",
+                   help="with --fusion: the held-out drives (default), or FRESH, the second held-out set")  # fmt: skip
     b.add_argument("--daemon", action="store_true", help="the daemon on real-time replays: drops, latency, CPU, memory")
     b.add_argument("--slow-subscriber", type=float, metavar="MS", help="with --daemon: add a subscriber that "
                    "takes MS per pose (the 320x240 drive only)")  # fmt: skip

@@ -70,7 +70,8 @@ def _row(**kw) -> dict:
     row = {"drive": "x", "kind": "clean", "mc": 0, "fps": 58.9, "gyro": True, "floor_seen": True, "path_m": 3.0,
            "flow_end_pct": 0.1, "flow_worst_pct": 0.12, "fused_end_pct": 0.1, "fused_worst_pct": 0.13,
            "over_flow_pp": 0.01, "yaw_worst_deg": 0.2, "flow_yaw_worst_deg": 0.2, "nees_steps": 100,
-           "nees_inside": 95, "nees_in_band": 0.95, "slip_events": 0, "frames_without_flow": 0, "flow_ms": 0.3,
+           "nees_inside": 95, "nees_below": 2, "nees_in_band": 0.95, "slip_events": 0, "frames_without_flow": 0,
+           "flow_ms": 0.3,
            "filter_ms": 0.1, "total_ms": 0.4, "fused": True, "imu": True}  # fmt: skip
     row.update(kw)
     return row
@@ -98,6 +99,8 @@ def test_table_pools_nees_per_kind_and_over_monte_carlo_runs():
     assert "| fast | 2 | 88 % |" in text  # (80 + 95) / 200
     assert "FAIL: NEES" in text and "| blank-sbend_59 (no gyro) |" in text
     assert "of the 200 steps of the kinds with Monte-Carlo repeats (fast: 2 runs)" in text
+    # Of the 400 judged steps 365 are inside: 8 below (2 a drive), 27 above.
+    assert "on 91.2 % of all 400 steps (2.0 % below it, the covariance too cautious; 6.8 % above, too sure)" in text
     assert "blank-sbend_59 5.000 % without the gyro, 0.130 % with it" in text
     assert "3 of 4 meet every target, 3 every one but the cost" in text
 
@@ -119,3 +122,16 @@ def test_fingerprint_ignores_fields_at_their_default_and_sees_any_other_change()
     other_side = replace(d.spec, wheel_y_m=-d.spec.wheel_y_m)
     for changed in (other_side, replace(d.spec, seed=1), replace(d.spec, imu=ImuSpec())):
         assert replace(d, spec=changed).fingerprint() != d.fingerprint()
+
+
+def test_robotd_bench_fusion_set_fresh_benches_the_second_held_out_set(monkeypatch, tmp_path: Path):
+    from robotd import cli
+    from robotd.bench import estimators, fusion
+
+    seen = {}
+    monkeypatch.setattr(fusion, "main", lambda workdir, drives: seen.update(workdir=workdir, drives=drives) or "")
+    for argv, expected in ((["--set", "fresh"], FRESH), ([], HELD_OUT)):
+        args = cli.build_parser().parse_args(["bench", "--fusion", "--workdir", str(tmp_path), *argv])
+        assert estimators.main(args) == 0
+        assert seen["workdir"] == tmp_path and [d.name for d in seen["drives"]] == [d.name for d in expected]
+        assert {d.set for d in seen["drives"]} == {expected[0].set}

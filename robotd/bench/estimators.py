@@ -253,8 +253,10 @@ def _print_daemon_rows(bench_daemon, rows: list[dict], markdown: bool) -> None:
 def main(args: argparse.Namespace) -> int:
     if args.fusion:
         from robotd.bench import fusion as bench_fusion
+        from robotd.bench.drives import catalogue
 
-        print(bench_fusion.main(Path(args.workdir or tempfile.mkdtemp(prefix="robotd-bench-fusion-"))))
+        drives = catalogue(args.drive_set)
+        print(bench_fusion.main(Path(args.workdir or tempfile.mkdtemp(prefix="robotd-bench-fusion-")), drives))
         return 0
     if args.soak:
         from robotd.bench import daemon as bench_daemon

@@ -132,7 +132,7 @@ def replay_drive(rec: recording.Recording, *, fusion: bool, use_imu: bool = True
     ref = relative_to_start(truth_at(rec.truth, rec.t_ns))
     n = len(rec)
     xy, yaw = np.empty((n, 2)), np.empty(n)
-    counted, inside, invalid, wall = 0, 0, 0, 0.0
+    counted, inside, below, invalid, wall = 0, 0, 0, 0, 0.0
     for i, p, took in steps:
         wall += took
         xy[i], yaw[i] = (p.x_m, p.y_m), p.yaw_rad
@@ -142,6 +142,7 @@ def replay_drive(rec: recording.Recording, *, fusion: bool, use_imu: bool = True
             if nees is not None:
                 counted += 1
                 inside += NEES_BAND[0] <= nees <= NEES_BAND[1]
+                below += nees < NEES_BAND[0]
     res = errors_along(xy, yaw, ref)
     res.update(
         {
@@ -154,6 +155,7 @@ def replay_drive(rec: recording.Recording, *, fusion: bool, use_imu: bool = True
             "frames_without_flow": invalid,
             "nees_steps": counted,
             "nees_inside": inside,
+            "nees_below": below,
         }
     )
     return res
@@ -177,6 +179,7 @@ def _row(drive: CatalogueDrive, flow: dict, fused: dict, gyro: bool) -> dict:
         "flow_yaw_worst_deg": flow["yaw_worst_deg"],
         "nees_steps": fused["nees_steps"],
         "nees_inside": fused["nees_inside"],
+        "nees_below": fused["nees_below"],
         "nees_in_band": round(fused["nees_inside"] / fused["nees_steps"], 4) if fused["nees_steps"] else None,
         "slip_events": fused["slip_events"],
         "frames_without_flow": fused["frames_without_flow"],
@@ -283,7 +286,11 @@ def table(rows: list[dict], t: Targets = TARGETS) -> str:
                      f" ms, filter and gyro {med(r['filter_ms'] for r in judged):.3f} ms, total"
                      f" {med(r['total_ms'] for r in judged):.3f} ms (target ≤ {t.total_ms}).")  # fmt: skip
     if steps:
-        text = f"NEES inside its 95 % band on {100 * inside / steps:.1f} % of all {steps} steps"
+        below = sum(r["nees_below"] for r in judged)
+        above = steps - inside - below
+        text = (f"NEES inside its 95 % band on {100 * inside / steps:.1f} % of all {steps} steps"
+                f" ({100 * below / steps:.1f} % below it, the covariance too cautious; {100 * above / steps:.1f} %"
+                " above, too sure)")  # fmt: skip
         if mc_steps:
             text += (f"; on {100 * sum(r['nees_inside'] for r in mc) / mc_steps:.1f} % of the {mc_steps} steps of the"
                      f" kinds with Monte-Carlo repeats ({', '.join(mc_kinds)}: {len(mc)} runs)")  # fmt: skip
