@@ -22,11 +22,12 @@ def test_tuning_and_held_out_are_disjoint_in_seeds_and_floors():
         assert len({d.name for d in s}) == len(s) and len({d.spec.seed for d in s}) == len(s)
 
 
-@pytest.mark.parametrize("drive", TUNING + HELD_OUT, ids=lambda d: f"{d.set}/{d.name}")
+@pytest.mark.parametrize("drive", TUNING + HELD_OUT + FRESH, ids=lambda d: f"{d.set}/{d.name}")
 def test_every_drive_has_every_effect_and_the_imu(drive: CatalogueDrive):
     s = drive.spec
     assert s.imu is not None and s.imu == ImuSpec(mount_deg=s.imu.mount_deg)
-    assert s.drop_rate == 0.02 and s.pitch_deg == 15.0 and s.effects.noise_sigma > 0 and s.effects.readout_s > 0
+    assert s.pitch_deg == 15.0 or (drive.set == "fresh" and s.pitch_deg in drives.FRESH_PITCHES_DEG)
+    assert s.drop_rate == 0.02 and s.effects.noise_sigma > 0 and s.effects.readout_s > 0 and s.distortion[0] != 0
     assert 0.001 - 1e-9 <= abs(s.wheel_scale - 1.0) <= 0.002 + 1e-9
     assert abs(s.wheel_y_m) == pytest.approx(0.07)  # a rear wheel carries the encoder
     assert (s.chassis is not None) == (drive.kind in ("bounce", "circle", "fast-bounce"))

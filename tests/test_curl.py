@@ -98,21 +98,26 @@ def test_the_gain_is_learnt_from_tilt_turns_that_follow_the_lateral_acceleration
 
 def test_one_way_turns_whose_tilt_turns_lean_the_wrong_way_learn_no_gain():
     # A square's corners, all to the left at 0.5 m/s, with no chassis motion: the renewals' tilt turns hold a small
-    # bias against the turn (measured on probe drives: a fitted gain of -0.006 to -0.011). A body leans out of
+    # bias against the turn (measured on probe drives: a fitted gain of -0.006 to -0.010). A body leans out of
     # its turns, so a negative gain is no lean: it stays at zero and the chain is not turned by it.
     rng = np.random.default_rng(5)
     gain = CurlGain(0.01, 8e-4)
-    applied = 0.0
+    applied = total_x = 0.0
     for k in range(150):
         x = 0.022 if k % 3 == 0 else 0.0  # the corners' renewals; the straights' regressor is zero
+        total_x += x
         applied += gain.gain * x
         applied += gain.learn(-0.01 * x + rng.normal(0.0, 5e-4), x)
         assert gain.gain >= 0.0
-    assert gain.gain == 0.0 and applied == 0.0
-    # …while a lean that follows the turn is still learnt after it (the wrong-way evidence weighs against it: 0.015).
+    assert gain.gain == 0.0 and applied == pytest.approx(0.0, abs=1e-15)
+    # …while a lean that follows the turn is still learnt after it (the wrong-way evidence weighs against it: 0.015),
+    # and the chain still carries the latest gain's correction for every renewal, clamped ones included.
     for k in range(300):
         x = 0.03 * math.sin(k / 12.0)
-        gain.learn(0.02 * x + rng.normal(0.0, 8e-4), x)
+        applied += gain.gain * x
+        applied += gain.learn(0.02 * x + rng.normal(0.0, 8e-4), x)
+        total_x += x
+        assert applied == pytest.approx(gain.gain * total_x, abs=1e-12)
     assert 0.01 < gain.gain < 0.025
 
 

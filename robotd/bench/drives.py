@@ -1,17 +1,20 @@
 """The drive catalogue of issue 12: named simulated drives that the fusion is tuned on and judged on.
 
-Two disjoint sets. **TUNING** is what the filter may be tuned on: look at it as often as you like. **HELD_OUT**
+Three disjoint sets. **TUNING** is what the filter may be tuned on: look at it as often as you like. **HELD_OUT**
 uses other seeds AND other floors and is never used for tuning: render it, run it for the figures that are
-reported (`robotd bench --fusion`), and change nothing because of what it shows.
+reported (`robotd bench --fusion`), and change nothing because of what it shows. **FRESH** (below) likewise
+(`robotd bench --fusion --set fresh`).
 
 - TUNING floors: gravel, grass, chelsea, coins, astronaut (the floors the flow estimator was tuned on, and the
   ones docs/research/fusion-findings.md looked at); seeds 1200-1299.
 - HELD_OUT floors: brick, moon, coffee, rocket, camera, hubble_deep_field; seeds 2200-2299.
 - FRESH, a second held-out set made on 2026-12-17 once HELD_OUT had been run after too many changes to be blind:
-  seeds 3200-3299, two floors no run had seen (immunohistochemistry, page) with HELD_OUT's, and each drive's
-  chassis levels (every amplitude, frequency and gain ±30 %) and camera pitch (0, 10, 15 or 20°, the robot's own
-  mount being 0) drawn from its seed, so that it is not the simulator the filter was tuned on. Rendered and run
-  once for the session's figures; like HELD_OUT, nothing is to be tuned on it.
+  seeds 3200-3299, two floors no run had seen (immunohistochemistry, page), each drive on at least one of them
+  with one of HELD_OUT's; each drive's camera pitch drawn from its seed (0, 10, 15 or 20°, the robot's own mount
+  being 0) in place of the 15° below, and on the kinds with chassis motion its levels too (every amplitude,
+  frequency, gain and the suspension's frequency, ±30 % of the issue's), so that it is not the simulator the filter
+  was tuned on. The Monte-Carlo repeats draw their own, so its pooled figures mix conditions. Its height3 drives
+  claim 0.194 m. Run blind once before any change of the session that made it, and once at its end.
 
 Every drive has every effect on (`SimSpec.with_all_effects()`: noise σ 2, 2 ms exposure, vignetting, 2 % gain
 jitter, ~10 % barrel distortion, 15° pitch, 5 ms rolling shutter, 2 % dropped frames, 50 µs timestamp jitter),
@@ -281,7 +284,7 @@ def _check_disjoint() -> None:
     tun, held, fresh = set(TUNING_TEXTURES), set(HELD_OUT_TEXTURES), set(FRESH_ONLY_TEXTURES)
     assert not tun & held and not (tun | held) & fresh and tun | held | fresh == set(TEXTURES)
     assert all(set(d.spec.textures) <= tun for d in TUNING) and all(set(d.spec.textures) <= held for d in HELD_OUT)
-    assert all(set(d.spec.textures) <= held | fresh for d in FRESH)
+    assert all(set(d.spec.textures) <= held | fresh and set(d.spec.textures) & fresh for d in FRESH)
     seeds = [{d.spec.seed for d in s} for s in (TUNING, HELD_OUT, FRESH)]
     assert not seeds[0] & seeds[1] and not (seeds[0] | seeds[1]) & seeds[2]
 

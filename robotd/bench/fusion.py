@@ -1,7 +1,8 @@
 """`robotd bench --fusion`: issue 12's table, fused against flow alone on the catalogue's held-out drives.
 
 The drives are robotd/bench/drives.py's HELD_OUT set (other seeds and other floors than the TUNING set the filter
-is tuned on; every effect on, the IMU, a wheel 0.1-0.2 % off), rendered into --workdir unless they are there
+is tuned on; every effect on, the IMU, a wheel 0.1-0.2 % off), or with `--set fresh` its FRESH set (new floors
+and seeds, the chassis and the camera's pitch varied per drive), rendered into --workdir unless they are there
 already: `robotd bench --fusion --workdir /work/drives/heldout` reuses the renders of
 `python -m robotd.bench.drives render heldout`. Each drive is replayed (robotd.offline.replay.run_odometry, the
 code `robotd replay` runs) with the flow alone and fused with the wheel and the gyro; the blank-floor S-bends
@@ -306,8 +307,8 @@ def table(rows: list[dict], t: Targets = TARGETS) -> str:
 
 
 def main(workdir: Path, drives: list[CatalogueDrive] | None = None, jobs: int = 2) -> str:
-    """Renders the held-out drives into workdir (keeping those there; `jobs` ≤ 2 at once), replays them one at a
-    time, returns the tables."""
+    """Renders the drives (default: HELD_OUT) into workdir (keeping those there; `jobs` ≤ 2 at once), replays them
+    one at a time, returns the tables."""
     drives = HELD_OUT if drives is None else drives
     t0 = time.perf_counter()
     for _ in render_into(drives, workdir, jobs):

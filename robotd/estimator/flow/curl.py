@@ -108,7 +108,7 @@ class CurlGain:
         self._sxy += self._w * x * turn
         # A body leans out of its turns, so the false turn adds to the real one whatever the camera's mount: the
         # gain is not negative. A negative fit is not a lean but what the tilt turns of one-way turns hold besides
-        # (a square's corners at 0.5 m/s with no chassis motion at all learnt -0.006 to -0.011, and turned the
+        # (a square's corners at 0.5 m/s with no chassis motion at all learnt -0.006 to -0.010, and turned the
         # heading 15 mrad in a lap): held at zero.
         gain = max(0.0, self._sxy / self._sxx)
         back = (gain - self.gain) * self._chained
