@@ -178,3 +178,23 @@ def test_a_chassis_that_does_not_lean_learns_no_gain(s_curves):
     yaw_on, pos_on, gain = _flow(s_curves["stiff"])
     assert abs(gain) < 0.005  # (0.0013 measured)
     assert yaw_on < yaw_off + 1.0 and pos_on < pos_off + 1.0  # (measured 4.8 → 4.2 mrad, 7.6 → 3.4 mm)
+
+
+@pytest.fixture(scope="module")
+def square_looking_down(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The 1 m square at 0.5 m/s, every corner a left turn, no chassis motion, the camera straight down (as on the
+    robot)."""
+    spec = SimSpec("square", width=160, height=120, fps=58.9, textures=("gravel", "grass"), seed=5, speed_scale=2.0,
+                   camera_height_m=0.2)  # fmt: skip
+    out = tmp_path_factory.mktemp("curl") / "square"
+    simulate(out, replace(spec.with_all_effects(), pitch_deg=0.0))
+    return out
+
+
+def test_one_way_corners_do_not_teach_a_negative_gain(square_looking_down):
+    # Before the gain was held non-negative it learnt -0.0028 here and doubled the heading's error (4.2 mrad
+    # against 2.0 with the curl off); on probe drives of the same kind, 15 mrad against 2.6.
+    yaw_off, pos_off, _ = _flow(square_looking_down, curl_gain_sigma=0.0)
+    yaw_on, pos_on, gain = _flow(square_looking_down)
+    assert gain >= 0.0
+    assert yaw_on < yaw_off + 0.5 and pos_on < pos_off + 0.5
