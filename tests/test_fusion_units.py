@@ -550,3 +550,20 @@ def test_the_pose_takes_out_the_view_a_roll_shifts():
     odo, poses = drive(flow, distance, 3.0, roll_rate=roll_rate, cam=cam,
                        fusion_params=FusionParams(tilt_pivot_height_m=0.0))  # fmt: skip
     assert max(abs(p.y_m) for p in poses) < 1e-4
+
+
+def test_biased_roll_and_pitch_gyros_shift_no_view():
+    # A chassis that does not tilt, an IMU whose roll and pitch axes read 0.5 °/s and -0.3 °/s of bias. Learnt by the
+    # rates' slow mean alone (2.5 s), the band-passed tilt drifted by up to a bias × 1 s meanwhile, and the pose's
+    # view correction moved it by 0.9 mm. Standing at the start, the biases are the rates themselves.
+    truth, distance, _ = arc(v=0.5, start_s=0.4)
+    bias_r, bias_p = math.radians(0.5), math.radians(-0.3)
+    runs = {}
+    for corrected in (True, False):
+        params = FusionParams(view_from_tilt=corrected)
+        odo, runs[corrected] = drive(ScriptedFlow(truth), distance, 3.0, roll_rate=lambda t: bias_r,
+                                     pitch_rate=lambda t: bias_p, fusion_params=params)  # fmt: skip
+        tilt, _ = odo._tilt_at(runs[corrected][-1].t_ns)
+        assert max(abs(a) for a in tilt) < 2e-4  # rad
+    shift = max(math.hypot(a.x_m - b.x_m, a.y_m - b.y_m) for a, b in zip(runs[True], runs[False], strict=True))
+    assert shift < 5e-5  # m

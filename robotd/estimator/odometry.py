@@ -159,6 +159,10 @@ class Odometry:
         self._gyro_carry = 0.0  # the turn credited to the last frame between its latest sample and its own time
         self._tilt_mean = [0.0, 0.0]  # roll and pitch rate, slow means (rad/s)
         self._tilt_ms = 0.0  # …and their mean square about them
+        # Standing, the roll and pitch rates are their biases alone: summed since the standstill's last segment (the
+        # gyro's, FusionParams.gyro_segment_s), (roll·s, pitch·s, s); None while driving (_track_tilt).
+        self._tilt_still: list[float] | None = None
+        self._tilt_bias_seen = False  # a standstill segment has told the biases
         self._t_ns: int | None = None
         self._floor_path = 0.0  # the flow's own distance along the heading, unscaled (for λ)…
         self._floor_scaled = 0.0  # …and scaled as it was chained (for slip: a new λ must not look like one)
@@ -203,6 +207,10 @@ class Odometry:
         self._t_ns = t_ns
         ds = self._advance_wheel(t_ns)
         still = self._wheel_still(t_ns)
+        if not still:
+            self._tilt_still = None
+        elif self._tilt_still is None:
+            self._tilt_still = [0.0, 0.0, 0.0]  # from the next IMU sample on
         if gyro_turn is not None:
             fu.gyro_frame(gyro_turn, dt, still, math.sqrt(self._tilt_ms))
         elif self._yaw_axis is not None:  # an IMU whose readings stopped (without one there is nothing to restart)
@@ -355,12 +363,29 @@ class Odometry:
         u = min(1.0, h / TILT_MEAN_S)
         m[0] += u * (wx - m[0])
         m[1] += u * (wy - m[1])
-        self._tilt_ms += min(1.0, h / TILT_MS_S) * ((wx - m[0]) ** 2 + (wy - m[1]) ** 2 - self._tilt_ms)
+        mx, my = m
+        st = self._tilt_still
+        if st is not None:
+            # A bias learnt by the slow mean alone (2.5 s) drifts the band-passed tilt by up to the bias × 1 s
+            # meanwhile (0.5 °/s: 9 mrad, 2 mm of the view). Standing, the rates are their biases: a standstill
+            # segment's mean becomes the slow mean, and until the first one is complete the rates are taken about
+            # their mean so far. (Not after: the wheel still reads a standstill for its lag and first count's worth
+            # of a start, while the chassis pitches back.)
+            st[0] += wx * h
+            st[1] += wy * h
+            st[2] += h
+            if not self._tilt_bias_seen:
+                mx, my = st[0] / st[2], st[1] / st[2]
+            if st[2] >= self._fusion_params.gyro_segment_s:
+                m[0], m[1] = st[0] / st[2], st[1] / st[2]
+                self._tilt_still = [0.0, 0.0, 0.0]
+                self._tilt_bias_seen = True
+        self._tilt_ms += min(1.0, h / TILT_MS_S) * ((wx - mx) ** 2 + (wy - my) ** 2 - self._tilt_ms)
         leak = min(1.0, h / PITCH_HP_S)
-        self._pitch += (wy - m[1]) * h - self._pitch * leak
-        self._roll += (wx - m[0]) * h - self._roll * leak
-        self._tilt_rate = (wx - m[0], wy - m[1])
-        self._roll_turned += (wx - m[0]) * h
+        self._pitch += (wy - my) * h - self._pitch * leak
+        self._roll += (wx - mx) * h - self._roll * leak
+        self._tilt_rate = (wx - mx, wy - my)
+        self._roll_turned += (wx - mx) * h
         self._pitch_held += min(1.0, h / PITCH_LP_S) * (self._pitch - self._pitch_held)
 
     def _advance_wheel(self, t_ns: int) -> float:
