@@ -72,6 +72,7 @@ estimator:
     max_keyframe_yaw_rad: 0.15  # ...or this much rotation
     footprint_ratio: 1.3      # detect where a pixel's floor footprint is at most this x the finest
     flat_field: true          # divide out the LED hot spot and vignetting
+    deformation_bias: true    # take off the bias LK gets from a deformed or brightened template (docs/estimator.md)
     curl_gain_sigma: 0.01     # learn the turns a leaning chassis makes the flow read (0: off; docs/estimator.md)
   fusion:                     # the fusion's noise model (docs/estimator.md); every key optional, some defaults shown
     flow_yaw_walk_rad: 0.0003 # the chain's heading walk per √m beyond its fits' own (slow, sharp floor)...

@@ -55,6 +55,9 @@ class KeyframeParams(_Params):
     # per m; 0: off; a lean of 0.5° per m/s² seen from 0.2 m is about 0.03), a renewal's estimate being this noisy.
     curl_gain_sigma: float = Field(0.01, ge=0)
     curl_turn_sigma_rad: float = Field(0.0008, gt=0)
+    # Translation-only LK lands off a template that perspective, distortion and the turn have deformed since the
+    # keyframe: the first-order bias, known from the template and the camera model, is taken off (flow/deform.py).
+    deformation_bias: bool = Field(True, description="correct the tracks for their templates' deformation")
     flat_field: bool = Field(True, description="divide out the fixed illumination pattern (LED hot spot, vignetting)")
 
 

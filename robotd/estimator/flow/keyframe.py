@@ -22,6 +22,7 @@ import numpy as np
 from robotd.estimator.camera_model import CameraModel
 from robotd.estimator.flow.base import FlowStep, Pose2
 from robotd.estimator.flow.curl import CurlGain, curl_regressor, tilt_turn
+from robotd.estimator.flow.deform import FloorJacobians, Templates, bias, deformation, inverse2
 from robotd.estimator.flow.flatfield import FlatField
 from robotd.estimator.flow.motion import RigidRansac
 from robotd.estimator.params import KeyframeParams
@@ -126,6 +127,7 @@ class KeyframeFlow:
             self._floor_lut = camera.pixel_to_floor(np.column_stack([u.ravel(), v.ravel()]))
         self._mask = floor_sight_mask(camera, self._scale, self._margin + 2, p.footprint_ratio, self._floor_lut)
         self._mask_f = (self._mask > 0).astype(np.float32)
+        self._jacobians = FloorJacobians(camera, self._floor_lut) if p.deformation_bias else None
         if self._floor_lut is not None:
             self._floor_lut = self._floor_lut.reshape(camera.height, camera.width, 2)
         bx, by, bw, bh = cv2.boundingRect(self._mask)
@@ -149,6 +151,8 @@ class KeyframeFlow:
         self._kf_floor = np.empty((0, 2))
         self._kf_pose: Pose2 = (0.0, 0.0, 0.0)
         self._kf_cov = ZERO3.copy()
+        self._kf_vel: Pose2 = (0.0, 0.0, 0.0)  # the velocity the keyframe's rows were moved to mid-row time by
+        self._kf_deform: tuple[Templates, np.ndarray] | None = None  # its templates' bias terms (deform.py)
         self._pts = np.empty((0, 2), np.float32)  # latest position of each keyframe feature
         self._pts_vel = np.empty((0, 2), np.float32)  # its pixel velocity, px/s
         self._alive = np.empty(0, bool)
@@ -251,6 +255,7 @@ class KeyframeFlow:
         self._kf_pts = pts
         floor = self._floor_of_detected(pts)
         self._kf_floor = self._to_mid_row_time(pts, floor, self._vel)
+        self._kf_vel, self._kf_deform = self._vel, None
         self._pts = pts.copy()
         self._alive = np.isfinite(self._kf_floor[:, 0])
         # Between keyframes only the strongest features are tracked; all of them on the frame that becomes the
@@ -497,7 +502,11 @@ class KeyframeFlow:
         tracked = len(ig)
         if tracked < p.min_inliers:
             return None, ig, p1g, tracked
-        b = self._to_mid_row_time(p1g, self.camera.pixel_to_floor(p1g), self._vel)
+        if full and p.deformation_bias:
+            # Only the fits of frames tracked in full stay in the chain: the frames between are not worth the cost.
+            b = self._unbiased_floor(frame, ig, p1g, predicted[2])
+        else:
+            b = self._to_mid_row_time(p1g, self.camera.pixel_to_floor(p1g), self._vel)
         weights, robust_m = None, 0.0
         if full:
             fb_g = fb[good].astype(np.float64)
@@ -516,6 +525,20 @@ class KeyframeFlow:
         if full and self._curl.enabled:
             self._fit_shape = tilt_turn(self._kf_floor[ig][fit.inliers], b[fit.inliers], fit.motion)
         return fit, ig, p1g, tracked
+
+    def _unbiased_floor(self, frame: np.ndarray, ig: np.ndarray, px: np.ndarray, yaw: float) -> np.ndarray:
+        """The floor points of tracks ig found at px, less the bias their templates' deformation and brightening
+        give LK (deform.py): the keyframe's terms once per keyframe, the current end's Jacobians per frame."""
+        if self._kf_deform is None:
+            kf_jac = self._jacobians.at(self._kf_pts, self._floor_of_detected(self._kf_pts), self._kf_vel)
+            self._kf_deform = (Templates(self._kf_img, self._kf_pts, self.p.window_px), inverse2(kf_jac))
+        templates, kf_inv = self._kf_deform
+        raw = self.camera.pixel_to_floor(px)
+        floor = self._to_mid_row_time(px, raw, self._vel)
+        jac = self._jacobians.at(px, raw, self._vel)
+        d = bias(templates, ig, deformation(kf_inv[ig], jac, yaw), templates.brightening(ig, frame, px))
+        # The bias is a tenth of a pixel: the floor point of px − d is the Jacobian's step from px's.
+        return floor - (jac @ d[:, :, None])[:, :, 0]
 
     def _fit_centre(self, fit) -> tuple[float, float]:
         """Where the fit's inliers sit in the keyframe (the curl turns the fit about them), from its shape if known."""
