@@ -86,6 +86,18 @@ def test_a_brighter_or_darker_frame_biases_lk_and_is_corrected(floor, alpha):
     assert after < 0.35 * before
 
 
+def test_a_template_between_pixels_is_interpolated_as_lk_does(floor):
+    # Features found on a half-size image (above 400 px wide) sit between pixels: their terms are those of the
+    # image moved by the fraction onto the pixels (bilinear, as LK reads the template).
+    img, pts = floor
+    moved = cv2.warpAffine(img.astype(np.float32), np.float32([[1, 0, -0.5], [0, 1, -0.25]]), (320, 240),
+                           flags=cv2.INTER_LINEAR)  # fmt: skip
+    between = Templates(img, pts + np.float32([0.5, 0.25]), WIN)
+    on = Templates(moved, pts, WIN)
+    assert between.deform == pytest.approx(on.deform, rel=1e-3, abs=1e-3 * np.abs(on.deform).max())
+    assert between.gain == pytest.approx(on.gain, rel=1e-3, abs=1e-3 * np.abs(on.gain).max())
+
+
 def test_a_windows_off_the_image_or_without_texture_are_left_alone():
     img = np.full((60, 80), 128, np.uint8)
     img[:, 40:] = 200  # one edge: no corner anywhere

@@ -46,12 +46,12 @@ def inverse2(m: np.ndarray) -> np.ndarray:
 
 
 @lru_cache(maxsize=4)
-def _window(half: int, width: int) -> tuple[np.ndarray, np.ndarray]:
+def _window(half: int, width: int, extra: int = 0) -> tuple[np.ndarray, np.ndarray]:
     """A window's pixels, row by row: their offsets about its centre and 1 ((3, k²): x, y, 1), and, with a pixel's
-    border, as flat offsets in an image width pixels wide ((k + 2)², 1)."""
+    border (and `extra` pixels more to the right and below), as flat offsets in an image width pixels wide."""
     off = np.arange(-half, half + 1)
     oy, ox = (a.ravel() for a in np.meshgrid(off, off, indexing="ij"))
-    ring = np.arange(-half - 1, half + 2)
+    ring = np.arange(-half - 1, half + 2 + extra)
     weights = np.stack([ox, oy, np.ones_like(ox)]).astype(np.float32)
     return weights, (ring[:, None] * width + ring[None, :]).reshape(-1, 1)
 
@@ -73,18 +73,24 @@ class Templates:
         if n == 0:
             return
         h, w = image.shape[:2]
-        centre = np.rint(pts).astype(np.intp)
-        inside = ((centre > half) & (centre < (w - half - 1, h - half - 1))).all(axis=1)
+        corner = np.floor(pts).astype(np.intp)
+        frac = (pts - corner).astype(np.float32)  # features found on a half-size image sit between pixels
+        between = bool(frac.any())
+        inside = ((corner > half) & (corner < (w - half - 2, h - half - 2))).all(axis=1)
         if not inside.any():
             return
-        c = centre[inside]
+        c, f = corner[inside], frac[inside]
         m, k = len(c), window_px + 2
-        weights, ring = _window(half, w)
+        weights, ring = _window(half, w, int(between))
         # Each window with a pixel's border, gathered pixel-major ((k, k, m): the windows innermost, which numpy
         # runs fastest), and its Scharr derivatives (a central difference smoothed 3, 10, 3 across it) on those
-        # pixels only: most of the image is in no window.
-        patch = np.ascontiguousarray(image).ravel()[ring + (c[:, 1] * w + c[:, 0])].reshape(k, k, m)
-        patch = patch.astype(np.float32)
+        # pixels only: most of the image is in no window. Between pixels, the window is interpolated as LK does.
+        patch = np.ascontiguousarray(image).ravel()[ring + (c[:, 1] * w + c[:, 0])]
+        patch = patch.reshape(k + between, k + between, m).astype(np.float32)
+        if between:
+            fx, fy = f[:, 0], f[:, 1]
+            top = patch[:-1, :-1] * (1 - fx) + patch[:-1, 1:] * fx
+            patch = (top * (1 - fy) + (patch[1:, :-1] * (1 - fx) + patch[1:, 1:] * fx) * fy).astype(np.float32)
         q = np.empty((8, window_px, window_px, m), np.float32)  # g_x², g_x g_y, g_y², g_x I, g_y I, g_x, g_y, I
         gx, gy, bright = q[5], q[6], q[7]
         d = patch[:, 2:] - patch[:, :-2]
