@@ -64,7 +64,7 @@ estimator:
   keyframe:                   # every key is optional; these are the defaults docs/benchmarks.md measured
     max_features: 128         # Shi-Tomasi features per keyframe, all tracked on the frame that becomes the next
     between_features: 24      # ...and the strongest this many on the frames between
-    window_px: 9              # Lucas–Kanade window
+    window_px: 9              # Lucas–Kanade window (odd)
     fb_threshold_px: 0.3      # forward–backward disagreement that rejects a track
     ransac_threshold_px: 0.8
     renew_below: 0.5          # new keyframe when fewer than this share of its features are inliers...

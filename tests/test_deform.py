@@ -11,7 +11,7 @@ import pytest
 
 from robotd import recording
 from robotd.estimator.camera_model import CameraModel, Intrinsics, Mount
-from robotd.estimator.flow.deform import FloorJacobians, Templates, bias, deformation
+from robotd.estimator.flow.deform import FloorJacobians, Templates, bias, deformation, inverse2
 from robotd.estimator.flow.keyframe import KeyframeFlow
 from robotd.estimator.params import KeyframeParams
 from robotd.offline.evaluate import relative_to_start, truth_at
@@ -59,7 +59,7 @@ def test_the_deformation_bias_is_taken_off_a_warped_templates_tracks(floor, a):
     templates = Templates(img, pts, WIN)
     d = bias(templates, idx, np.broadcast_to(np.eye(2) - np.linalg.inv(a), (len(idx), 2, 2)), np.zeros(len(idx)))
     before, after = _rms(got[ok] - truth[ok]), _rms(got[ok] - d - truth[ok])
-    # Measured: 0.05–0.09 px before, 0.02–0.04 after (the rest is the warp's own interpolation).
+    # Measured: 0.05–0.12 px before, 0.02–0.03 after (the rest is the warp's own interpolation).
     assert before > 0.03
     assert after < 0.6 * before
 
@@ -125,10 +125,57 @@ def test_the_floor_jacobians_are_the_camera_maps_derivative_rolling_shutter_incl
     assert np.abs(got - still).max() > 0.02 * np.abs(numeric).max()  # the shutter's part is there
 
 
-def test_the_deformation_of_a_point_seen_again_after_a_turn_is_the_turn():
-    d = deformation(np.eye(2)[None], np.eye(2)[None], 0.1)
-    turn = np.array([[math.cos(0.1), -math.sin(0.1)], [math.sin(0.1), math.cos(0.1)]])
-    assert d[0] == pytest.approx(np.eye(2) - turn)
+def test_the_deformation_is_the_local_map_from_keyframe_to_current_pixels_through_the_camera():
+    # A keyframe pixel's floor point, seen after the base moved by (tx, ty, yaw): the map p → q by finite
+    # differences through the camera model, against deformation() from the two ends' Jacobians.
+    cam = CameraModel(320, 240, Intrinsics(317.0, 317.0, 159.5, 119.5), Mount(0.12, 0.0, 0.2, math.radians(15.0)),
+                      TYPICAL_DISTORTION)  # fmt: skip
+    tx, ty, yaw = 0.012, -0.004, 0.12
+    c, s = math.cos(yaw), math.sin(yaw)
+
+    def seen(p: np.ndarray) -> np.ndarray:
+        d = cam.pixel_to_floor(p) - (tx, ty)
+        return cam.floor_to_pixel(np.column_stack([c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1]]))
+
+    p = np.array([[120.0, 90.0], [200.0, 150.0], [90.0, 170.0]])
+    q = seen(p)
+    h = 0.25
+    a = np.stack([(seen(p + (h, 0.0)) - seen(p - (h, 0.0))) / (2 * h),
+                  (seen(p + (0.0, h)) - seen(p - (0.0, h))) / (2 * h)], axis=-1)  # fmt: skip
+    jac = FloorJacobians(cam)
+    still = (0.0, 0.0, 0.0)
+    d = deformation(inverse2(jac.at(p, cam.pixel_to_floor(p), still)), jac.at(q, cam.pixel_to_floor(q), still), yaw)
+    expected = np.eye(2) - np.linalg.inv(a)
+    # The table's nearest-pixel Jacobians are good to a few thousandths of D's 5–15 %; a turn the wrong way, or the
+    # ends swapped, is off by tenths.
+    assert np.abs(expected).max() > 0.05
+    assert np.abs(d - expected).max() < 0.01
+    kf_inv, cur = inverse2(jac.at(p, cam.pixel_to_floor(p), still)), jac.at(q, cam.pixel_to_floor(q), still)
+    assert np.abs(deformation(kf_inv, cur, -yaw) - expected).max() > 0.1
+
+
+def test_a_track_whose_keyframe_end_has_no_jacobian_gets_no_deformation():
+    d = deformation(inverse2(np.full((1, 2, 2), np.nan)), np.eye(2)[None], 0.1)
+    assert not d.any()
+
+
+def test_the_templates_gradients_are_opencvs_scharr(floor):
+    img, pts = floor
+    gx = cv2.Scharr(img, cv2.CV_64F, 1, 0)
+    gy = cv2.Scharr(img, cv2.CV_64F, 0, 1)
+    templates = Templates(img, pts, WIN)
+    half = WIN // 2
+    for i in (0, len(pts) // 2, len(pts) - 1):
+        u, v = (int(x) for x in pts[i])
+        rows, cols = slice(v - half, v + half + 1), slice(u - half, u + half + 1)
+        wx, wy = gx[rows, cols], gy[rows, cols]
+        assert templates.slopes[i] * 32 == pytest.approx([wx.sum(), wy.sum()], rel=1e-6, abs=1e-3)
+        oy, ox = np.mgrid[-half : half + 1, -half : half + 1]
+        gram = np.array([[(wx * wx).sum(), (wx * wy).sum()], [(wx * wy).sum(), (wy * wy).sum()]])
+        xx, xy, yy = wx * wx, wx * wy, wy * wy
+        moments = np.array([[(xx * ox).sum(), (xx * oy).sum(), (xy * ox).sum(), (xy * oy).sum()],
+                            [(xy * ox).sum(), (xy * oy).sum(), (yy * ox).sum(), (yy * oy).sum()]])  # fmt: skip
+        assert templates.deform[i] == pytest.approx(np.linalg.solve(gram, moments), rel=1e-4, abs=1e-6)
 
 
 @pytest.fixture(scope="module")

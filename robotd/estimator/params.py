@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from typing import Literal, get_args
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 # The flow estimators: keyframe (default), ksigma (the ARES paper's method), baseline (plain OpenCV).
 EstimatorName = Literal["keyframe", "ksigma", "baseline"]
@@ -55,10 +55,20 @@ class KeyframeParams(_Params):
     # per m; 0: off; a lean of 0.5° per m/s² seen from 0.2 m is about 0.03), a renewal's estimate being this noisy.
     curl_gain_sigma: float = Field(0.01, ge=0)
     curl_turn_sigma_rad: float = Field(0.0008, gt=0)
-    # Translation-only LK lands off a template that perspective, distortion and the turn have deformed since the
-    # keyframe: the first-order bias, known from the template and the camera model, is taken off (flow/deform.py).
-    deformation_bias: bool = Field(True, description="correct the tracks for their templates' deformation")
+    # Translation-only LK lands off a template that perspective, distortion, the shutter and the turn have deformed
+    # since the keyframe, or whose light has changed: the first-order bias of both, known from the template and the
+    # camera model, is taken off (flow/deform.py).
+    deformation_bias: bool = Field(True, description="correct the tracks for their templates' deformation and light")
     flat_field: bool = Field(True, description="divide out the fixed illumination pattern (LED hot spot, vignetting)")
+
+    @field_validator("window_px")
+    @classmethod
+    def _odd_window(cls, v: int) -> int:
+        # LK centres a window on its point; an even one sits half a pixel off, and the templates' bias terms
+        # (flow/deform.py) are taken about the point.
+        if v % 2 == 0:
+            raise ValueError("must be odd (a window centred on its point)")
+        return v
 
 
 class FusionParams(_Params):

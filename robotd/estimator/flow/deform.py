@@ -13,9 +13,10 @@ To first order it is known in advance. If the current frame J sees the keyframe 
 
     d = G⁻¹ Σₓ g gᵀ D x,    G = Σₓ g gᵀ,    D = 1 − A⁻¹,
 
-so the tracked point less d is the true one. Σₓ g gᵀ ⊗ x and G come from the keyframe's template once
-(`Templates`); A from the camera model at both ends and the motion between (`FloorJacobians`, `deformation`). On a
-floor texture warped by a known affine the error falls 2–2.5× (tests/test_deform.py).
+so the tracked point less d is the true one; and a window (1 + α) times as bright lands off by −α G⁻¹ Σₓ g I
+(in OpenCV's Scharr units, 32 × the slope, −32 α G⁻¹ Σₓ g I). Σₓ g gᵀ ⊗ x, Σₓ g I and G come from the keyframe's
+template once (`Templates`); A from the camera model at both ends and the motion between (`FloorJacobians`,
+`deformation`). On a floor texture warped by a known affine map the error falls 2.5–4× (tests/test_deform.py).
 """
 
 from __future__ import annotations
@@ -108,12 +109,11 @@ class Templates:
         # Σₓ of each over its window, and of g_a g_b times the window's offsets x, y: (8, 3, m) in one product.
         sums = (weights @ q.reshape(8, -1, m)).astype(np.float64)
         total, first = sums[:, 2], sums[:3, :2]
-        xx, xy, yy = total[0], total[1], total[2]
-        det = xx * yy - xy * xy
-        ok = det > 1e-9 * (xx + yy) ** 2  # a window along one edge has no point to it
-        r = np.divide(1.0, det, out=np.zeros_like(det), where=ok)
-        inv = np.empty((m, 2, 2))
-        inv[:, 0, 0], inv[:, 0, 1], inv[:, 1, 0], inv[:, 1, 1] = yy * r, -xy * r, -xy * r, xx * r
+        gram = np.empty((m, 2, 2))
+        gram[:, 0, 0], gram[:, 1, 1], gram[:, 0, 1], gram[:, 1, 0] = total[0], total[2], total[1], total[1]
+        inv = inverse2(gram)
+        # A window along one edge has no point to it (and LK none to track): not corrected.
+        inv[total[0] * total[2] - total[1] ** 2 <= 1e-9 * (total[0] + total[2]) ** 2] = 0.0
         moments = np.empty((m, 2, 4))  # Σₓ g_a g_b x_c as (a, b·2 + c)
         moments[:, 0, :2], moments[:, 0, 2:] = first[0].T, first[1].T
         moments[:, 1, :2], moments[:, 1, 2:] = first[1].T, first[2].T
@@ -174,10 +174,14 @@ def deformation(kf_jac_inv: np.ndarray, cur_jac: np.ndarray, yaw: float) -> np.n
     """D = 1 − A⁻¹ (n, 2, 2) for each track, A the local map from keyframe pixels to current ones.
 
     A keyframe floor point f maps to Rᵀ(f − t) in the current body frame (R the turn by yaw since the keyframe),
-    so dp/dq = (dF/dp)⁻¹ R dF/dq, F the camera's pixel-to-floor map at each end."""
+    so dp/dq = (dF/dp)⁻¹ R dF/dq, F the camera's pixel-to-floor map at each end. A track whose keyframe end has
+    no Jacobian (inverse2's zeros: a pixel that does not see the floor) gets no deformation, not D = 1."""
     c, s = math.cos(yaw), math.sin(yaw)
     rot = np.array([[c, -s], [s, c]])
-    return _EYE - kf_jac_inv @ rot @ cur_jac
+    d = _EYE - kf_jac_inv @ rot @ cur_jac
+    d[~kf_jac_inv.any(axis=(1, 2))] = 0.0
+    d[~np.isfinite(d).all(axis=(1, 2))] = 0.0
+    return d
 
 
 def bias(templates: Templates, idx: np.ndarray, deform: np.ndarray, brightening: np.ndarray) -> np.ndarray:

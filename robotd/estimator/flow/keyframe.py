@@ -152,6 +152,7 @@ class KeyframeFlow:
         self._kf_pose: Pose2 = (0.0, 0.0, 0.0)
         self._kf_cov = ZERO3.copy()
         self._kf_vel: Pose2 = (0.0, 0.0, 0.0)  # the velocity the keyframe's rows were moved to mid-row time by
+        self._kf_raw = np.empty((0, 2))  # the keyframe features' floor points before that move
         self._kf_deform: tuple[Templates, np.ndarray] | None = None  # its templates' bias terms (deform.py)
         self._pts = np.empty((0, 2), np.float32)  # latest position of each keyframe feature
         self._pts_vel = np.empty((0, 2), np.float32)  # its pixel velocity, px/s
@@ -255,7 +256,7 @@ class KeyframeFlow:
         self._kf_pts = pts
         floor = self._floor_of_detected(pts)
         self._kf_floor = self._to_mid_row_time(pts, floor, self._vel)
-        self._kf_vel, self._kf_deform = self._vel, None
+        self._kf_vel, self._kf_raw, self._kf_deform = self._vel, floor, None
         self._pts = pts.copy()
         self._alive = np.isfinite(self._kf_floor[:, 0])
         # Between keyframes only the strongest features are tracked; all of them on the frame that becomes the
@@ -530,7 +531,7 @@ class KeyframeFlow:
         """The floor points of tracks ig found at px, less the bias their templates' deformation and brightening
         give LK (deform.py): the keyframe's terms once per keyframe, the current end's Jacobians per frame."""
         if self._kf_deform is None:
-            kf_jac = self._jacobians.at(self._kf_pts, self._floor_of_detected(self._kf_pts), self._kf_vel)
+            kf_jac = self._jacobians.at(self._kf_pts, self._kf_raw, self._kf_vel)
             self._kf_deform = (Templates(self._kf_img, self._kf_pts, self.p.window_px), inverse2(kf_jac))
         templates, kf_inv = self._kf_deform
         raw = self.camera.pixel_to_floor(px)
