@@ -132,7 +132,7 @@ class Odometry:
         self._fusion.pitch_scale = self._fusion.slip.scale_per_rad = self.camera.scale_per_pitch(pivot)
         tilt = self.camera.view_shift_per_tilt(pivot).tolist()
         (self._view_roll_x, self._view_pitch_x), (self._view_roll_y, self._view_pitch_y) = tilt
-        self._fusion.slip.view_shift_m = math.hypot(self._view_pitch_x, self._view_pitch_y)  # view_shift_per_pitch
+        self._fusion.slip.view_shift_m = self.camera.view_shift_per_pitch(pivot)
         # The roll's sideways gain is learnt from the flow's sideways steps (_learn_roll_view: 0.03-0.2 mm a frame of
         # noise on the tuning drives). The pitch's stays the geometry's: its only witness is the wheel, whose counts
         # (1 mm a frame) and extrapolation to the frame (which follows the acceleration, as the pitch does) biased it.

@@ -47,19 +47,19 @@ def inverse2(m: np.ndarray) -> np.ndarray:
 
 
 @lru_cache(maxsize=4)
-def _window(half: int, width: int, extra: int = 0) -> tuple[np.ndarray, np.ndarray]:
-    """A window's pixels, row by row: their offsets about its centre and 1 ((3, k²): x, y, 1), and, with a pixel's
-    border (and `extra` pixels more to the right and below), as flat offsets in an image width pixels wide."""
+def _window(half: int, width: int, extra: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A window's pixels, row by row: their offsets about its centre and 1 ((3, k²): x, y, 1); as flat offsets in an
+    image width pixels wide (k², 1); and so with a pixel's border (and `extra` pixels more to the right and below)."""
     off = np.arange(-half, half + 1)
     oy, ox = (a.ravel() for a in np.meshgrid(off, off, indexing="ij"))
     ring = np.arange(-half - 1, half + 2 + extra)
     weights = np.stack([ox, oy, np.ones_like(ox)]).astype(np.float32)
-    return weights, (ring[:, None] * width + ring[None, :]).reshape(-1, 1)
+    return weights, (oy * width + ox).reshape(-1, 1), (ring[:, None] * width + ring[None, :]).reshape(-1, 1)
 
 
 class Templates:
     """What the keyframe's templates tell of their tracks' biases, once per keyframe (window_px square windows about
-    the points, rounded to the pixel; Scharr derivatives, as OpenCV's LK).
+    the points, interpolated between pixels; Scharr derivatives, as OpenCV's LK reads them).
 
     deform (n, 2, 4): a track under the deformation D lands off by deform[i] @ D.ravel();
     gain (n, 2): a window (1 + α) times as bright lands off by −α gain[i];
@@ -82,7 +82,7 @@ class Templates:
             return
         c, f = corner[inside], frac[inside]
         m, k = len(c), window_px + 2
-        weights, ring = _window(half, w, int(between))
+        weights, _, ring = _window(half, w, int(between))
         # Each window with a pixel's border, gathered pixel-major ((k, k, m): the windows innermost, which numpy
         # runs fastest), and its Scharr derivatives (a central difference smoothed 3, 10, 3 across it) on those
         # pixels only: most of the image is in no window. Between pixels, the window is interpolated as LK does.
@@ -129,9 +129,8 @@ class Templates:
         h, w = frame.shape[:2]
         half = self.half
         r = np.clip(np.rint(px).astype(np.intp), half + 1, (w - half - 2, h - half - 2))
-        k = 2 * half + 3
-        ring = _window(half, w)[1].reshape(k, k)[1:-1, 1:-1].reshape(-1, 1)
-        s = np.ascontiguousarray(frame).ravel()[ring + (r[:, 1] * w + r[:, 0])].sum(axis=0)
+        window = _window(half, w)[1]
+        s = np.ascontiguousarray(frame).ravel()[window + (r[:, 1] * w + r[:, 0])].sum(axis=0)
         return (s + ((px - r) * self.slopes[idx]).sum(axis=1)) / self.sums[idx] - 1.0
 
 
