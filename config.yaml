@@ -42,6 +42,8 @@ imu:
   mount: {roll_rad: 0.0, pitch_rad: 0.0, yaw_rad: 0.0}   # the IMU's axes in the base frame (REP-103)
   gyro_bias_rps: 0.0          # yaw rate read standing still, and the gyro's turn over the true one
   gyro_scale: 1.0             # (`robotd calibrate --imu`): where the fusion starts; it keeps learning both
+  latency_s: 0.0              # s the samples are stamped after the motion (filter delay, a polled sample's age;
+                              # an MPU-6050 at 200 Hz: about 5 ms): where the fusion starts; it keeps learning it
 
 illuminator:
   pin: 18                     # BCM; the MOSFET's gate (hardware PWM on 12, 13, 18, 19)

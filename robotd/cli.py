@@ -122,8 +122,10 @@ def cmd_simulate(args: argparse.Namespace) -> int:
         spec = spec.with_rough_effects()
     elif args.all_effects:
         spec = spec.with_all_effects()
-    if args.imu and spec.imu is None:
+    if (args.imu or args.imu_latency_ms is not None) and spec.imu is None:
         spec = replace(spec, imu=ImuSpec())
+    if args.imu_latency_ms is not None:
+        spec = replace(spec, imu=replace(spec.imu, latency_s=args.imu_latency_ms * 1e-3))
     if args.bounce and spec.chassis is None:
         spec = replace(spec, chassis=ChassisSpec())
     fx = spec.effects
@@ -344,6 +346,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="the wheel turns EXTRA m more than the floor between distances S0 and S1")  # fmt: skip
     s.add_argument("--no-encoder", action="store_true", help="write no encoder.csv")
     s.add_argument("--imu", action="store_true", help="write imu.csv: a 200 Hz MEMS gyro and accelerometer")
+    s.add_argument("--imu-latency-ms", type=float, metavar="MS",
+                   help="IMU samples stamped this long after the motion (implies --imu; MPU-6050: ~5)")  # fmt: skip
     s.add_argument("--bounce", action="store_true",
                    help="chassis motion: height, pitch and roll from acceleration and an uneven floor")  # fmt: skip
     s.add_argument("--rough", action="store_true", help="--all-effects plus --imu and --bounce")
@@ -450,6 +454,8 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--fusion", action="store_true", help="fused against flow alone, slips, dropouts, consistency")
     b.add_argument("--set", dest="drive_set", choices=("heldout", "fresh"), default="heldout",
                    help="with --fusion: the held-out drives (default), or FRESH, the second held-out set")  # fmt: skip
+    b.add_argument("--imu-latency-ms", metavar="LO:HI", help="with --fusion: the IMU's stamps moved later by a "
+                   "latency drawn per drive in LO..HI ms (a negative LO: --imu-latency-ms=-2:10)")  # fmt: skip
     b.add_argument("--daemon", action="store_true", help="the daemon on real-time replays: drops, latency, CPU, memory")
     b.add_argument("--slow-subscriber", type=float, metavar="MS", help="with --daemon: add a subscriber that "
                    "takes MS per pose (the 320x240 drive only)")  # fmt: skip

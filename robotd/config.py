@@ -33,8 +33,9 @@ class EstimatorSection(_Strict):
     def _no_gyro_calibration_here(cls, value: Any) -> Any:
         # A section built in code counts its explicitly set fields, as a mapping its keys.
         given = value.model_fields_set if isinstance(value, FusionParams) else value if isinstance(value, dict) else {}
-        if GYRO_CALIBRATION_KEYS & set(given):
-            raise ValueError("the gyro's calibration is set as imu.gyro_bias_rps and imu.gyro_scale, not here")
+        if set(GYRO_CALIBRATION_KEYS.values()) & set(given):
+            raise ValueError("the gyro's calibration is set as imu.gyro_bias_rps, imu.gyro_scale and imu.latency_s, "
+                             "not here")  # fmt: skip
         return value
 
 
@@ -151,9 +152,14 @@ class ImuSection(_Strict):
     # the base frame's z axis. The fusion starts from them and goes on learning both (a power-on bias differs).
     gyro_bias_rps: float = Field(0.0, ge=-0.5, le=0.5, description="rad/s the gyro reads about z standing still")
     gyro_scale: float = Field(1.0, ge=0.5, le=1.5, description="the gyro's turn over the true turn")
+    # How long after the motion a sample is stamped (the chip's low-pass filter, a polled sample's age; positive:
+    # late). The fusion starts from it and goes on learning it from the turns (docs/estimator.md, "The gyro").
+    latency_s: float = Field(0.0, ge=-0.05, le=0.05, description="s the samples are stamped after the motion")
 
 
-GYRO_CALIBRATION_KEYS = {"gyro_bias_rps", "gyro_scale"}
+# The imu section's keys the fusion starts from, and their names in estimator.fusion (FusionParams), where they
+# are not set: their one home is the imu section.
+GYRO_CALIBRATION_KEYS = {"gyro_bias_rps": "gyro_bias_rps", "gyro_scale": "gyro_scale", "latency_s": "gyro_latency_s"}
 
 
 class IlluminatorSection(_Strict):
@@ -236,8 +242,9 @@ class Config(_Strict):
 
     def fusion_params(self) -> FusionParams:
         """What the daemon's and replay's fusion are built from: estimator.fusion, starting from the gyro's
-        calibration (imu.gyro_bias_rps, imu.gyro_scale: their one home is the imu section)."""
-        return self.estimator.fusion.model_copy(update={k: getattr(self.imu, k) for k in GYRO_CALIBRATION_KEYS})
+        calibration (imu.gyro_bias_rps, imu.gyro_scale, imu.latency_s: their one home is the imu section)."""
+        update = {fusion_key: getattr(self.imu, k) for k, fusion_key in GYRO_CALIBRATION_KEYS.items()}
+        return self.estimator.fusion.model_copy(update=update)
 
     @model_validator(mode="after")
     def _drivers_have_what_they_need(self) -> Config:

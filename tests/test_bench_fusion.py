@@ -3,13 +3,16 @@
 from dataclasses import replace
 from pathlib import Path
 
+import numpy as np
 import pytest
 
+from robotd import recording
 from robotd.bench import drives
 from robotd.bench.drives import FPS, FRESH, HELD_OUT, KINDS, TUNING, CatalogueDrive, by_name
 from robotd.bench.fusion import TARGETS, main, table, verdict
 from robotd.sim.chassis import ChassisSpec
 from robotd.sim.imu import ImuSpec
+from robotd.sim.simulate import SimSpec, simulate
 
 
 def test_tuning_and_held_out_are_disjoint_in_seeds_and_floors():
@@ -130,9 +133,28 @@ def test_robotd_bench_fusion_set_fresh_benches_the_second_held_out_set(monkeypat
     from robotd.bench import estimators, fusion
 
     seen = {}
-    monkeypatch.setattr(fusion, "main", lambda workdir, drives: seen.update(workdir=workdir, drives=drives) or "")
+    monkeypatch.setattr(fusion, "main", lambda workdir, drives, latency_ms=None: seen.update(
+        workdir=workdir, drives=drives, latency_ms=latency_ms) or "")  # fmt: skip
     for argv, expected in ((["--set", "fresh"], FRESH), ([], HELD_OUT)):
         args = cli.build_parser().parse_args(["bench", "--fusion", "--workdir", str(tmp_path), *argv])
         assert estimators.main(args) == 0
         assert seen["workdir"] == tmp_path and [d.name for d in seen["drives"]] == [d.name for d in expected]
-        assert {d.set for d in seen["drives"]} == {expected[0].set}
+        assert {d.set for d in seen["drives"]} == {expected[0].set} and seen["latency_ms"] is None
+    args = cli.build_parser().parse_args(["bench", "--fusion", "--workdir", str(tmp_path), "--imu-latency-ms=-2:10"])
+    assert estimators.main(args) == 0 and seen["latency_ms"] == (-2.0, 10.0)
+    args = cli.build_parser().parse_args(["bench", "--fusion", "--workdir", str(tmp_path), "--imu-latency-ms", "5"])
+    assert estimators.main(args) == 64  # EX_USAGE, with one line saying how to write it
+
+
+def test_a_late_imu_is_its_recording_with_the_stamps_moved_and_drawn_the_same_every_time(tmp_path: Path):
+    from robotd.bench.fusion import drawn_latency_s, with_imu_latency
+
+    simulate(tmp_path / "rec", SimSpec("straight-1m", width=64, height=48, fps=20.0, speed_scale=3.0, imu=ImuSpec()))
+    rec = recording.load(tmp_path / "rec")
+    late = with_imu_latency(rec, 0.005)
+    assert np.array_equal(late.imu.t_ns, rec.imu.t_ns + 5_000_000) and np.array_equal(late.imu.gyro, rec.imu.gyro)
+    assert np.array_equal(late.t_ns, rec.t_ns) and late.encoder is rec.encoder
+    drive = by_name("heldout", "fast_59")
+    drawn = drawn_latency_s(drive, (-2.0, 10.0))
+    assert -0.002 <= drawn <= 0.010 and drawn == drawn_latency_s(drive, (-2.0, 10.0))
+    assert drawn != drawn_latency_s(by_name("heldout", "fast_120"), (-2.0, 10.0))

@@ -99,17 +99,23 @@ def test_the_camera_defaults_are_what_the_stock_ov5647_driver_delivers():
 
 
 def test_the_gyro_calibration_is_the_fusions_starting_point_and_has_one_home():
-    cfg = parse({"imu": {"gyro_bias_rps": -0.004, "gyro_scale": 1.02},
+    cfg = parse({"imu": {"gyro_bias_rps": -0.004, "gyro_scale": 1.02, "latency_s": 0.005},
                  "estimator": {"fusion": {"flow_walk_m": 0.0002}}})  # fmt: skip
     built = cfg.fusion_params()  # what the daemon and replay build their fusion from
-    assert (built.gyro_bias_rps, built.gyro_scale, built.flow_walk_m) == (-0.004, 1.02, 0.0002)
-    assert (parse({}).fusion_params().gyro_bias_rps, parse({}).fusion_params().gyro_scale) == (0.0, 1.0)
+    assert (built.gyro_bias_rps, built.gyro_scale, built.gyro_latency_s, built.flow_walk_m) == (
+        -0.004, 1.02, 0.005, 0.0002)  # fmt: skip
+    default = parse({}).fusion_params()
+    assert (default.gyro_bias_rps, default.gyro_scale, default.gyro_latency_s) == (0.0, 1.0, 0.0)
     dump = cfg.model_dump(mode="json")  # the effective config (check-config, status) names them under imu only
     assert "gyro_scale" not in dump["estimator"]["fusion"] and dump["imu"]["gyro_scale"] == 1.02
+    assert "gyro_latency_s" not in dump["estimator"]["fusion"] and dump["imu"]["latency_s"] == 0.005
     assert parse(dump) == cfg
-    with pytest.raises(ConfigError, match=r"imu\.gyro_bias_rps and imu\.gyro_scale, not here"):
+    not_here = r"imu\.gyro_bias_rps, imu\.gyro_scale and imu\.latency_s, not here"
+    with pytest.raises(ConfigError, match=not_here):
         parse({"estimator": {"fusion": {"gyro_scale": 1.02}}})
-    with pytest.raises(ConfigError, match=r"imu\.gyro_bias_rps and imu\.gyro_scale, not here"):
+    with pytest.raises(ConfigError, match=not_here):
+        parse({"estimator": {"fusion": {"gyro_latency_s": 0.005}}})
+    with pytest.raises(ConfigError, match=not_here):
         parse({"estimator": {"fusion": FusionParams(gyro_scale=1.02)}})  # a section built in code, too
     assert parse({"estimator": {"fusion": FusionParams(flow_walk_m=0.0002)}}).fusion_params().flow_walk_m == 0.0002
     with pytest.raises(ConfigError, match=r"'imu\.gyro_scale'"):

@@ -99,10 +99,12 @@ def assert_is_the_flow(poses, distance_m):
 
 
 def drive(flow, distance, seconds, *, yaw_rate=None, bias=0.0, gyro_scale=1.0, wheel_scale=1.0, imu=True,
-          gyro_gap=None, each=None, pitch_rate=None, roll_rate=None, cam=None, **kw):  # fmt: skip
+          gyro_gap=None, each=None, pitch_rate=None, roll_rate=None, cam=None, gyro_latency=0.0,
+          **kw):  # fmt: skip
     """Runs an Odometry over the script; returns (odometry, poses). Encoder at 500 Hz, gyro at 200 Hz (the chassis
-    pitching at pitch_rate(t), rolling at roll_rate(t) when given), none of its samples in gyro_gap (t0, t1) when
-    given; each(i, pose, odometry) after every frame when given."""
+    pitching at pitch_rate(t), rolling at roll_rate(t) when given; each sample stamped gyro_latency s after the
+    motion it reads), none of its samples in gyro_gap (t0, t1) when given; each(i, pose, odometry) after every
+    frame when given."""
     odo = Odometry(cam or camera(), imu_rotation=np.eye(3) if imu else None, **kw)
     odo.estimator = flow
     poses = []
@@ -117,8 +119,9 @@ def drive(flow, distance, seconds, *, yaw_rate=None, bias=0.0, gyro_scale=1.0, w
             te_next += 1 / 500
         while tg <= t:
             if gyro_gap is None or not gyro_gap[0] <= tg < gyro_gap[1]:
-                wz = gyro_scale * (yaw_rate(tg) if yaw_rate else 0.0) + bias
-                wx, wy = roll_rate(tg) if roll_rate else 0.0, pitch_rate(tg) if pitch_rate else 0.0
+                tm = tg - gyro_latency  # when the motion it reads happened
+                wz = gyro_scale * (yaw_rate(tm) if yaw_rate else 0.0) + bias
+                wx, wy = roll_rate(tm) if roll_rate else 0.0, pitch_rate(tm) if pitch_rate else 0.0
                 gyro.append(ImuSample(round(tg * 1e9), (wx, wy, wz), (0.0, 0.0, 9.81)))
             tg += 1 / 200
         poses.append(odo.step(None, i * DT_NS, enc, gyro if imu else ()))
@@ -161,6 +164,56 @@ def test_with_a_gyro_the_heading_is_better_than_the_flow_s_where_the_fits_turn_n
     yaw_ratio, pos_ratio = np.array(ratios).T
     assert np.median(yaw_ratio) < 0.7 and np.median(pos_ratio) < 0.5
     assert (pos_ratio < 1.0).sum() >= 6
+
+
+def test_a_gyro_stamped_late_is_learnt_and_the_heading_keeps_up_with_the_turns():
+    # An MPU-6050's low-pass filter and a polled sample's age stamp its readings ~5 ms after the motion: the gyro's
+    # turn then lags the true one by 5 ms × the rate's change, 7 mrad at 1.5 rad/s, back and forth on an S at
+    # 1 m/s. The renewals tell the latency (fusion.py, GyroLatency) and the heading is corrected for it.
+    truth, distance, yaw_rate = arc(v=1.0, kappa=lambda s: 1.5 * math.sin(2 * s), start_s=1.0)
+
+    def run(latency, **kw):
+        flow = ScriptedFlow(truth, yaw_noise=3e-4, seed=3, renew_m=0.02)
+        odo, poses = drive(flow, distance, 8.0, yaw_rate=yaw_rate, bias=math.radians(0.3), gyro_latency=latency,
+                           fusion_params=FusionParams(**kw))  # fmt: skip
+        late = range(round(4.0 * FPS), len(poses))  # once the first turns have told it
+        return odo._fusion.gyro.latency, max(abs(poses[i].yaw_rad - truth(i / FPS)[2]) for i in late)
+
+    learnt, yaw_err = run(0.006)
+    held, yaw_err_held = run(0.006, gyro_latency_sigma_s=0.0)
+    assert abs(learnt.estimate - 0.006) < 0.001 and 0.003 < learnt.seconds <= learnt.estimate
+    assert held.seconds == 0.0
+    assert yaw_err < 0.5 * yaw_err_held  # measured: 3.9 mrad against 9.7 (the latency learnt 5.5 ms, used 4.4)
+    # Stamped on time, nothing is learnt: the correction stays at the prior, and the heading as without it.
+    none, _ = run(0.0)
+    assert abs(none.seconds) < 0.0005
+
+
+def test_the_latency_is_its_renewals_slope_and_not_moved_by_a_fit_gone_wrong():
+    from robotd.estimator.fusion import GyroLatency
+
+    rng = np.random.default_rng(7)
+    lat = GyroLatency(0.0, 0.005)
+    for k in range(200):
+        dw = 0.08 * math.sin(0.3 * k)  # the rate's change over a renewal: turns beginning and ending
+        # The chassis rolls into each turn a little after it begins, and the fit reads 0.12 of the roll's change
+        # as a turn: 1.3 ms of latency, were it not fitted beside it.
+        roll = 0.01 * math.sin(0.3 * k - 0.5)
+        lat.learn(0.004 * dw + 0.12 * roll + rng.normal(0.0, 1e-4), dw, (1e-4) ** 2, (roll, 0.0))
+        if k == 100:
+            lat.learn(0.05, 0.08, (1e-4) ** 2)  # 0.05 rad off: a fit gone wrong, skipped
+    assert abs(lat.estimate - 0.004) < 0.0003
+    # The correction used is the estimate less its standard error, towards it from the prior.
+    assert 0.0 < lat.seconds < lat.estimate
+    # Learnt from what the prior says already, it stays there.
+    quiet = GyroLatency(0.002, 0.005)
+    for k in range(200):
+        dw = 0.08 * math.sin(0.3 * k)
+        quiet.learn(0.002 * dw + rng.normal(0.0, 1e-4), dw, (1e-4) ** 2)
+    assert abs(quiet.seconds - 0.002) < 1e-4
+    off = GyroLatency(0.003, 0.0)  # gyro_latency_sigma_s 0: held as configured
+    off.learn(0.01 * 0.08, 0.08, (1e-4) ** 2)
+    assert off.seconds == 0.003
 
 
 def test_a_gyro_that_disagrees_with_the_floor_is_not_trusted_for_the_heading():

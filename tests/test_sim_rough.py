@@ -68,6 +68,15 @@ def test_gyro_bias_is_recoverable_at_standstill():
     assert np.linalg.norm(s.accel[still].mean(0)) == pytest.approx(9.80665, abs=0.2)
 
 
+def test_a_late_imu_stamps_each_sample_its_latency_after_the_motion():
+    drive = make_drive("s-curve", speed_scale=2.0)
+    on_time = sample_imu(drive, ImuSpec(), None, seed=3)
+    late = sample_imu(drive, ImuSpec(latency_s=0.005), None, seed=3)
+    assert np.array_equal(late.t_s, on_time.t_s) and np.array_equal(late.gyro, on_time.gyro)
+    lag = late.stamp_s - late.t_s
+    assert np.median(lag) == pytest.approx(0.005, abs=2e-5) and np.all(np.diff(late.stamp_s) > 0)
+
+
 def test_gyro_feels_the_pitch_the_camera_is_rendered_with():
     drive = make_drive("straight-1m", speed_scale=3.0)  # no yaw: the gyro's y axis is the pitch rate alone
     motion = ChassisMotion(ChassisSpec(floor_bump_rms_m=0.0), drive, mount_x_m=0.12, mount_y_m=0.0, seed=2)
@@ -146,7 +155,9 @@ def test_simulate_command_flags(tmp_path: Path, capsys):
     assert main([*base[:1], str(tmp_path / "imu"), *base[1:], "--imu"]) == 0
     assert main([*base[:1], str(tmp_path / "rough"), *base[1:], "--rough"]) == 0
     assert main([*base[:1], str(tmp_path / "bounce"), *base[1:], "--bounce"]) == 0
+    assert main([*base[:1], str(tmp_path / "late"), *base[1:], "--imu-latency-ms", "5"]) == 0  # implies --imu
     capsys.readouterr()
+    assert recording.load(tmp_path / "late").metadata["simulation"]["imu"]["latency_s"] == 0.005
     imu, rough, bounce = (recording.load(tmp_path / n) for n in ("imu", "rough", "bounce"))
     assert imu.imu is not None and "chassis" not in imu.metadata["simulation"]
     assert rough.imu is not None and "chassis" in rough.metadata["simulation"] and rough.camera.distorted

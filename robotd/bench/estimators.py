@@ -24,6 +24,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from robotd.errors import EXIT_USAGE
 from robotd.estimator.flow import ESTIMATORS
 from robotd.offline.replay import replay
 from robotd.sim.simulate import SimSpec, simulate
@@ -256,7 +257,15 @@ def main(args: argparse.Namespace) -> int:
         from robotd.bench.drives import catalogue
 
         drives = catalogue(args.drive_set)
-        print(bench_fusion.main(Path(args.workdir or tempfile.mkdtemp(prefix="robotd-bench-fusion-")), drives))
+        latency = None
+        if args.imu_latency_ms is not None:
+            try:
+                latency = bench_fusion.latency_range(args.imu_latency_ms)
+            except ValueError as e:
+                print(f"robotd bench: {e}", file=sys.stderr)
+                return EXIT_USAGE
+        where = Path(args.workdir or tempfile.mkdtemp(prefix="robotd-bench-fusion-"))
+        print(bench_fusion.main(where, drives, latency_ms=latency))
         return 0
     if args.soak:
         from robotd.bench import daemon as bench_daemon

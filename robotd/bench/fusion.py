@@ -29,6 +29,10 @@ time a frame ranged over 0.4-1.8 ms between runs of the same drives, against 0.4
 where wall and CPU time agree to 3 %. CPU time is not stretched by waiting for a core, but still moves with the
 caches and the clock that others' work shares.
 
+`--imu-latency-ms LO:HI` replays each drive with its IMU's stamps moved later by a latency drawn from its name,
+uniformly in LO..HI ms (a real chip's low-pass filter and a polled sample's age: an MPU-6050 at 200 Hz about
+5 ms; the renders have none): the same renders, judged as a robot whose IMU stamps its samples late.
+
 `legacy_main` keeps the table this bench printed before issue 12 (hard and clean drives without IMU, judged at
 their end; `python -m robotd.bench.fusion --legacy --workdir DIR`). Its drives are superseded by the catalogue's
 kinds (hard: blank-slip and blank-sbend, clean: clean, miscalibrated: height3), and its floors had been looked at
@@ -38,12 +42,14 @@ after every change of the old filter.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import inspect
+import random
 import statistics
 import sys
 import time
+import zlib
 from concurrent.futures import ProcessPoolExecutor
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -61,7 +67,7 @@ NEES_BAND = (0.216, 9.348)  # chi-square, 3 dof, 2.5 % and 97.5 %
 NEES_SKIP = 10  # the first frames: the start is exact, its covariance singular
 
 
-@dataclass(frozen=True)
+@dataclasses.dataclass(frozen=True)
 class Targets:
     worst_pct: float = 0.3
     worst_pct_sbend: float = 0.5  # the blank-floor S-bend, with the gyro
@@ -194,12 +200,41 @@ def _row(drive: CatalogueDrive, flow: dict, fused: dict, gyro: bool) -> dict:
     }
 
 
-def evaluate(drive: CatalogueDrive, where: Path) -> list[dict]:
-    """The rows of one rendered drive: flow alone against fused (with the gyro; the S-bend also without)."""
+def latency_range(text: str) -> tuple[float, float]:
+    """--imu-latency-ms's LO:HI, in ms (ValueError, saying what is wrong, otherwise)."""
+    try:
+        lo, hi = (float(v) for v in text.split(":"))
+    except ValueError:
+        raise ValueError(f"--imu-latency-ms: give LO:HI in ms (as --imu-latency-ms=-2:10), not {text!r}") from None
+    if not lo <= hi:
+        raise ValueError(f"--imu-latency-ms: LO must not exceed HI, not {text!r}")
+    return lo, hi
+
+
+def drawn_latency_s(drive: CatalogueDrive, latency_ms: tuple[float, float]) -> float:
+    """The IMU latency a drive is replayed with under --imu-latency-ms LO:HI: uniform in LO..HI, drawn from its
+    name (the same on every run and machine)."""
+    lo, hi = latency_ms
+    return 1e-3 * random.Random(zlib.crc32(drive.name.encode())).uniform(lo, hi)
+
+
+def with_imu_latency(rec: recording.Recording, latency_s: float) -> recording.Recording:
+    """The recording with its IMU's stamps latency_s later (the frames' and the encoder's as they are)."""
+    if rec.imu is None or latency_s == 0.0:
+        return rec
+    moved = dataclasses.replace(rec.imu, t_ns=rec.imu.t_ns + round(latency_s * 1e9))
+    return dataclasses.replace(rec, imu=moved)
+
+
+def evaluate(drive: CatalogueDrive, where: Path, latency_ms: tuple[float, float] | None = None) -> list[dict]:
+    """The rows of one rendered drive: flow alone against fused (with the gyro; the S-bend also without);
+    latency_ms: the IMU's stamps moved later (drawn_latency_s)."""
     import cv2
 
     cv2.setNumThreads(1)
     rec = recording.load(where / drive.name)
+    if latency_ms is not None:
+        rec = with_imu_latency(rec, drawn_latency_s(drive, latency_ms))
     flow = replay_drive(rec, fusion=False)
     rows = [_row(drive, flow, replay_drive(rec, fusion=True, use_imu=True), True)]
     if drive.kind == "blank-sbend":
@@ -207,8 +242,8 @@ def evaluate(drive: CatalogueDrive, where: Path) -> list[dict]:
     return rows
 
 
-def _evaluate_job(args: tuple[CatalogueDrive, str]) -> list[dict]:
-    return evaluate(args[0], Path(args[1]))
+def _evaluate_job(args: tuple[CatalogueDrive, str, tuple[float, float] | None]) -> list[dict]:
+    return evaluate(args[0], Path(args[1]), args[2])
 
 
 def verdict(row: dict, t: Targets = TARGETS) -> list[str]:
@@ -306,9 +341,10 @@ def table(rows: list[dict], t: Targets = TARGETS) -> str:
     return "\n".join(lines)
 
 
-def main(workdir: Path, drives: list[CatalogueDrive] | None = None, jobs: int = 2) -> str:
+def main(workdir: Path, drives: list[CatalogueDrive] | None = None, jobs: int = 2,
+         latency_ms: tuple[float, float] | None = None) -> str:  # fmt: skip
     """Renders the drives (default: HELD_OUT) into workdir (keeping those there; `jobs` ≤ 2 at once), replays them
-    one at a time, returns the tables."""
+    one at a time (latency_ms: with the IMU's stamps late, drawn_latency_s), returns the tables."""
     drives = HELD_OUT if drives is None else drives
     t0 = time.perf_counter()
     for _ in render_into(drives, workdir, jobs):
@@ -316,12 +352,13 @@ def main(workdir: Path, drives: list[CatalogueDrive] | None = None, jobs: int = 
     rows: list[dict] = []
     # One replay at a time, in a process of its own, as `robotd replay` runs.
     with ProcessPoolExecutor(1) as pool:
-        for done in pool.map(_evaluate_job, [(d, str(workdir)) for d in drives]):
+        for done in pool.map(_evaluate_job, [(d, str(workdir), latency_ms) for d in drives]):
             rows += done
             for r in done:
                 print(f"bench --fusion: {r['drive']}: fused worst {r['fused_worst_pct']} % (flow "
                       f"{r['flow_worst_pct']} %)", file=sys.stderr, flush=True)  # fmt: skip
-    head = (f"Fusion on the catalogue's held-out drives ({len(drives)} drives in {workdir}), "
+    late = "" if latency_ms is None else f", the IMU's stamps {latency_ms[0]:g}–{latency_ms[1]:g} ms late"
+    head = (f"Fusion on the catalogue's held-out drives ({len(drives)} drives in {workdir}{late}), "
             f"{time.strftime('%Y-%m-%d')}, {time.perf_counter() - t0:.0f} s:")  # fmt: skip
     return head + "\n\n" + table(rows)
 
@@ -455,12 +492,22 @@ def _cli(argv: list[str] | None = None) -> int:
     ap.add_argument("--no-mc", action="store_true", help="leave out the Monte-Carlo repeats")
     ap.add_argument("--set", default="heldout", choices=("heldout", "fresh"),
                     help="the held-out set (default heldout; fresh: the second, made 2026-12-17)")  # fmt: skip
+    ap.add_argument("--imu-latency-ms", metavar="LO:HI",
+                    help="the IMU's stamps moved later by a latency drawn per drive in LO..HI ms (a negative LO: "
+                         "--imu-latency-ms=-2:10)")  # fmt: skip
     args = ap.parse_args(argv)
     if args.legacy:
         print(legacy_main(args.workdir))
         return 0
+    latency = None
+    if args.imu_latency_ms is not None:
+        try:
+            latency = latency_range(args.imu_latency_ms)
+        except ValueError as e:
+            ap.error(str(e))
     kinds = set(args.kinds.split(",")) if args.kinds else set(KINDS)
-    print(main(args.workdir, [d for d in catalogue(args.set) if d.kind in kinds and not (args.no_mc and d.mc)]))
+    drives = [d for d in catalogue(args.set) if d.kind in kinds and not (args.no_mc and d.mc)]
+    print(main(args.workdir, drives, latency_ms=latency))
     return 0
 
 

@@ -114,6 +114,58 @@ def _line(s: np.ndarray, th: np.ndarray) -> tuple[float, float] | None:
     return k, float(resid @ resid) / (len(s) - 2) / sxx
 
 
+class GyroLatency:
+    """How late the IMU's samples are stamped after the motion they describe, learnt from the keyframe renewals.
+
+    A chip's low-pass filter delays its output (an MPU-6050's 98 Hz filter by 2.8 ms), and a sample read by polling
+    is up to an output period old when it is stamped: a few milliseconds in all, the same from sample to sample.
+    The gyro's turn between two frames' stamps is then the turn of a window that late, L·Δω short of the real one
+    (Δω the change of rate across it): 5 mrad at the onset of a turn of 1 rad/s with L = 5 ms, which the heading
+    carries through the turn. Each renewal measures it: the fit's turn less the gyro's (calibrated, uncorrected)
+    is L·Δω plus the fit's error. Part of that error follows the same onsets: the chassis rolls into a turn and
+    pitches with the speed, and a fit reads a tenth of a tilt's change as a turn (docs/research/tilt-in-the-fit.md).
+    So L is fitted by least squares together with the turn a fit reads per radian of roll and of pitch change (the
+    IMU's, over the renewal), each renewal weighted by its fit's variance, from a prior (imu.latency_s, this sure;
+    the tilts' gains 0 ± TILT_GAIN_SIGMA). A renewal far off the fit (5σ) is a fit gone wrong: skipped.
+    One renewal at a turn's onset tells L only to a few milliseconds, and a wrong L bends the turn as much as the
+    latency would: the correction used (`seconds`) is the estimate's excess over its standard error, towards it
+    from the prior's (a soft threshold; the fits' claimed variance is larger than their errors, so that error is
+    smaller than it says). The gyro's heading lags by L times the rate's change since it started, so a new L
+    corrects the heading of every frame before at once (GyroCalibration.frame)."""
+
+    LIMIT_S = 0.05
+    TILT_GAIN_SIGMA = 0.5  # rad of false turn per rad of tilt change (measured: 0.09 pitch, 0.12 roll)
+
+    def __init__(self, start_s: float, sigma_s: float) -> None:
+        self.enabled = sigma_s > 0.0
+        g = self.TILT_GAIN_SIGMA**2
+        # Recursive least squares: the estimate (latency, roll gain, pitch gain) and its covariance, as plain floats
+        # (a 3×3 through numpy costs more in calls than in arithmetic, once a renewal).
+        self._theta = [start_s, 0.0, 0.0]
+        self._cov = [[sigma_s * sigma_s if self.enabled else 0.0, 0.0, 0.0], [0.0, g, 0.0], [0.0, 0.0, g]]
+        self._start = start_s
+        self.estimate = self.seconds = start_s
+
+    def learn(self, residual: float, dw: float, var: float, tilt_change: tuple[float, float] = (0.0, 0.0)) -> None:
+        """A renewal's fit turn less the gyro's (rad), the change of rate across it (rad/s), the fit's variance and
+        the chassis' roll and pitch change over it (rad, the IMU's)."""
+        if not self.enabled or var <= 0.0 or dw == 0.0:
+            return
+        x = (dw, tilt_change[0], tilt_change[1])
+        c, th = self._cov, self._theta
+        cx = [c[i][0] * x[0] + c[i][1] * x[1] + c[i][2] * x[2] for i in range(3)]
+        s = var + x[0] * cx[0] + x[1] * cx[1] + x[2] * cx[2]
+        miss = residual - (th[0] * x[0] + th[1] * x[1] + th[2] * x[2])
+        if miss * miss > 25.0 * s:
+            return
+        k = [v / s for v in cx]
+        self._theta = [th[i] + k[i] * miss for i in range(3)]
+        self._cov = [[c[i][j] - k[i] * cx[j] for j in range(3)] for i in range(3)]
+        self.estimate = min(self.LIMIT_S, max(-self.LIMIT_S, self._theta[0]))
+        d = self.estimate - self._start
+        self.seconds = self._start + math.copysign(max(0.0, abs(d) - math.sqrt(max(self._cov[0][0], 0.0))), d)
+
+
 class GyroCalibration:
     """The gyro's yaw-rate bias b (rad/s) and scale error g, learnt against the flow's heading, and the heading the
     two give together at each keyframe renewal.
@@ -149,6 +201,13 @@ class GyroCalibration:
         self._whole = True  # every frame since the keyframe had a gyro reading
         self._still = [0.0, 0.0]  # gyro turn, seconds of a standstill segment
         self.tilt_rate = 0.0
+        self.latency = GyroLatency(p.gyro_latency_s, p.gyro_latency_sigma_s)
+        self._rate: float | None = None  # the measured yaw rate at the last frame (None: unknown, or after a gap)
+        self._fix = 0.0  # the latency's correction of the turn since the keyframe…
+        self._dw = 0.0  # …and the change of rate over it
+        self._tilt = [0.0, 0.0]  # …and of the chassis' roll and pitch (rad)
+        self.frame_fix = 0.0  # the latency's correction of this frame's turn
+        self._omega = self._applied = 0.0  # the rate's change since the start, and the corrections made for it
 
     def _configured_calibration(self) -> None:
         """b and g back to the configured calibration, as unsure as the noise model says, uncorrelated."""
@@ -182,12 +241,27 @@ class GyroCalibration:
         return p.gyro_noise_rps_rthz**2 * dt + self.P[1, 1] * coherent + self.P[2, 2] * turn * turn
 
     # -- per frame -------------------------------------------------------------------------------------------------
-    def frame(self, gyro_turn: float, dt: float, still: bool, tilt_rate: float = 0.0) -> None:
+    def frame(self, gyro_turn: float, dt: float, still: bool, tilt_rate: float = 0.0, rate: float | None = None,
+              tilt_step: tuple[float, float] = (0.0, 0.0)) -> None:  # fmt: skip
         """One frame's gyro turn over dt: summed towards the next renewal, or, the wheel standing, its bias.
-        tilt_rate: how fast the chassis rolls and pitches lately (rad/s rms), which sizes the chain's view offset."""
+        tilt_rate: how fast the chassis rolls and pitches lately (rad/s rms), which sizes the chain's view offset;
+        rate: the measured yaw rate at the frame (rad/s), whose change the stamps' latency shortens the turn by;
+        tilt_step: the chassis' roll and pitch change since the last frame (rad), which GyroLatency allows for."""
         self.tilt_rate = tilt_rate
+        dw = 0.0 if rate is None or self._rate is None else rate - self._rate
+        self._rate = rate
+        self._omega += dw
+        self.frame_fix = 0.0
         if not still:
-            self._turn += gyro_turn
+            # The gyro's heading lags the true one by L times the rate's change since it started: a new estimate of
+            # L corrects the heading at once, for every frame before.
+            self.frame_fix = self.latency.seconds * self._omega - self._applied
+            self._applied += self.frame_fix
+            self._turn += gyro_turn + self.frame_fix
+            self._fix += self.frame_fix
+            self._dw += dw
+            self._tilt[0] += tilt_step[0]
+            self._tilt[1] += tilt_step[1]
             self._span += dt
             self._still = [0.0, 0.0]
             return
@@ -202,6 +276,7 @@ class GyroCalibration:
         """A frame without a gyro reading: the turn since the keyframe is not the gyro's to tell."""
         self._whole = False
         self._still = [0.0, 0.0]
+        self._rate = None
 
     def restart(self, heading: float, heading_var: float) -> None:
         """A keyframe taken off the chain (a dropout's bridged pose): the heading and the chain start from it."""
@@ -210,15 +285,18 @@ class GyroCalibration:
         x[3] = x[4] = 0.0
         P[0, :] = P[:, 0] = P[3, :] = P[:, 3] = P[4, :] = P[:, 4] = 0.0
         P[0, 0] = heading_var
-        self._turn = self._span = 0.0
+        self._omega = self._applied = 0.0  # the heading's lag is counted from here (its start's is in heading_var)
+        self._turn = self._span = self._fix = self._dw = 0.0
+        self._tilt = [0.0, 0.0]
         self._whole = True
 
     def renew(self, flow_turn: float, flow_var: float) -> float:
         """The flow's keyframe renews, its fit's turn since the last one flow_turn (its error's variance flow_var,
         which stays in the chain): returns the new keyframe's heading."""
         p = self.p
-        span, gturn, whole = self._span, self._turn, self._whole
-        self._turn = self._span = 0.0
+        span, gturn, whole, fix, dw, tilt = self._span, self._turn, self._whole, self._fix, self._dw, self._tilt
+        self._turn = self._span = self._fix = self._dw = 0.0
+        self._tilt = [0.0, 0.0]
         self._whole = True
         x, P = self.x, self.P
         self.chain += flow_turn
@@ -265,6 +343,11 @@ class GyroCalibration:
             return self._heading_out()
         self._recent_rejections *= 0.9
         self._clean += 1
+        # The fit's turn less the gyro's without the latency's correction measures the latency (GyroLatency).
+        # Its noise: the fit's, and what the bias and scale are not yet sure of over this renewal.
+        raw = (gturn - fix - b * span) / s
+        self.latency.learn(flow_turn - raw, dw / s, flow_var + P[1, 1] * span * span + P[2, 2] * raw * raw,
+                           (tilt[0], tilt[1]))  # fmt: skip
         if not self.consistent and self._clean >= REENABLE_RENEWALS:
             # Agreeing again for long: the gyro carries the heading again, from the chain's.
             self.consistent = True
@@ -554,7 +637,7 @@ class Fusion:
         if still:
             turn = 0.0  # an automobile-type chassis cannot turn on the spot
         elif gyro_turn is not None and self.gyro_usable:
-            turn = self.gyro.true_turn(gyro_turn, dt)
+            turn = self.gyro.true_turn(gyro_turn + self.gyro.frame_fix, dt)
             # The calibration's bias error is coherent over the dropout (it is short against the time the bias
             # takes to wander); the heading's cross-covariance with the position it bends is left out.
             q[2, 2] = self.gyro.turn_variance(dt, turn, self._dropout_s)
@@ -623,11 +706,13 @@ class Fusion:
         """There is a gyro and it agrees with the floor (GyroCalibration.consistent)."""
         return self.gyro is not None and self.gyro.consistent
 
-    def gyro_frame(self, gyro_turn: float, dt: float, still: bool, tilt_rate: float = 0.0) -> None:
+    def gyro_frame(self, gyro_turn: float, dt: float, still: bool, tilt_rate: float = 0.0,
+                   rate: float | None = None, tilt_step: tuple[float, float] = (0.0, 0.0)) -> None:  # fmt: skip
         """This frame's gyro turn over dt, before the frame's fit is chained; still: the wheel stands; tilt_rate:
-        the chassis' recent roll and pitch rate, rms (rad/s)."""
+        the chassis' recent roll and pitch rate, rms (rad/s); rate: the measured yaw rate at the frame (rad/s);
+        tilt_step: the roll and pitch change since the last frame (rad)."""
         if self.gyro is not None:
-            self.gyro.frame(gyro_turn, dt, still, tilt_rate)
+            self.gyro.frame(gyro_turn, dt, still, tilt_rate, rate, tilt_step)
 
     def gyro_interrupted(self) -> None:
         """No gyro this frame: the turn since the keyframe is the fit's alone; the standstill starts again."""

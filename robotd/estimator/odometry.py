@@ -139,6 +139,8 @@ class Odometry:
         self._roll_view = ViewGain(self._view_roll_y, noise_m=1e-4, prior_sigma=ROLL_VIEW_PRIOR_M)
         self._roll_prev = 0.0
         self._roll_turned = 0.0  # the roll rate about its mean, integrated without a leak (for the gain's steps)
+        self._pitch_turned = 0.0  # …and the pitch's (for the gyro latency's fit)
+        self._tilt_turned_prev = (0.0, 0.0)  # both at the last frame
         self._tilt_rate = (0.0, 0.0)  # the roll and pitch rates about their means at the latest IMU sample
         self._pitch = 0.0  # the chassis' pitch about its slow mean, rad (PITCH_HP_S)
         self._roll = 0.0  # …and its roll, alike
@@ -212,7 +214,10 @@ class Odometry:
         elif self._tilt_still is None:
             self._tilt_still = [0.0, 0.0, 0.0]  # from the next IMU sample on
         if gyro_turn is not None:
-            fu.gyro_frame(gyro_turn, dt, still, math.sqrt(self._tilt_ms))
+            turned = (self._roll_turned, self._pitch_turned)
+            step = (turned[0] - self._tilt_turned_prev[0], turned[1] - self._tilt_turned_prev[1])
+            self._tilt_turned_prev = turned
+            fu.gyro_frame(gyro_turn, dt, still, math.sqrt(self._tilt_ms), self._gyro_last[1], step)
         elif self._yaw_axis is not None:  # an IMU whose readings stopped (without one there is nothing to restart)
             fu.gyro_interrupted()
         trusted = f.rel_cov is not None and fu.trusts(f.valid, f.quality)
@@ -386,6 +391,7 @@ class Odometry:
         self._roll += (wx - mx) * h - self._roll * leak
         self._tilt_rate = (wx - mx, wy - my)
         self._roll_turned += (wx - mx) * h
+        self._pitch_turned += (wy - my) * h
         self._pitch_held += min(1.0, h / PITCH_LP_S) * (self._pitch - self._pitch_held)
 
     def _advance_wheel(self, t_ns: int) -> float:

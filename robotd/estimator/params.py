@@ -127,6 +127,11 @@ class FusionParams(_Params):
     gyro_bias_rps: float = Field(0.0, ge=-0.5, le=0.5, exclude=True)
     gyro_scale: float = Field(1.0, ge=0.5, le=1.5, exclude=True)
     gyro_segment_s: float = Field(0.25, gt=0, description="a standstill teaches the gyro its bias over this long")
+    # How late the IMU's samples are stamped after the motion they describe (its low-pass filter, the age of a
+    # polled sample): where the fusion starts (imu.latency_s, its one home, as the calibration's) and how sure
+    # that is; it goes on learning it from the renewals (fusion.py, GyroLatency). Sigma 0: held as configured.
+    gyro_latency_s: float = Field(0.0, ge=-0.05, le=0.05, exclude=True)
+    gyro_latency_sigma_s: float = Field(0.005, ge=0, description="s")
     # What the view adds to the flow's chain heading and takes back (the body leaning in a turn, bouncing): the
     # gyro's filter takes it for a Gauss-Markov offset with this time constant, not for the gyro's error. Its size
     # follows the chassis' motion the IMU sees: flow_view_min_rad + flow_view_per_tilt_s × the roll and pitch

@@ -15,8 +15,9 @@ Errors, per axis and drawn from the seed:
 - accelerometer bias uniform in ±0.1 m/s² (±10 mg, inside the MPU-6050's ±50 mg) and white noise 200 µg/√Hz
   (between the LSM6DS3's 90 and the MPU-6050's 400);
 - samples every 1/rate_hz on the IMU's own clock, from a random phase, stamped on the recording's clock with the
-  driver's read latency jitter (σ 100 µs, kept in order). Quantisation (0.0076 °/s at ±250 °/s) is below the noise
-  and left out.
+  driver's read latency jitter (σ 100 µs, kept in order) and `latency_s` after the motion they describe (a chip's
+  low-pass filter and a polled sample's age: an MPU-6050 at 200 Hz about 5 ms; 0 unless given). Quantisation
+  (0.0076 °/s at ±250 °/s) is below the noise and left out.
 The drawn values are written into recording.yaml's simulation.imu section, so tests can check against them.
 """
 
@@ -43,6 +44,7 @@ class ImuSpec:
     accel_bias_mps2: float = 0.1  # bias drawn uniformly in ±this, per axis
     accel_noise_ug_rthz: float = 200.0
     jitter_s: float = 100e-6  # timestamp jitter of the driver's reads
+    latency_s: float = 0.0  # how long after the motion a sample is stamped
     mount_deg: tuple[float, float, float] = (0.0, 0.0, 0.0)  # roll, pitch, yaw of the IMU axes in the base frame
 
     def info(self) -> ImuInfo:
@@ -72,7 +74,7 @@ def sample_imu(drive: Drive, spec: ImuSpec, chassis: ChassisMotion | None, *, se
     period = 1.0 / spec.rate_hz
     t = rng.uniform(0.0, period) + np.arange(int(drive.duration_s / period)) * period
     t = t[t <= drive.duration_s]
-    stamp = t + rng.normal(0.0, spec.jitter_s, len(t))
+    stamp = t + spec.latency_s + rng.normal(0.0, spec.jitter_s, len(t))
     stamp = np.maximum.accumulate(stamp)  # a read never overtakes the one before it
 
     if chassis is not None:
