@@ -122,7 +122,8 @@ def test_replay_says_whether_it_used_the_imu_and_no_imu_keeps_the_old_behaviour(
     without = run_cli("replay", str(imu_drive), "--out", str(tmp_path / "b.tum"), "--no-imu")
     assert with_imu.returncode == 0 and without.returncode == 0, with_imu.stderr + without.stderr
     a, b = json.loads(with_imu.stdout), json.loads(without.stdout)
-    assert a["imu"] is True and b["imu"] is False and b["gyro_bias_rps"] is None
+    assert a["imu"] is True and b["imu"] is False and b["gyro_bias_rps"] is None and b["gyro_latency_s"] is None
+    assert isinstance(a["gyro_latency_s"], float)  # what the turns told of the stamps' latency (0 without turns)
     assert a["gyro_bias_rps"] is None or isinstance(a["gyro_bias_rps"], float)  # null until the filter learns one
     assert a["frames"] == b["frames"] == len(recording.load(imu_drive))
     # --no-imu is the replay of the same recording without its imu.csv.

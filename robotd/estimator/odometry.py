@@ -190,6 +190,13 @@ class Odometry:
         g = self._fusion.gyro
         return None if g is None or not self.fusion else g.bias
 
+    @property
+    def gyro_latency_s(self) -> float | None:
+        """How late the IMU stamps its readings, as the filter has learnt it (GyroLatency's estimate; None without
+        an IMU): what imu.latency_s could say."""
+        g = self._fusion.gyro
+        return None if g is None or not self.fusion else g.latency.estimate
+
     def seed_velocity(self, vx: float, yaw_rate: float) -> None:
         """Starts from a known motion instead of standing still: used when the daemon restarts a worker."""
         if hasattr(self.estimator, "seed_velocity"):

@@ -69,8 +69,9 @@ def replay(
     """Runs the odometry over a recording, writes one pose per frame to `out`, returns the summary.
 
     Fused with the wheel when the recording has an encoder and fusion is on; flow alone otherwise. The IMU goes
-    in when the recording has one and use_imu; the summary's "imu" says whether it did, "gyro_bias_rps" what the
-    filter learnt of the gyro's bias (null without)."""
+    in when the recording has one and use_imu; the summary's "imu" says whether it did, "gyro_bias_rps" and
+    "gyro_latency_s" what the filter learnt of the gyro's bias and of how late its readings are stamped (null
+    without)."""
     rec = recording.load(rec_path)
     fused, odo, steps = run_odometry(rec, estimator=estimator, params=params, fusion=fusion,
                                      online_scale=online_scale, fusion_params=fusion_params,
@@ -107,6 +108,7 @@ def replay(
         "online_scale": online_scale,
         "imu": fused and use_imu and rec.imu is not None,  # the gyro joins the fusion only
         "gyro_bias_rps": None if odo.gyro_bias_rps is None else round(odo.gyro_bias_rps, 7),
+        "gyro_latency_s": None if odo.gyro_latency_s is None else round(odo.gyro_latency_s, 5),
     }
     if rec.truth is not None:
         summary.update(compare(Trajectory(rec.t_ns, xy, yaw), rec.truth))
