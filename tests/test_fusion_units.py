@@ -185,8 +185,22 @@ def test_a_gyro_stamped_late_is_learnt_and_the_heading_keeps_up_with_the_turns()
     assert held.seconds == 0.0
     assert yaw_err < 0.5 * yaw_err_held  # measured: 3.9 mrad against 9.7 (the latency learnt 5.5 ms, used 4.4)
     # Stamped on time, nothing is learnt: the correction stays at the prior, and the heading as without it.
-    none, _ = run(0.0)
-    assert abs(none.seconds) < 0.0005
+    none, yaw_err_none = run(0.0)
+    _, yaw_err_none_held = run(0.0, gyro_latency_sigma_s=0.0)
+    assert abs(none.seconds) < 0.0005 and yaw_err_none < 1.1 * yaw_err_none_held
+
+
+def test_through_a_blank_floor_the_late_gyro_is_corrected_as_on_the_floor():
+    # The same S at 1 m/s with the gyro 6 ms late; half a second of blank floor after the latency is learnt, while
+    # the turn's rate changes: the dead reckoning takes the gyro's turn with the same correction. Measured: the
+    # heading's error moves by 2.2 mrad over the blank (the part of the latency not yet used); 5.3 without it.
+    truth, distance, yaw_rate = arc(v=1.0, kappa=lambda s: 1.5 * math.sin(2 * s), start_s=1.0)
+    b0, b1 = round(5.0 * FPS), round(5.5 * FPS)
+    flow = ScriptedFlow(truth, yaw_noise=3e-4, seed=3, renew_m=0.02, fit=lambda i: (not b0 <= i < b1, 0.9))
+    odo, poses = drive(flow, distance, 5.6, yaw_rate=yaw_rate, bias=math.radians(0.3), gyro_latency=0.006)
+    assert {p.source for p in poses[b0 + 1 : b1]} == {"encoder+gyro"} and odo._fusion.gyro.latency.seconds > 0.003
+    err = [poses[i].yaw_rad - truth(i / FPS)[2] for i in (b0 - 1, b1 - 1)]
+    assert abs(err[1] - err[0]) < 0.0035
 
 
 def test_the_latency_is_its_renewals_slope_and_not_moved_by_a_fit_gone_wrong():

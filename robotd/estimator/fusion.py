@@ -285,7 +285,8 @@ class GyroCalibration:
         x[3] = x[4] = 0.0
         P[0, :] = P[:, 0] = P[3, :] = P[:, 3] = P[4, :] = P[:, 4] = 0.0
         P[0, 0] = heading_var
-        self._omega = self._applied = 0.0  # the heading's lag is counted from here (its start's is in heading_var)
+        # The heading is given anew: its lag, if any, is in what it was given; the gyro's is counted from here.
+        self._omega = self._applied = 0.0
         self._turn = self._span = self._fix = self._dw = 0.0
         self._tilt = [0.0, 0.0]
         self._whole = True
@@ -339,6 +340,7 @@ class GyroCalibration:
                 # calibration again (what it learnt from a wrong gyro is wrong), the chain's heading its start.
                 self.consistent = False
                 self._configured_calibration()
+                self.latency = GyroLatency(p.gyro_latency_s, p.gyro_latency_sigma_s)
                 self.restart(self.chain, float(self.P[0, 0]))
             return self._heading_out()
         self._recent_rejections *= 0.9
@@ -637,7 +639,10 @@ class Fusion:
         if still:
             turn = 0.0  # an automobile-type chassis cannot turn on the spot
         elif gyro_turn is not None and self.gyro_usable:
-            turn = self.gyro.true_turn(gyro_turn + self.gyro.frame_fix, dt)
+            # This frame's latency correction (GyroCalibration.frame, called before): used once, so a frame whose
+            # gyro_frame was not called cannot take an earlier frame's.
+            fix, self.gyro.frame_fix = self.gyro.frame_fix, 0.0
+            turn = self.gyro.true_turn(gyro_turn + fix, dt)
             # The calibration's bias error is coherent over the dropout (it is short against the time the bias
             # takes to wander); the heading's cross-covariance with the position it bends is left out.
             q[2, 2] = self.gyro.turn_variance(dt, turn, self._dropout_s)
