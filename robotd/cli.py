@@ -376,8 +376,8 @@ def build_parser() -> argparse.ArgumentParser:
     k.add_argument("--distance-std", type=float, default=0.002, metavar="M",
                    help="how accurately --distance is known (default 0.002 m)")  # fmt: skip
     k.add_argument("--encoder", action="store_true", help="take the length from the wheel encoder (the mount only)")
-    k.add_argument("--imu", action="store_true", help="the gyro's bias from standstills and scale from turns "
-                   "against the flow (the recording's imu.csv)")  # fmt: skip
+    k.add_argument("--imu", action="store_true", help="the gyro's bias from standstills, its scale and stamp "
+                   "latency from turns against the flow (the recording's imu.csv)")  # fmt: skip
     k.add_argument("--write", metavar="CONFIG", help="write the results into this config, keeping comments; "
                    "refused (exit 65) if they fail their check")  # fmt: skip
     k.add_argument("--force", action="store_true", help="with --write: write results that fail their check")

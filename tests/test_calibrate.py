@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import math
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -190,6 +191,25 @@ def test_gyro_bias_from_standstill_and_scale_from_two_turns(turns_drive):
     assert g["gyro_bias_rps"] == pytest.approx(bias, abs=math.radians(0.02))
     assert 0 < g["gyro_bias_std_rps"] < math.radians(0.05) and g["standstill_s"] >= 2.0
     assert g["turned_rad"] == pytest.approx(4 * math.pi, rel=0.01)
+    assert abs(g["latency_s"]) < 0.001 and 0 < g["latency_std_s"] < 0.001  # stamped on time
+
+
+def _late_copy(rec: Path, out: Path, latency_s: float) -> Path:
+    """The recording with its imu.csv's stamps latency_s later (a chip's filter, a polled reading's age)."""
+    shutil.copytree(rec, out)
+    lines = (out / "imu.csv").read_text().splitlines()
+    shift = round(latency_s * 1e9)
+    moved = [f"{int(line.split(',', 1)[0]) + shift},{line.split(',', 1)[1]}" for line in lines[1:]]
+    (out / "imu.csv").write_text("\n".join([lines[0], *moved]) + "\n")
+    return out
+
+
+def test_the_gyro_s_latency_from_the_turns_onsets(turns_drive, tmp_path):
+    # An MPU-6050 polled at 200 Hz stamps its readings about 5 ms after the motion; 6 ms here, and -3 (a camera
+    # whose frames are stamped late instead). Measured: 6.06 and -2.94 ms, ± 0.27.
+    for lag in (0.006, -0.003):
+        g = calibrate(_late_copy(turns_drive, tmp_path / f"late{lag}", lag), imu=True)["gyro"]
+        assert g["latency_s"] == pytest.approx(lag, abs=0.0005) and g["latency_std_s"] < 0.001
 
 
 def test_gyro_calibration_is_refused_without_turns_or_an_imu(miscalibrated_drive, turns_drive, tmp_path):
@@ -219,10 +239,12 @@ def test_imu_alone_writes_the_gyro_keys_and_the_fusion_starts_from_them(turns_dr
     out = _cli(str(turns_drive), "--imu", "--write", str(cfg))
     assert out.returncode == 0, out.stderr
     r = json.loads(out.stdout)
-    assert set(r["written"]) == {"imu.gyro_bias_rps", "imu.gyro_scale"} and "height_m" not in r
+    assert set(r["written"]) == {"imu.gyro_bias_rps", "imu.gyro_scale", "imu.latency_s"} and "height_m" not in r
     c = load(cfg)
     assert c.imu.gyro_bias_rps == pytest.approx(r["gyro"]["gyro_bias_rps"], abs=1e-9)
     assert c.imu.gyro_scale == pytest.approx(r["gyro"]["gyro_scale"], abs=1e-9)
+    assert c.imu.latency_s == pytest.approx(r["gyro"]["latency_s"], abs=1e-9)
+    assert c.fusion_params().gyro_latency_s == c.imu.latency_s  # where the fusion's latency starts
     # The daemon and replay build their fusion from Config.fusion_params(): the calibration is its starting point.
     gyro = Fusion(c.fusion_params(), gyro=True).gyro
     assert gyro is not None

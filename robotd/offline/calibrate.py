@@ -64,6 +64,12 @@ MIN_TURN_RAD = 2 * math.pi  # one full turn at least for the scale
 # The flow's heading over full turns is good to this share beyond its own covariance: on the simulator's drives
 # with every effect and the chassis' bounce (--rough) it was 0.01-0.31 % off over two turns.
 FLOW_TURN_REL_SIGMA = 0.002
+# The IMU's latency: the flow's turn over windows of LATENCY_WINDOW_S against the gyro's over the same windows moved
+# by L, searched over ±LATENCY_SEARCH_S; beyond PLAUSIBLE_LATENCY_S it is a clock, not a filter or a link.
+LATENCY_WINDOW_S = 0.1
+LATENCY_SEARCH_S = 0.05
+LATENCY_STEP_S = 0.0005
+PLAUSIBLE_LATENCY_S = 0.03
 
 
 class CalibrationRejected(RobotdError):
@@ -369,7 +375,44 @@ def _gyro(rec: recording.Recording, track: FlowTrack, ref: Configured, verdict: 
                  f"gyro scale {scale:.4f} is {_pct(off)} from the configured {ref.gyro_scale:.4f} (more than "
                  f"±{_pct(PLAUSIBLE_GYRO_SCALE_FRAC)}): is imu.mount right?")  # fmt: skip
     out.update(gyro_scale=round(scale, 6), gyro_scale_std=round(scale_std, 6))
+    latency, latency_std = _latency(t, ti, integral, bias, scale, track)
+    if not math.isfinite(latency_std):  # too few windows with a fit on both ends to tell
+        out.update(latency_s=None, latency_std_s=None)
+        return out
+    verdict.test("gyro_latency_plausible", abs(latency) <= PLAUSIBLE_LATENCY_S,
+                 f"the IMU's readings are stamped {1e3 * latency:.1f} ms after the motion (more than "
+                 f"{1e3 * PLAUSIBLE_LATENCY_S:.0f} ms): are the IMU and the camera on one clock?")  # fmt: skip
+    out.update(latency_s=round(latency, 5), latency_std_s=round(latency_std, 5))
     return out
+
+
+def _latency(t: np.ndarray, ti: np.ndarray, integral: np.ndarray, bias: float, scale: float,
+             track: FlowTrack) -> tuple[float, float]:  # fmt: skip
+    """How late the IMU stamps its readings (s) and its standard error: the L whose moved windows of the gyro's
+    calibrated turn agree best with the flow's turn over LATENCY_WINDOW_S (least squares, on a grid, refined by a
+    parabola through the best three). A window where the rate changes by Δω tells L as L·Δω: the turns' onsets and
+    ends do; the standstills and the steady turns only add their noise."""
+    k = max(1, round(LATENCY_WINDOW_S / float(np.median(np.diff(t)))))
+    start = np.arange(len(t) - k)
+    start = start[track.valid[start] & track.valid[start + k]]
+    flow = track.yaw[start + k] - track.yaw[start]
+
+    def misfit(lag: float) -> np.ndarray:
+        gyro = np.interp(t + lag, ti, integral) - bias * (t - t[0])
+        return (gyro[start + k] - gyro[start]) / scale - flow
+
+    grid = np.arange(-LATENCY_SEARCH_S, LATENCY_SEARCH_S + 0.5 * LATENCY_STEP_S, LATENCY_STEP_S)
+    cost = np.array([float(d @ d) for d in map(misfit, grid)])
+    j = min(max(int(np.argmin(cost)), 1), len(grid) - 2)
+    curve = cost[j - 1] - 2.0 * cost[j] + cost[j + 1]
+    if len(start) < 3 or curve <= 0.0:
+        return 0.0, math.inf
+    lag = float(grid[j] + 0.5 * LATENCY_STEP_S * (cost[j - 1] - cost[j + 1]) / curve)
+    d = misfit(lag)
+    # The residual's variance over the curvature of the cost (Σ of the regressor's squares); the windows overlap
+    # k-fold, so their count overstates what is known k times.
+    noise = float(d @ d) / (len(d) - 1)
+    return lag, math.sqrt(noise * k / (curve / (2.0 * LATENCY_STEP_S**2)))
 
 
 # -- the command ------------------------------------------------------------------------------------------------
@@ -408,7 +451,8 @@ def calibrate(
 
 
 def updates_of(result: dict) -> dict[str, float]:
-    """The config keys a result sets: the mount, the wheel's diameter, the gyro's bias and scale, those it has."""
+    """The config keys a result sets: the mount, the wheel's diameter, the gyro's bias, scale and latency, those it
+    has."""
     out: dict[str, float] = {}
     if "height_m" in result:
         out["camera.calibration.mount.height_m"] = result["height_m"]
@@ -420,11 +464,13 @@ def updates_of(result: dict) -> dict[str, float]:
         out["imu.gyro_bias_rps"] = gyro["gyro_bias_rps"]
     if gyro.get("gyro_scale") is not None:
         out["imu.gyro_scale"] = gyro["gyro_scale"]
+    if gyro.get("latency_s") is not None:
+        out["imu.latency_s"] = gyro["latency_s"]
     return out
 
 
 WRITTEN_KEYS = ("camera.calibration.mount.height_m", "camera.calibration.mount.yaw_rad", "encoder.wheel_diameter_m",
-                "imu.gyro_bias_rps", "imu.gyro_scale")  # fmt: skip
+                "imu.gyro_bias_rps", "imu.gyro_scale", "imu.latency_s")  # fmt: skip
 
 
 def check_config_to_write(path: Path) -> None:
