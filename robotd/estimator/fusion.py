@@ -183,8 +183,9 @@ class GyroCalibration:
 
     def __init__(self, p: FusionParams) -> None:
         self.p = p
-        # The configured calibration (imu.gyro_bias_rps, imu.gyro_scale) is where the filter starts, with the noise
-        # model's uncertainty about it (a power-on bias is not the one calibrated): it goes on learning from there.
+        # The configured calibration (imu.gyro_bias_rps, imu.gyro_scale, imu.latency_s) is where the filter starts,
+        # with the noise model's uncertainty about it (a power-on bias is not the one calibrated): it goes on
+        # learning from there.
         self.x = np.zeros(5)  # θ, b, g, W, V
         self.P = np.zeros((5, 5))
         self._configured_calibration()
@@ -201,7 +202,6 @@ class GyroCalibration:
         self._whole = True  # every frame since the keyframe had a gyro reading
         self._still = [0.0, 0.0]  # gyro turn, seconds of a standstill segment
         self.tilt_rate = 0.0
-        self.latency = GyroLatency(p.gyro_latency_s, p.gyro_latency_sigma_s)
         self._rate: float | None = None  # the measured yaw rate at the last frame (None: unknown, or after a gap)
         self._fix = 0.0  # the latency's correction of the turn since the keyframe…
         self._dw = 0.0  # …and the change of rate over it
@@ -210,11 +210,13 @@ class GyroCalibration:
         self._omega = self._applied = 0.0  # the rate's change since the start, and the corrections made for it
 
     def _configured_calibration(self) -> None:
-        """b and g back to the configured calibration, as unsure as the noise model says, uncorrelated."""
+        """b, g and the stamps' latency back to the configured calibration, as unsure as the noise model says,
+        uncorrelated."""
         p = self.p
         self.x[1:3] = (p.gyro_bias_rps, p.gyro_scale - 1.0)
         self.P[1:3, :] = self.P[:, 1:3] = 0.0
         self.P[1, 1], self.P[2, 2] = p.gyro_bias_sigma_rps**2, p.gyro_scale_sigma**2
+        self.latency = GyroLatency(p.gyro_latency_s, p.gyro_latency_sigma_s)
 
     @property
     def bias(self) -> float:
@@ -340,7 +342,6 @@ class GyroCalibration:
                 # calibration again (what it learnt from a wrong gyro is wrong), the chain's heading its start.
                 self.consistent = False
                 self._configured_calibration()
-                self.latency = GyroLatency(p.gyro_latency_s, p.gyro_latency_sigma_s)
                 self.restart(self.chain, float(self.P[0, 0]))
             return self._heading_out()
         self._recent_rejections *= 0.9
