@@ -126,6 +126,8 @@ def cmd_simulate(args: argparse.Namespace) -> int:
         spec = replace(spec, imu=ImuSpec())
     if args.imu_latency_ms is not None:
         spec = replace(spec, imu=replace(spec.imu, latency_s=args.imu_latency_ms * 1e-3))
+    if args.encoder_latency_ms is not None:
+        spec = replace(spec, encoder_latency_s=args.encoder_latency_ms * 1e-3)
     if args.bounce and spec.chassis is None:
         spec = replace(spec, chassis=ChassisSpec())
     fx = spec.effects
@@ -348,6 +350,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--imu", action="store_true", help="write imu.csv: a 200 Hz MEMS gyro and accelerometer")
     s.add_argument("--imu-latency-ms", type=float, metavar="MS",
                    help="IMU samples stamped this long after the motion (implies --imu; MPU-6050: ~5)")  # fmt: skip
+    s.add_argument("--encoder-latency-ms", type=float, metavar="MS",
+                   help="encoder samples stamped this long after the wheel was read (a serial line)")  # fmt: skip
     s.add_argument("--bounce", action="store_true",
                    help="chassis motion: height, pitch and roll from acceleration and an uneven floor")  # fmt: skip
     s.add_argument("--rough", action="store_true", help="--all-effects plus --imu and --bounce")
@@ -375,7 +379,8 @@ def build_parser() -> argparse.ArgumentParser:
                    "and the wheel's diameter when the recording has encoder.csv")  # fmt: skip
     k.add_argument("--distance-std", type=float, default=0.002, metavar="M",
                    help="how accurately --distance is known (default 0.002 m)")  # fmt: skip
-    k.add_argument("--encoder", action="store_true", help="take the length from the wheel encoder (the mount only)")
+    k.add_argument("--encoder", action="store_true", help="take the length from the wheel encoder (the mount, and "
+                   "with any encoder.csv the encoder's stamp latency from the drive's start and stop)")  # fmt: skip
     k.add_argument("--imu", action="store_true", help="the gyro's bias from standstills, its scale and stamp "
                    "latency from turns against the flow (the recording's imu.csv)")  # fmt: skip
     k.add_argument("--write", metavar="CONFIG", help="write the results into this config, keeping comments; "
@@ -456,6 +461,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="with --fusion: the held-out drives (default), or FRESH, the second held-out set")  # fmt: skip
     b.add_argument("--imu-latency-ms", metavar="LO:HI", help="with --fusion: the IMU's stamps moved later by a "
                    "latency drawn per drive in LO..HI ms (a negative LO: --imu-latency-ms=-2:10)")  # fmt: skip
+    b.add_argument("--encoder-latency-ms", metavar="LO:HI", help="with --fusion: the encoder's stamps moved later "
+                   "by a latency drawn per drive in LO..HI ms (a serial microcontroller's line)")  # fmt: skip
     b.add_argument("--daemon", action="store_true", help="the daemon on real-time replays: drops, latency, CPU, memory")
     b.add_argument("--slow-subscriber", type=float, metavar="MS", help="with --daemon: add a subscriber that "
                    "takes MS per pose (the 320x240 drive only)")  # fmt: skip

@@ -36,6 +36,8 @@ class EstimatorSection(_Strict):
         if set(GYRO_CALIBRATION_KEYS.values()) & set(given):
             raise ValueError("the gyro's calibration is set as imu.gyro_bias_rps, imu.gyro_scale and imu.latency_s, "
                              "not here")  # fmt: skip
+        if set(ENCODER_CALIBRATION_KEYS.values()) & set(given):
+            raise ValueError("the encoder's latency is set as encoder.latency_s, not here")
         return value
 
 
@@ -122,6 +124,11 @@ class EncoderSection(_Strict):
     baudrate: int = Field(115200, gt=0)
     counts_per_rev: int = Field(COUNTS_PER_REV, ge=2)
     wheel_diameter_m: float = Field(WHEEL_DIAMETER_M, gt=0)
+    # How long after the wheel was read a sample is stamped (positive: late). The GPIO poller stamps its own read
+    # of an absolute position: 0. A serial microcontroller's lines are stamped on arrival: its read, the line's
+    # transmission and the USB adapter's latency timer (an FTDI's is 16 ms unless lowered) before that;
+    # `robotd calibrate --encoder` measures it. The fusion moves the stamps back by it (docs/estimator.md).
+    latency_s: float = Field(0.0, ge=-0.05, le=0.05, description="s the samples are stamped after the wheel turned")
 
     @property
     def wheel(self) -> WheelEncoder:
@@ -160,6 +167,8 @@ class ImuSection(_Strict):
 # The imu section's keys the fusion starts from, and their names in estimator.fusion (FusionParams), where they
 # are not set: their one home is the imu section.
 GYRO_CALIBRATION_KEYS = {"gyro_bias_rps": "gyro_bias_rps", "gyro_scale": "gyro_scale", "latency_s": "gyro_latency_s"}
+# …and the encoder section's.
+ENCODER_CALIBRATION_KEYS = {"latency_s": "encoder_latency_s"}
 
 
 class IlluminatorSection(_Strict):
@@ -242,8 +251,10 @@ class Config(_Strict):
 
     def fusion_params(self) -> FusionParams:
         """What the daemon's and replay's fusion are built from: estimator.fusion, starting from the gyro's
-        calibration (imu.gyro_bias_rps, imu.gyro_scale, imu.latency_s: their one home is the imu section)."""
+        calibration (imu.gyro_bias_rps, imu.gyro_scale, imu.latency_s: their one home is the imu section) and the
+        encoder's latency (encoder.latency_s)."""
         update = {fusion_key: getattr(self.imu, k) for k, fusion_key in GYRO_CALIBRATION_KEYS.items()}
+        update |= {fusion_key: getattr(self.encoder, k) for k, fusion_key in ENCODER_CALIBRATION_KEYS.items()}
         return self.estimator.fusion.model_copy(update=update)
 
     @model_validator(mode="after")

@@ -133,8 +133,12 @@ def test_robotd_bench_fusion_set_fresh_benches_the_second_held_out_set(monkeypat
     from robotd.bench import estimators, fusion
 
     seen = {}
-    monkeypatch.setattr(fusion, "main", lambda workdir, drives, latency_ms=None: seen.update(
-        workdir=workdir, drives=drives, latency_ms=latency_ms) or "")  # fmt: skip
+
+    def main(workdir, drives, latency_ms=None, encoder_latency_ms=None):
+        seen.update(workdir=workdir, drives=drives, latency_ms=latency_ms, encoder_latency_ms=encoder_latency_ms)
+        return ""
+
+    monkeypatch.setattr(fusion, "main", main)
     for argv, expected in ((["--set", "fresh"], FRESH), ([], HELD_OUT)):
         args = cli.build_parser().parse_args(["bench", "--fusion", "--workdir", str(tmp_path), *argv])
         assert estimators.main(args) == 0
@@ -144,17 +148,28 @@ def test_robotd_bench_fusion_set_fresh_benches_the_second_held_out_set(monkeypat
     assert estimators.main(args) == 0 and seen["latency_ms"] == (-2.0, 10.0)
     args = cli.build_parser().parse_args(["bench", "--fusion", "--workdir", str(tmp_path), "--imu-latency-ms", "5"])
     assert estimators.main(args) == 64  # EX_USAGE, with one line saying how to write it
+    args = cli.build_parser().parse_args(["bench", "--fusion", "--workdir", str(tmp_path), "--encoder-latency-ms",
+                                          "0:20"])  # fmt: skip
+    assert estimators.main(args) == 0 and seen["encoder_latency_ms"] == (0.0, 20.0) and seen["latency_ms"] is None
+    args = cli.build_parser().parse_args(["bench", "--fusion", "--workdir", str(tmp_path), "--encoder-latency-ms",
+                                          "20:0"])  # fmt: skip
+    assert estimators.main(args) == 64
 
 
 def test_a_late_imu_is_its_recording_with_the_stamps_moved_and_drawn_the_same_every_time(tmp_path: Path):
-    from robotd.bench.fusion import drawn_latency_s, with_imu_latency
+    from robotd.bench.fusion import drawn_latency_s, with_latency
 
     simulate(tmp_path / "rec", SimSpec("straight-1m", width=64, height=48, fps=20.0, speed_scale=3.0, imu=ImuSpec()))
     rec = recording.load(tmp_path / "rec")
-    late = with_imu_latency(rec, 0.005)
+    late = with_latency(rec, imu_s=0.005)
     assert np.array_equal(late.imu.t_ns, rec.imu.t_ns + 5_000_000) and np.array_equal(late.imu.gyro, rec.imu.gyro)
     assert np.array_equal(late.t_ns, rec.t_ns) and late.encoder is rec.encoder
+    late_wheel = with_latency(rec, encoder_s=0.012)
+    assert np.array_equal(late_wheel.encoder.t_ns, rec.encoder.t_ns + 12_000_000) and late_wheel.imu is rec.imu
+    assert np.array_equal(late_wheel.encoder.position, rec.encoder.position)
     drive = by_name("heldout", "fast_59")
     drawn = drawn_latency_s(drive, (-2.0, 10.0))
     assert -0.002 <= drawn <= 0.010 and drawn == drawn_latency_s(drive, (-2.0, 10.0))
     assert drawn != drawn_latency_s(by_name("heldout", "fast_120"), (-2.0, 10.0))
+    wheel = drawn_latency_s(drive, (-2.0, 10.0), "encoder")  # its own draw, not the IMU's again
+    assert -0.002 <= wheel <= 0.010 and wheel != drawn and wheel == drawn_latency_s(drive, (-2.0, 10.0), "encoder")

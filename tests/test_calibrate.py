@@ -119,6 +119,22 @@ def test_calibration_against_a_calibrated_wheel_recovers_height_and_yaw(calibrat
     assert r["check"]["passed"] and r["segment_scale_spread"] < 0.05
 
 
+def test_the_encoder_s_latency_from_the_drive_s_start_and_stop(calibrated_wheel_drive, tmp_path):
+    # A serial microcontroller's lines stamped 8 ms after the wheel was read, and -3 ms (a camera stamped late).
+    r = calibrate(calibrated_wheel_drive, use_encoder=True)
+    assert abs(r["encoder_latency_s"]) < 0.0015 and 0 < r["encoder_latency_std_s"] < 0.002  # stamped on time
+    assert r["check"]["checks"]["encoder_latency_plausible"]
+    for lag in (0.008, -0.003):
+        late = _late_copy(calibrated_wheel_drive, tmp_path / f"late{lag}", lag, "encoder.csv")
+        got = calibrate(late, use_encoder=True)
+        assert got["encoder_latency_s"] == pytest.approx(lag, abs=0.0015), got["encoder_latency_s"]
+        assert got["height_m"] == pytest.approx(r["height_m"], rel=1e-3)  # the mount is not moved by it
+    far = calibrate(_late_copy(calibrated_wheel_drive, tmp_path / "far", 0.045, "encoder.csv"), use_encoder=True)
+    assert not far["check"]["checks"]["encoder_latency_plausible"]  # measured, but more than 30 ms: refused
+    assert far["encoder_latency_s"] == pytest.approx(0.045, abs=0.0015) and not far["check"]["passed"]
+    assert any("encoder's samples are stamped 4" in reason for reason in far["check"]["reasons"])
+
+
 def test_a_drive_that_mostly_saw_no_floor_fails_its_check_and_is_not_written(blank_drive, tmp_path):
     r = calibrate(blank_drive, distance_m=1.0)
     assert not r["check"]["passed"]
@@ -194,13 +210,16 @@ def test_gyro_bias_from_standstill_and_scale_from_two_turns(turns_drive):
     assert abs(g["latency_s"]) < 0.001 and 0 < g["latency_std_s"] < 0.001  # stamped on time
 
 
-def _late_copy(rec: Path, out: Path, latency_s: float) -> Path:
-    """The recording with its imu.csv's stamps latency_s later (a chip's filter, a polled reading's age)."""
+def _late_copy(rec: Path, out: Path, latency_s: float, name: str = "imu.csv") -> Path:
+    """The recording with its imu.csv's (or encoder.csv's) stamps latency_s later (a chip's filter, a polled
+    reading's age; a serial line's delay)."""
     shutil.copytree(rec, out)
-    lines = (out / "imu.csv").read_text().splitlines()
+    target = out / name
+    lines = target.read_text().splitlines()
     shift = round(latency_s * 1e9)
     moved = [f"{int(line.split(',', 1)[0]) + shift},{line.split(',', 1)[1]}" for line in lines[1:]]
-    (out / "imu.csv").write_text("\n".join([lines[0], *moved]) + "\n")
+    target.unlink()  # a link into the recording copied, perhaps: replaced, not written through
+    target.write_text("\n".join([lines[0], *moved]) + "\n")
     return out
 
 

@@ -118,6 +118,18 @@ def test_the_gyro_calibration_is_the_fusions_starting_point_and_has_one_home():
     with pytest.raises(ConfigError, match=not_here):
         parse({"estimator": {"fusion": FusionParams(gyro_scale=1.02)}})  # a section built in code, too
     assert parse({"estimator": {"fusion": FusionParams(flow_walk_m=0.0002)}}).fusion_params().flow_walk_m == 0.0002
+
+
+def test_the_encoder_s_latency_has_one_home_and_reaches_the_fusion():
+    cfg = parse({"encoder": {"driver": "serial", "latency_s": 0.012}})
+    assert cfg.fusion_params().encoder_latency_s == 0.012 and parse({}).fusion_params().encoder_latency_s == 0.0
+    dump = cfg.model_dump(mode="json")
+    assert "encoder_latency_s" not in dump["estimator"]["fusion"] and dump["encoder"]["latency_s"] == 0.012
+    assert parse(dump) == cfg
+    with pytest.raises(ConfigError, match=r"encoder\.latency_s, not here"):
+        parse({"estimator": {"fusion": {"encoder_latency_s": 0.012}}})
+    with pytest.raises(ConfigError, match="latency_s"):
+        parse({"encoder": {"latency_s": 0.2}})  # a fifth of a second is not a link: another clock
     with pytest.raises(ConfigError, match=r"'imu\.gyro_scale'"):
         parse({"imu": {"gyro_scale": 3.0}})
 

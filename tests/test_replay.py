@@ -137,3 +137,25 @@ def test_replay_says_whether_it_used_the_imu_and_no_imu_keeps_the_old_behaviour(
     assert c["imu"] is False
     assert (tmp_path / "c.tum").read_text() == (tmp_path / "b.tum").read_text()
     assert replay(short_drive, tmp_path / "d.tum")["imu"] is False
+
+
+def test_a_late_encoder_with_its_latency_configured_replays_as_one_on_time(short_drive):
+    # A serial microcontroller's lines are stamped on arrival, 10 ms after the wheel was read here. Told so
+    # (encoder.latency_s, which Config.fusion_params() hands the fusion), the odometry moves each stamp back and
+    # uses the same samples at the same frames as on time: the same poses to the last bit.
+    from robotd.bench.fusion import with_latency
+    from robotd.estimator.params import FusionParams
+    from robotd.offline.replay import run_odometry
+
+    rec = recording.load(short_drive)
+    late = with_latency(rec, encoder_s=0.010)
+    assert np.array_equal(late.encoder.t_ns, rec.encoder.t_ns + 10_000_000)
+
+    def poses(r, **fusion):
+        fused, _, steps = run_odometry(r, fusion_params=FusionParams(**fusion))
+        assert fused
+        return np.array([(p.x_m, p.y_m, p.yaw_rad, p.cov[0, 0]) for _, p, _ in steps])
+
+    on_time = poses(rec)
+    assert np.array_equal(poses(late, encoder_latency_s=0.010), on_time)
+    assert not np.array_equal(poses(late), on_time)  # untold, the late wheel changes the estimate

@@ -158,6 +158,14 @@ def test_simulate_command_flags(tmp_path: Path, capsys):
     assert main([*base[:1], str(tmp_path / "late"), *base[1:], "--imu-latency-ms", "5"]) == 0  # implies --imu
     capsys.readouterr()
     assert recording.load(tmp_path / "late").metadata["simulation"]["imu"]["latency_s"] == 0.005
+    assert main([*base[:1], str(tmp_path / "late-wheel"), *base[1:], "--encoder-latency-ms", "8"]) == 0
+    capsys.readouterr()
+    on_time, late_wheel = recording.load(tmp_path / "imu"), recording.load(tmp_path / "late-wheel")
+    assert late_wheel.metadata["simulation"]["encoder_latency_s"] == 0.008
+    # The same wheel read at the same times, each stamped 8 ms later; the frames as they were.
+    assert np.array_equal(late_wheel.encoder.t_ns, on_time.encoder.t_ns + 8_000_000)
+    assert np.array_equal(late_wheel.encoder.position, on_time.encoder.position)
+    assert np.array_equal(late_wheel.t_ns, on_time.t_ns) and "encoder_latency_s" not in on_time.metadata["simulation"]
     imu, rough, bounce = (recording.load(tmp_path / n) for n in ("imu", "rough", "bounce"))
     assert imu.imu is not None and "chassis" not in imu.metadata["simulation"]
     assert rough.imu is not None and "chassis" in rough.metadata["simulation"] and rough.camera.distorted

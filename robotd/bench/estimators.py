@@ -257,15 +257,13 @@ def main(args: argparse.Namespace) -> int:
         from robotd.bench.drives import catalogue
 
         drives = catalogue(args.drive_set)
-        latency = None
-        if args.imu_latency_ms is not None:
-            try:
-                latency = bench_fusion.latency_range(args.imu_latency_ms)
-            except ValueError as e:
-                print(f"robotd bench: {e}", file=sys.stderr)
-                return EXIT_USAGE
+        try:
+            latency, encoder_latency = bench_fusion.latencies(args)
+        except ValueError as e:
+            print(f"robotd bench: {e}", file=sys.stderr)
+            return EXIT_USAGE
         where = Path(args.workdir or tempfile.mkdtemp(prefix="robotd-bench-fusion-"))
-        print(bench_fusion.main(where, drives, latency_ms=latency))
+        print(bench_fusion.main(where, drives, latency_ms=latency, encoder_latency_ms=encoder_latency))
         return 0
     if args.soak:
         from robotd.bench import daemon as bench_daemon

@@ -32,6 +32,8 @@ caches and the clock that others' work shares.
 `--imu-latency-ms LO:HI` replays each drive with its IMU's stamps moved later by a latency drawn from its name,
 uniformly in LO..HI ms (a real chip's low-pass filter and a polled sample's age: an MPU-6050 at 200 Hz about
 5 ms; the renders have none): the same renders, judged as a robot whose IMU stamps its samples late.
+`--encoder-latency-ms LO:HI` does the same to the encoder's stamps (a serial microcontroller's line, stamped on
+arrival), drawn independently; the replays are told nothing of it (encoder.latency_s 0), as a robot not calibrated.
 
 `legacy_main` keeps the table this bench printed before issue 12 (hard and clean drives without IMU, judged at
 their end; `python -m robotd.bench.fusion --legacy --workdir DIR`). Its drives are superseded by the catalogue's
@@ -200,41 +202,56 @@ def _row(drive: CatalogueDrive, flow: dict, fused: dict, gyro: bool) -> dict:
     }
 
 
-def latency_range(text: str) -> tuple[float, float]:
-    """--imu-latency-ms's LO:HI, in ms (ValueError, saying what is wrong, otherwise)."""
+def latency_range(text: str, flag: str = "--imu-latency-ms") -> tuple[float, float]:
+    """--imu-latency-ms's (or --encoder-latency-ms's) LO:HI, in ms (ValueError, saying what is wrong, otherwise)."""
     try:
         lo, hi = (float(v) for v in text.split(":"))
     except ValueError:
-        raise ValueError(f"--imu-latency-ms: give LO:HI in ms (as --imu-latency-ms=-2:10), not {text!r}") from None
+        raise ValueError(f"{flag}: give LO:HI in ms (as {flag}=-2:10), not {text!r}") from None
     if not lo <= hi:
-        raise ValueError(f"--imu-latency-ms: LO must not exceed HI, not {text!r}")
+        raise ValueError(f"{flag}: LO must not exceed HI, not {text!r}")
     return lo, hi
 
 
-def drawn_latency_s(drive: CatalogueDrive, latency_ms: tuple[float, float]) -> float:
-    """The IMU latency a drive is replayed with under --imu-latency-ms LO:HI: uniform in LO..HI, drawn from its
-    name (the same on every run and machine)."""
+def latencies(args) -> tuple[tuple[float, float] | None, tuple[float, float] | None]:
+    """The IMU's and the encoder's LO:HI from a command line's --imu-latency-ms and --encoder-latency-ms (None
+    where not given; ValueError on a malformed one)."""
+    imu, encoder = args.imu_latency_ms, args.encoder_latency_ms
+    return (None if imu is None else latency_range(imu),
+            None if encoder is None else latency_range(encoder, "--encoder-latency-ms"))  # fmt: skip
+
+
+def drawn_latency_s(drive: CatalogueDrive, latency_ms: tuple[float, float], sensor: str = "imu") -> float:
+    """The latency a drive's IMU (or encoder) is replayed with under --imu-latency-ms (--encoder-latency-ms)
+    LO:HI: uniform in LO..HI, drawn from its name (the same on every run and machine; the two sensors' draws
+    independent)."""
     lo, hi = latency_ms
-    return 1e-3 * random.Random(zlib.crc32(drive.name.encode())).uniform(lo, hi)
+    key = drive.name if sensor == "imu" else f"{drive.name}:{sensor}"
+    return 1e-3 * random.Random(zlib.crc32(key.encode())).uniform(lo, hi)
 
 
-def with_imu_latency(rec: recording.Recording, latency_s: float) -> recording.Recording:
-    """The recording with its IMU's stamps latency_s later (the frames' and the encoder's as they are)."""
-    if rec.imu is None or latency_s == 0.0:
-        return rec
-    moved = dataclasses.replace(rec.imu, t_ns=rec.imu.t_ns + round(latency_s * 1e9))
-    return dataclasses.replace(rec, imu=moved)
+def with_latency(rec: recording.Recording, imu_s: float = 0.0, encoder_s: float = 0.0) -> recording.Recording:
+    """The recording with its IMU's stamps imu_s later and its encoder's encoder_s later (the frames' as they
+    are)."""
+    if rec.imu is not None and imu_s != 0.0:
+        rec = dataclasses.replace(rec, imu=dataclasses.replace(rec.imu, t_ns=rec.imu.t_ns + round(imu_s * 1e9)))
+    if rec.encoder is not None and encoder_s != 0.0:
+        moved = dataclasses.replace(rec.encoder, t_ns=rec.encoder.t_ns + round(encoder_s * 1e9))
+        rec = dataclasses.replace(rec, encoder=moved)
+    return rec
 
 
-def evaluate(drive: CatalogueDrive, where: Path, latency_ms: tuple[float, float] | None = None) -> list[dict]:
+def evaluate(drive: CatalogueDrive, where: Path, latency_ms: tuple[float, float] | None = None,
+             encoder_latency_ms: tuple[float, float] | None = None) -> list[dict]:  # fmt: skip
     """The rows of one rendered drive: flow alone against fused (with the gyro; the S-bend also without);
-    latency_ms: the IMU's stamps moved later (drawn_latency_s)."""
+    latency_ms, encoder_latency_ms: the IMU's, the encoder's stamps moved later (drawn_latency_s)."""
     import cv2
 
     cv2.setNumThreads(1)
     rec = recording.load(where / drive.name)
-    if latency_ms is not None:
-        rec = with_imu_latency(rec, drawn_latency_s(drive, latency_ms))
+    imu_s = 0.0 if latency_ms is None else drawn_latency_s(drive, latency_ms)
+    encoder_s = 0.0 if encoder_latency_ms is None else drawn_latency_s(drive, encoder_latency_ms, "encoder")
+    rec = with_latency(rec, imu_s, encoder_s)
     flow = replay_drive(rec, fusion=False)
     rows = [_row(drive, flow, replay_drive(rec, fusion=True, use_imu=True), True)]
     if drive.kind == "blank-sbend":
@@ -242,8 +259,9 @@ def evaluate(drive: CatalogueDrive, where: Path, latency_ms: tuple[float, float]
     return rows
 
 
-def _evaluate_job(args: tuple[CatalogueDrive, str, tuple[float, float] | None]) -> list[dict]:
-    return evaluate(args[0], Path(args[1]), args[2])
+def _evaluate_job(args: tuple[CatalogueDrive, str, tuple[float, float] | None, tuple[float, float] | None]
+                  ) -> list[dict]:  # fmt: skip
+    return evaluate(args[0], Path(args[1]), args[2], args[3])
 
 
 def verdict(row: dict, t: Targets = TARGETS) -> list[str]:
@@ -342,9 +360,11 @@ def table(rows: list[dict], t: Targets = TARGETS) -> str:
 
 
 def main(workdir: Path, drives: list[CatalogueDrive] | None = None, jobs: int = 2,
-         latency_ms: tuple[float, float] | None = None) -> str:  # fmt: skip
+         latency_ms: tuple[float, float] | None = None,
+         encoder_latency_ms: tuple[float, float] | None = None) -> str:  # fmt: skip
     """Renders the drives (default: HELD_OUT) into workdir (keeping those there; `jobs` ≤ 2 at once), replays them
-    one at a time (latency_ms: with the IMU's stamps late, drawn_latency_s), returns the tables."""
+    one at a time (latency_ms, encoder_latency_ms: with the IMU's, the encoder's stamps late, drawn_latency_s),
+    returns the tables."""
     drives = HELD_OUT if drives is None else drives
     t0 = time.perf_counter()
     for _ in render_into(drives, workdir, jobs):
@@ -352,12 +372,14 @@ def main(workdir: Path, drives: list[CatalogueDrive] | None = None, jobs: int = 
     rows: list[dict] = []
     # One replay at a time, in a process of its own, as `robotd replay` runs.
     with ProcessPoolExecutor(1) as pool:
-        for done in pool.map(_evaluate_job, [(d, str(workdir), latency_ms) for d in drives]):
+        for done in pool.map(_evaluate_job, [(d, str(workdir), latency_ms, encoder_latency_ms) for d in drives]):
             rows += done
             for r in done:
                 print(f"bench --fusion: {r['drive']}: fused worst {r['fused_worst_pct']} % (flow "
                       f"{r['flow_worst_pct']} %)", file=sys.stderr, flush=True)  # fmt: skip
     late = "" if latency_ms is None else f", the IMU's stamps {latency_ms[0]:g}–{latency_ms[1]:g} ms late"
+    if encoder_latency_ms is not None:
+        late += f", the encoder's {encoder_latency_ms[0]:g}–{encoder_latency_ms[1]:g} ms late"
     head = (f"Fusion on the catalogue's held-out drives ({len(drives)} drives in {workdir}{late}), "
             f"{time.strftime('%Y-%m-%d')}, {time.perf_counter() - t0:.0f} s:")  # fmt: skip
     return head + "\n\n" + table(rows)
@@ -495,19 +517,20 @@ def _cli(argv: list[str] | None = None) -> int:
     ap.add_argument("--imu-latency-ms", metavar="LO:HI",
                     help="the IMU's stamps moved later by a latency drawn per drive in LO..HI ms (a negative LO: "
                          "--imu-latency-ms=-2:10)")  # fmt: skip
+    ap.add_argument("--encoder-latency-ms", metavar="LO:HI",
+                    help="the encoder's stamps moved later by a latency drawn per drive in LO..HI ms (a serial "
+                         "microcontroller's line)")  # fmt: skip
     args = ap.parse_args(argv)
     if args.legacy:
         print(legacy_main(args.workdir))
         return 0
-    latency = None
-    if args.imu_latency_ms is not None:
-        try:
-            latency = latency_range(args.imu_latency_ms)
-        except ValueError as e:
-            ap.error(str(e))
+    try:
+        latency, encoder_latency = latencies(args)
+    except ValueError as e:
+        ap.error(str(e))
     kinds = set(args.kinds.split(",")) if args.kinds else set(KINDS)
     drives = [d for d in catalogue(args.set) if d.kind in kinds and not (args.no_mc and d.mc)]
-    print(main(args.workdir, drives, latency_ms=latency))
+    print(main(args.workdir, drives, latency_ms=latency, encoder_latency_ms=encoder_latency))
     return 0
 
 

@@ -105,6 +105,7 @@ class Odometry:
         self.fusion = fusion
         self.wheel = wheel
         self._fusion_params = fusion_params or FusionParams()
+        self._encoder_latency_ns = round(self._fusion_params.encoder_latency_s * 1e9)
         # v_base = imu_rotation @ v_imu; None: no IMU (imu samples given to step() are then ignored).
         self.imu_rotation = None if imu_rotation is None else np.asarray(imu_rotation, dtype=np.float64)
         self._yaw_axis = None if self.imu_rotation is None else self.imu_rotation[2].copy()  # ω_z = row 2 · ω_imu
@@ -209,6 +210,9 @@ class Odometry:
         if not self.fusion or (f.rel_cov is None and f.valid):
             x, y, yaw = f.pose
             return OdometryPose(t_ns, x, y, yaw, f.velocity[0], f.velocity[2], f.cov, f.quality, "flow", f)
+        if self._encoder_latency_ns:
+            # Stamped late by a known latency: each sample is the wheel as it was that long before its stamp.
+            encoder_samples = [(t - self._encoder_latency_ns, pos) for t, pos in encoder_samples]
         self._pending.extend(encoder_samples)
         gyro_turn = self._integrate_gyro(imu_samples, t_ns)  # None: no gyro, or it has gone quiet
         fu = self._fusion

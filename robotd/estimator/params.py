@@ -132,6 +132,11 @@ class FusionParams(_Params):
     # that is; it goes on learning it from the renewals (fusion.py, GyroLatency). Sigma 0: held as configured.
     gyro_latency_s: float = Field(0.0, ge=-0.05, le=0.05, exclude=True)
     gyro_latency_sigma_s: float = Field(0.005, ge=0, description="s")
+    # How late the encoder's samples are stamped after the wheel was read (a microcontroller's line: the
+    # transmission, a USB adapter's latency timer). Its one home is encoder.latency_s; Odometry moves every sample's
+    # stamp back by it. Not learnt: its only witness, the wheel short by L·Δv where the speed changes, is what the
+    # chassis' pitch does to the flow there too (docs/estimator.md, "The encoder's latency").
+    encoder_latency_s: float = Field(0.0, ge=-0.05, le=0.05, exclude=True)
     # What the view adds to the flow's chain heading and takes back (the body leaning in a turn, bouncing): the
     # gyro's filter takes it for a Gauss-Markov offset with this time constant, not for the gyro's error. Its size
     # follows the chassis' motion the IMU sees: flow_view_min_rad + flow_view_per_tilt_s × the roll and pitch

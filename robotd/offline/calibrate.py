@@ -12,6 +12,13 @@ stated accuracy of the distance do.
 Wheel. With `--distance` and an encoder.csv, the counts over the drive give the wheel's effective diameter:
 distance × counts_per_rev / (π × counts), uncertain by a count at either end and by the distance's accuracy.
 
+The encoder's latency. With an encoder.csv the mount's drive also tells how late the encoder's samples are
+stamped (a serial microcontroller's, on arrival): the L whose moved windows of the wheel's distance agree best with
+the flow's, which only the drive's start and stop tell (a window across a ramp reads L·Δv). On simulated 3 m
+drives with every effect, 8 and -3 ms read 8.05-8.32 and -2.64…-2.96 ms (± 0.2), on time 0.33; with the chassis'
+bounce its pitch in step with the ramps moves the view too, and 5 ms read 1.0-9.9 ms over eight drives
+(docs/calibration.md).
+
 Gyro (`--imu`). The bias is the mean yaw rate where the robot stands still (the wheel and the flow both still);
 the scale is the gyro's turn, bias taken out, against the flow's change of heading over the turns (the
 keyframe chain's rotation does not depend on the camera height). Measured ω = scale · ω_true + bias, as the
@@ -70,6 +77,11 @@ LATENCY_WINDOW_S = 0.1
 LATENCY_SEARCH_S = 0.05
 LATENCY_STEP_S = 0.0005
 PLAUSIBLE_LATENCY_S = 0.03
+# The encoder's latency: the wheel's distance over windows of this long against the flow's, moved by L. Longer
+# than the gyro's: a window tells L·Δv against the wheel's quantisation (a count), so it gains with the speed's
+# change across it, up to a ramp's length.
+ENCODER_LATENCY_WINDOW_S = 0.3
+PLAUSIBLE_ENCODER_LATENCY_S = 0.03  # an FTDI adapter's 16 ms latency timer and the line, with margin
 
 
 class CalibrationRejected(RobotdError):
@@ -246,6 +258,17 @@ def _mount(rec: recording.Recording, distance_m: float | None, distance_std_m: f
         "segment_scale_spread": None if spread_scale is None or math.isinf(spread_scale) else round(spread_scale, 5),
         "was": {"height_m": cam0.mount.height_m, "mount_yaw_rad": cam0.mount.yaw_rad},
     }
+    if rec.encoder is not None:
+        # The flow with the recording's own height: a ratio to the wheel's is taken, so the height does not matter.
+        latency, latency_std = _encoder_latency(rec, own_track())
+        finite = math.isfinite(latency_std)
+        result["encoder_latency_s"] = round(latency, 5) if finite else None
+        result["encoder_latency_std_s"] = round(latency_std, 5) if finite else None
+        if finite:
+            verdict.test("encoder_latency_plausible", abs(latency) <= PLAUSIBLE_ENCODER_LATENCY_S,
+                         f"the encoder's samples are stamped {1e3 * latency:.1f} ms after the wheel was read (more "
+                         f"than {1e3 * PLAUSIBLE_ENCODER_LATENCY_S:.0f} ms): are the encoder and the camera on one "
+                         "clock?")  # fmt: skip
     return result
 
 
@@ -389,9 +412,8 @@ def _gyro(rec: recording.Recording, track: FlowTrack, ref: Configured, verdict: 
 def _latency(t: np.ndarray, ti: np.ndarray, integral: np.ndarray, bias: float, scale: float,
              track: FlowTrack) -> tuple[float, float]:  # fmt: skip
     """How late the IMU stamps its readings (s) and its standard error: the L whose moved windows of the gyro's
-    calibrated turn agree best with the flow's turn over LATENCY_WINDOW_S (least squares, on a grid, refined by a
-    parabola through the best three). A window where the rate changes by Δω tells L as L·Δω: the turns' onsets and
-    ends do; the standstills and the steady turns only add their noise."""
+    calibrated turn agree best with the flow's turn over LATENCY_WINDOW_S. A window where the rate changes by Δω
+    tells L as L·Δω: the turns' onsets and ends do; the standstills and the steady turns only add their noise."""
     k = max(1, round(LATENCY_WINDOW_S / float(np.median(np.diff(t)))))
     start = np.arange(len(t) - k)
     start = start[track.valid[start] & track.valid[start + k]]
@@ -401,18 +423,71 @@ def _latency(t: np.ndarray, ti: np.ndarray, integral: np.ndarray, bias: float, s
         gyro = np.interp(t + lag, ti, integral) - bias * (t - t[0])
         return (gyro[start + k] - gyro[start]) / scale - flow
 
+    return _best_lag(misfit, k)
+
+
+def _best_lag(misfit: Callable[[float], np.ndarray], k: int) -> tuple[float, float]:
+    """The lag (s) that minimises |misfit(lag)|² (least squares on a grid of ±LATENCY_SEARCH_S, refined by a
+    parabola through the best three) and its standard error; (0, inf) where the cost has no minimum to tell. k:
+    how many of misfit's windows overlap each (they are counted k times over)."""
     grid = np.arange(-LATENCY_SEARCH_S, LATENCY_SEARCH_S + 0.5 * LATENCY_STEP_S, LATENCY_STEP_S)
     cost = np.array([float(d @ d) for d in map(misfit, grid)])
-    j = min(max(int(np.argmin(cost)), 1), len(grid) - 2)
-    curve = cost[j - 1] - 2.0 * cost[j] + cost[j + 1]
-    if len(start) < 3 or curve <= 0.0:
+    j = int(np.argmin(cost))
+    if len(misfit(0.0)) < 3 or not 0 < j < len(grid) - 1:  # too few windows, or no minimum inside the search
         return 0.0, math.inf
+    curve = cost[j - 1] - 2.0 * cost[j] + cost[j + 1]
+    if curve <= 0.0:
+        return 0.0, math.inf
+    # The parabola's vertex lies within a step of the grid's best point (cost[j] is the least of the three).
     lag = float(grid[j] + 0.5 * LATENCY_STEP_S * (cost[j - 1] - cost[j + 1]) / curve)
     d = misfit(lag)
     # The residual's variance over the curvature of the cost (Σ of the regressor's squares); the windows overlap
     # k-fold, so their count overstates what is known k times.
     noise = float(d @ d) / (len(d) - 1)
     return lag, math.sqrt(noise * k / (curve / (2.0 * LATENCY_STEP_S**2)))
+
+
+def _encoder_latency(rec: recording.Recording, track: FlowTrack) -> tuple[float, float]:
+    """How late the encoder's samples are stamped (s) and its standard error: the L whose moved windows of the
+    wheel's distance agree best with the flow's over ENCODER_LATENCY_WINDOW_S, the flow's scaled to the wheel's
+    over the drive. A window where the speed changes by Δv tells L as L·Δv: the drive's start and stop do.
+
+    The wheel's distance is taken where its count changes, not at every sample: there it is exactly on a count's
+    edge (within a sample period), where between changes it is a count's width unknown, and that error is not
+    independent of the speed. Read at the samples, a drive starting from rest shows its first count late by the
+    distance to the next edge over the speed, which reads as a latency: ±1.5 ms on the simulator's 3 m drives."""
+    enc = rec.encoder
+    assert enc is not None
+    t = rec.t_ns.astype(np.float64) * 1e-9
+    te, counts = enc.t_ns.astype(np.float64) * 1e-9, enc.unwrapped_counts()
+    changed = np.flatnonzero(np.diff(counts) != 0) + 1
+    # The edge crossed between the sample before and this one: its time the middle of the two, its place the
+    # higher of the two counts (count c spans [c, c + 1) counts of distance, either way round).
+    edge_t = 0.5 * (te[changed - 1] + te[changed])
+    edge_m = np.maximum(counts[changed - 1], counts[changed]) * enc.info.metres_per_count
+    path = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(track.xy, axis=0).T))])
+    seen = track.valid
+    # Each edge paired with the first one a window later, both within the frames (and with a fit at the frames
+    # either side of each: the flow's distance is read between them).
+    later = np.searchsorted(edge_t, edge_t + ENCODER_LATENCY_WINDOW_S)
+    pair = np.flatnonzero(later < len(edge_t))
+    a, b = pair, later[pair]
+    inside = (edge_t[a] - LATENCY_SEARCH_S > t[0]) & (edge_t[b] + LATENCY_SEARCH_S < t[-1])
+    a, b = a[inside], b[inside]
+    frame_of = np.searchsorted(t, edge_t)
+    ok = seen[frame_of[a] - 1] & seen[frame_of[a]] & seen[frame_of[b] - 1] & seen[np.minimum(frame_of[b], len(t) - 1)]
+    a, b = a[ok], b[ok]
+    if len(a) < 3 or path[-1] <= 0.0:
+        return 0.0, math.inf
+    wheel = edge_m[b] - edge_m[a]
+    ratio = float(edge_m[-1] - edge_m[0]) / float(np.interp(edge_t[-1], t, path) - np.interp(edge_t[0], t, path))
+
+    def misfit(lag: float) -> np.ndarray:
+        flow = np.interp(edge_t - lag, t, path)  # the floor where the wheel was when its sample was read
+        return wheel - ratio * (flow[b] - flow[a])
+
+    # Each edge ends one window and starts another.
+    return _best_lag(misfit, 2)
 
 
 # -- the command ------------------------------------------------------------------------------------------------
@@ -451,14 +526,16 @@ def calibrate(
 
 
 def updates_of(result: dict) -> dict[str, float]:
-    """The config keys a result sets: the mount, the wheel's diameter, the gyro's bias, scale and latency, those it
-    has."""
+    """The config keys a result sets: the mount, the wheel's diameter, the encoder's latency, the gyro's bias, scale
+    and latency, those it has."""
     out: dict[str, float] = {}
     if "height_m" in result:
         out["camera.calibration.mount.height_m"] = result["height_m"]
         out["camera.calibration.mount.yaw_rad"] = result["mount_yaw_rad"]
     if "wheel" in result:
         out["encoder.wheel_diameter_m"] = result["wheel"]["wheel_diameter_m"]
+    if result.get("encoder_latency_s") is not None:
+        out["encoder.latency_s"] = result["encoder_latency_s"]
     gyro = result.get("gyro") or {}
     if gyro.get("gyro_bias_rps") is not None:
         out["imu.gyro_bias_rps"] = gyro["gyro_bias_rps"]
@@ -470,7 +547,7 @@ def updates_of(result: dict) -> dict[str, float]:
 
 
 WRITTEN_KEYS = ("camera.calibration.mount.height_m", "camera.calibration.mount.yaw_rad", "encoder.wheel_diameter_m",
-                "imu.gyro_bias_rps", "imu.gyro_scale", "imu.latency_s")  # fmt: skip
+                "encoder.latency_s", "imu.gyro_bias_rps", "imu.gyro_scale", "imu.latency_s")  # fmt: skip
 
 
 def check_config_to_write(path: Path) -> None:

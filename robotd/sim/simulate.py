@@ -69,6 +69,9 @@ class SimSpec:
     slips: tuple[Slip, ...] = ()
     encoder: bool = True
     encoder_rate_hz: float = 500.0
+    # How long after the wheel was read its sample is stamped (a serial microcontroller's line, stamped on
+    # arrival); no random number drawn, so 0 renders as before.
+    encoder_latency_s: float = 0.0
     imu: ImuSpec | None = None
     chassis: ChassisSpec | None = None
     # The true wheel's diameter over the recorded one (encoder.wheel_diameter_m, 58 mm): 1.002 rolls 0.2 % more
@@ -225,6 +228,8 @@ def simulate(out: Path, spec: SimSpec, progress: Callable[[int, int], None] | No
         meta["simulation"]["wheel_y_m"] = spec.wheel_y_m
     if spec.recorded_camera_height_m is not None:
         meta["simulation"]["true_camera_height_m"] = spec.camera_height_m
+    if spec.encoder_latency_s != 0.0:
+        meta["simulation"]["encoder_latency_s"] = spec.encoder_latency_s
     camera = spec.camera_model()
     imu_info = spec.imu.info() if spec.imu is not None else None
     with RecordingWriter(out, camera, spec.fps, encoder=info, imu=imu_info, metadata=meta) as rec:
@@ -236,7 +241,7 @@ def simulate(out: Path, spec: SimSpec, progress: Callable[[int, int], None] | No
             te = np.arange(0.0, drive.duration_s, 1.0 / spec.encoder_rate_hz)
             te = te + rng.uniform(0.0, 20e-6, len(te))
             pos = encoder_positions(drive, te, spec, phase=rng.uniform(0.0, 1.0))
-            te_ns = t0_ns + np.round(te * 1e9).astype(np.int64)
+            te_ns = t0_ns + np.round((te + spec.encoder_latency_s) * 1e9).astype(np.int64)
             for t, p in zip(te_ns, pos, strict=True):
                 rec.add_encoder(int(t), int(p))
         if imu is not None:
