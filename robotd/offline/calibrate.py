@@ -461,6 +461,8 @@ def _encoder_latency(rec: recording.Recording, track: FlowTrack) -> tuple[float,
     t = rec.t_ns.astype(np.float64) * 1e-9
     te, counts = enc.t_ns.astype(np.float64) * 1e-9, enc.unwrapped_counts()
     changed = np.flatnonzero(np.diff(counts) != 0) + 1
+    if len(changed) < 4:  # a wheel that hardly turned
+        return 0.0, math.inf
     # The edge crossed between the sample before and this one: its time the middle of the two, its place the
     # higher of the two counts (count c spans [c, c + 1) counts of distance, either way round).
     edge_t = 0.5 * (te[changed - 1] + te[changed])
@@ -475,12 +477,13 @@ def _encoder_latency(rec: recording.Recording, track: FlowTrack) -> tuple[float,
     inside = (edge_t[a] - LATENCY_SEARCH_S > t[0]) & (edge_t[b] + LATENCY_SEARCH_S < t[-1])
     a, b = a[inside], b[inside]
     frame_of = np.searchsorted(t, edge_t)
-    ok = seen[frame_of[a] - 1] & seen[frame_of[a]] & seen[frame_of[b] - 1] & seen[np.minimum(frame_of[b], len(t) - 1)]
+    ok = seen[frame_of[a] - 1] & seen[frame_of[a]] & seen[frame_of[b] - 1] & seen[frame_of[b]]
     a, b = a[ok], b[ok]
-    if len(a) < 3 or path[-1] <= 0.0:
+    flow_between = float(np.interp(edge_t[-1], t, path) - np.interp(edge_t[0], t, path))
+    if len(a) < 3 or flow_between <= 0.0:
         return 0.0, math.inf
     wheel = edge_m[b] - edge_m[a]
-    ratio = float(edge_m[-1] - edge_m[0]) / float(np.interp(edge_t[-1], t, path) - np.interp(edge_t[0], t, path))
+    ratio = float(edge_m[-1] - edge_m[0]) / flow_between
 
     def misfit(lag: float) -> np.ndarray:
         flow = np.interp(edge_t - lag, t, path)  # the floor where the wheel was when its sample was read
