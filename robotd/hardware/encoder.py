@@ -227,6 +227,22 @@ def parse_imu_line(line: bytes) -> tuple[int, Vector, Vector] | None:
     return seq, (v[0], v[1], v[2]), (v[3], v[4], v[5])
 
 
+def _low_latency(port) -> bool:
+    """Asks the port's driver for low latency (Linux's ASYNC_LOW_LATENCY, which pyserial sets): an FTDI adapter
+    then hands on what it has after 1 ms instead of its default 16. Lines are stamped when they arrive, so every
+    millisecond the adapter holds them is latency in the wheel's stamps (docs/calibration.md, "The encoder's
+    latency"). True if the driver took it; a pty, loop:// or a non-Linux port cannot, and that is fine."""
+    set_mode = getattr(port, "set_low_latency_mode", None)
+    if set_mode is None:
+        return False
+    try:
+        set_mode(True)
+    except (ValueError, OSError) as e:
+        log.debug("encoder: %s has no low-latency mode (%s)", port.port, e)
+        return False
+    return True
+
+
 class SerialAce128(EncoderThread):
     """ACE-128 readings from a microcontroller on a serial line (any pyserial URL: /dev/ttyACM0, loop://).
 
@@ -244,6 +260,7 @@ class SerialAce128(EncoderThread):
         self.port, self.baudrate = port, baudrate
         self._reopen_max_s = reopen_max_s
         self._serial = None
+        self.low_latency = False  # whether the port's driver took ASYNC_LOW_LATENCY (_low_latency)
         self._why_closed = "not opened yet"
         self.connected = threading.Event()
         self.imu = imu
@@ -259,7 +276,9 @@ class SerialAce128(EncoderThread):
     def _open(self):
         import serial
 
-        return serial.serial_for_url(self.port, baudrate=self.baudrate, timeout=0.1)
+        port = serial.serial_for_url(self.port, baudrate=self.baudrate, timeout=0.1)
+        self.low_latency = _low_latency(port)
+        return port
 
     def _run(self) -> None:
         import serial
@@ -286,7 +305,8 @@ class SerialAce128(EncoderThread):
                 if told:
                     log.info("encoder: serial port %s is open again", self.port)
                 else:
-                    log.info("encoder: reading serial port %s", self.port)
+                    log.info("encoder: reading serial port %s%s", self.port,
+                             " (low-latency mode)" if self.low_latency else "")  # fmt: skip
                 told = False
                 backoff = 0.1
             try:
