@@ -294,6 +294,11 @@ def test_picamera2_driver_configures_yuv_fixed_exposure_and_releases_buffers(mon
     cam.close()
     cam.close()
     assert fake.log[-2:] == [("stop",), ("close",)]
+    # With a rolling shutter's readout configured, the first row's SensorTimestamp is moved to the middle row's.
+    shutter = Picamera2Camera(320, 240, 120.0, exposure_us=1500, analogue_gain=2.5, readout_s=0.012)
+    shutter.open()
+    assert shutter.read_into(out) == 123_456_789 + 6_000_000
+    shutter.close()
 
 
 # picamera2's sensor_modes for the stock OV5647 driver (libcamera on Raspberry Pi OS Bookworm), the keys it has.

@@ -234,7 +234,8 @@ def build_drivers(cfg: Config, *, replay: Path | Recording | None = None, pin_fa
             if not Picamera2Camera.installed():
                 raise DeviceUnavailable(f"camera.driver: {Picamera2Camera.NOT_INSTALLED}")
             camera = Picamera2Camera(c.width, c.height, c.fps, exposure_us=c.exposure_us,
-                                     analogue_gain=c.analogue_gain, sensor_size=c.sensor_size)  # fmt: skip
+                                     analogue_gain=c.analogue_gain, sensor_size=c.sensor_size,
+                                     readout_s=c.calibration.readout_s)  # fmt: skip
             # The rate the camera will be asked, after the clamp to its sensor mode's maximum: what health
             # judges the frames against and a recording states.
             nominal_fps = camera.probe()

@@ -122,7 +122,8 @@ class Picamera2Camera:
 
     The Y plane of a YUV420 stream at the configured size, fixed exposure and analogue gain (auto-exposure
     off, so it does not fight the illuminator's loop), the frame rate through FrameDurationLimits, and the
-    request's SensorTimestamp. Requests are released as soon as the frame is copied out.
+    request's SensorTimestamp (moved from the first row to the middle one by half the readout). Requests are
+    released as soon as the frame is copied out.
 
     A rate the sensor mode cannot deliver (the stock driver's 640×480 mode tops out at 58.92 fps; the QVGA
     120 fps of the data sheet was never implemented) is asked at the mode's maximum instead, with a log line:
@@ -139,8 +140,16 @@ class Picamera2Camera:
         analogue_gain: float,
         sensor_size: tuple[int, int] | None = None,
         buffer_count: int = 4,
+        readout_s: float = 0.0,
     ) -> None:
         self.width, self.height, self.fps = width, height, fps
+        # libcamera's SensorTimestamp is the first row's ("the time when the first row of the image sensor active
+        # array is exposed"); the camera model times rows from the middle one (CameraModel.row_time_offsets_s), as
+        # the simulator stamps its frames. Half the rolling shutter's readout moves the one to the other. Whether
+        # the first row's stamp is its exposure's start (libcamera's words) or its readout's (the frame-start
+        # interrupt) differs by the exposure (±exposure/2 about its middle): that, and any other offset between the
+        # camera's clock and the wheel's or the IMU's, is in the latencies `robotd calibrate` measures.
+        self.stamp_offset_ns = round(readout_s / 2 * 1e9)
         self.asked_fps = fps  # fps, or the sensor mode's maximum once the camera has told it
         self._modes_read = False  # listing them configures every mode: once (probe or first open) is enough
         self.exposure_us, self.analogue_gain = exposure_us, analogue_gain
@@ -242,7 +251,7 @@ class Picamera2Camera:
             # YUV420 is one buffer, the Y plane first; rows may be padded beyond the width.
             y = request.make_array("main")
             np.copyto(out, y[: self.height, : self.width])
-            t_ns = int(request.get_metadata()["SensorTimestamp"])
+            t_ns = int(request.get_metadata()["SensorTimestamp"]) + self.stamp_offset_ns
         return t_ns
 
     def close(self) -> None:
