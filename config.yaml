@@ -16,8 +16,9 @@ camera:
     intrinsics: {fx: 317.4, fy: 317.4, cx: 159.5, cy: 119.5}
     distortion: [0.0, 0.0, 0.0, 0.0, 0.0]
     mount: {x_m: 0.12, y_m: 0.0, height_m: 0.20, pitch_rad: 0.0, yaw_rad: 0.0}
-    readout_s: 0.0            # rolling-shutter readout, top row to bottom row (also moves picamera2's
-                              # first-row SensorTimestamp to the middle row, where the model times frames)
+    readout_s: 0.01616        # rolling-shutter readout, top row to bottom row: the stock OV5647 640x480 mode's
+                              # (480 rows x 1852 px / 55 MHz; another sensor_size reads otherwise). It also moves
+                              # picamera2's first-row SensorTimestamp to the middle row, where the model times frames
   sim: {scenario: patrol, texture: gravel, seed: 0, speed_scale: 1.0, all_effects: true}
   recording: null             # the replay driver's robotd-recording/1 directory...
   replay_loops: 1             # ...played this many times over (soak tests)

@@ -56,13 +56,21 @@ class Mount(_Strict):
     yaw_rad: float = 0.0
 
 
+# The stock OV5647 driver's 640×480 mode reads its rows one line time apart: 480 rows of 1852 pixels at 55 MHz
+# (the kernel's ov5647.c mode table: hts 1852, pixel rate 55 MHz; its vts of 504 lines gives the mode's 58.92 fps,
+# which checks it). Whatever the output size the ISP scales to, the top row is read 16.2 ms before the bottom one:
+# at 1 m/s a 16 mm skew across the image, which the flow's model must know (unmodelled, simulated drives at the
+# stock rate went 3-10 % wrong: docs/benchmarks.md, "2026-12-17 (7)"). Another sensor mode reads differently.
+OV5647_640X480_READOUT_S = 480 * 1852 / 55e6
+
+
 class Calibration(_Strict):
     """The camera model at the configured output size (`robotd calibrate` refines height and mount yaw)."""
 
     intrinsics: Intrinsics = Intrinsics()
     distortion: list[float] = Field(default_factory=lambda: [0.0] * 5)
     mount: Mount = Mount()
-    readout_s: float = Field(0.0, ge=0, lt=0.1)
+    readout_s: float = Field(round(OV5647_640X480_READOUT_S, 5), ge=0, lt=0.1)
 
     @field_validator("distortion")
     @classmethod

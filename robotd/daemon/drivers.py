@@ -233,6 +233,11 @@ def build_drivers(cfg: Config, *, replay: Path | Recording | None = None, pin_fa
         else:
             if not Picamera2Camera.installed():
                 raise DeviceUnavailable(f"camera.driver: {Picamera2Camera.NOT_INSTALLED}")
+            if (c.sensor_size is not None and tuple(c.sensor_size) != (640, 480)
+                    and "readout_s" not in c.calibration.model_fields_set):  # fmt: skip
+                log.warning("camera: camera.calibration.readout_s is the OV5647 640x480 mode's (%.4f s), not "
+                            "sensor_size %dx%d's: set it (rows x line length / pixel rate)",
+                            c.calibration.readout_s, *c.sensor_size)  # fmt: skip
             camera = Picamera2Camera(c.width, c.height, c.fps, exposure_us=c.exposure_us,
                                      analogue_gain=c.analogue_gain, sensor_size=c.sensor_size,
                                      readout_s=c.calibration.readout_s)  # fmt: skip
