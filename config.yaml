@@ -34,7 +34,7 @@ encoder:
   counts_per_rev: 128
   wheel_diameter_m: 0.058     # 182.21 mm around: 1.42 mm a count
   latency_s: 0.0              # s a sample is stamped after the wheel was read: 0 for gpio; serial: the line's
-                              # transmission and the USB adapter's latency (`robotd calibrate --encoder` measures it)
+                              # transmission and the USB adapter's latency (`robotd calibrate --distance` measures it)
 
 imu:
   driver: none                # none | i2c | serial ($IMU lines on the encoder's port) | replay | sim

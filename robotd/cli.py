@@ -462,7 +462,8 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--imu-latency-ms", metavar="LO:HI", help="with --fusion: the IMU's stamps moved later by a "
                    "latency drawn per drive in LO..HI ms (a negative LO: --imu-latency-ms=-2:10)")  # fmt: skip
     b.add_argument("--encoder-latency-ms", metavar="LO:HI", help="with --fusion: the encoder's stamps moved later "
-                   "by a latency drawn per drive in LO..HI ms (a serial microcontroller's line)")  # fmt: skip
+                   "by a latency drawn per drive in LO..HI ms (a serial microcontroller's line; a negative LO: "
+                   "--encoder-latency-ms=-2:10)")  # fmt: skip
     b.add_argument("--daemon", action="store_true", help="the daemon on real-time replays: drops, latency, CPU, memory")
     b.add_argument("--slow-subscriber", type=float, metavar="MS", help="with --daemon: add a subscriber that "
                    "takes MS per pose (the 320x240 drive only)")  # fmt: skip

@@ -135,7 +135,8 @@ class EncoderSection(_Strict):
     # How long after the wheel was read a sample is stamped (positive: late). The GPIO poller stamps its own read
     # of an absolute position: 0. A serial microcontroller's lines are stamped on arrival: its read, the line's
     # transmission and the USB adapter's latency timer (an FTDI's is 16 ms unless lowered) before that;
-    # `robotd calibrate --encoder` measures it. The fusion moves the stamps back by it (docs/estimator.md).
+    # `robotd calibrate` measures it from a mount calibration (--distance or --encoder) of a recording with
+    # encoder.csv. The fusion moves the stamps back by it (docs/estimator.md).
     latency_s: float = Field(0.0, ge=-0.05, le=0.05, description="s the samples are stamped after the wheel turned")
 
     @property

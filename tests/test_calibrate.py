@@ -10,13 +10,15 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 import yaml
 
+from robotd import recording
 from robotd.config import load
 from robotd.errors import EXIT_DATAERR, EXIT_USAGE
 from robotd.estimator.fusion import Fusion
-from robotd.offline.calibrate import CalibrationRejected, calibrate, write_results
+from robotd.offline.calibrate import CalibrationRejected, FlowTrack, _encoder_latency, calibrate, write_results
 from robotd.sim.floor import Band
 from robotd.sim.imu import ImuSpec
 from robotd.sim.simulate import SimSpec, simulate
@@ -133,11 +135,48 @@ def test_the_encoder_s_latency_from_the_drive_s_start_and_stop(calibrated_wheel_
     assert not far["check"]["checks"]["encoder_latency_plausible"]  # measured, but more than 30 ms: refused
     assert far["encoder_latency_s"] == pytest.approx(0.045, abs=0.0015) and not far["check"]["passed"]
     assert any("encoder's samples are stamped 4" in reason for reason in far["check"]["reasons"])
+    # Beyond the ±50 ms searched: not a value, but a failed check all the same (another clock).
+    beyond = calibrate(_late_copy(calibrated_wheel_drive, tmp_path / "beyond", 0.08, "encoder.csv"), use_encoder=True)
+    assert beyond["encoder_latency_s"] is None and not beyond["check"]["checks"]["encoder_latency_plausible"]
+    assert any("stamped more than 50 ms" in reason for reason in beyond["check"]["reasons"])
+
+
+def _rewritten_encoder(rec: Path, out: Path, edit) -> Path:
+    """The recording with its encoder.csv's rows (t_ns, position) passed through edit(rows) -> rows."""
+    shutil.copytree(rec, out)
+    lines = (out / "encoder.csv").read_text().splitlines()
+    rows = [line.split(",") for line in lines[1:]]
+    (out / "encoder.csv").unlink()
+    (out / "encoder.csv").write_text("\n".join([lines[0], *(",".join(r) for r in edit(rows))]) + "\n")
+    return out
+
+
+def test_the_encoder_s_latency_from_a_slow_microcontroller_and_from_none(calibrated_wheel_drive, tmp_path):
+    # A microcontroller sending 100 lines a second, 8 ms late: the wheel moves up to several counts between
+    # lines, and those edges are spread over the interval (at the interval's middle they read 3.4 ms for 8).
+    slow = _rewritten_encoder(_late_copy(calibrated_wheel_drive, tmp_path / "late", 0.008, "encoder.csv"),
+                              tmp_path / "slow", lambda rows: rows[::5])  # fmt: skip
+    got = calibrate(slow, use_encoder=False, distance_m=3.0)
+    assert got["encoder_latency_s"] == pytest.approx(0.008, abs=0.0015), got["encoder_latency_measured_s"]
+    # An encoder stuck at one position, or one that counted three times: nothing to tell, and no crash.
+    rec = recording.load(calibrated_wheel_drive, with_truth=False)
+    n = len(rec)
+    moving = FlowTrack(np.column_stack([np.linspace(0.0, 3.0, n), np.zeros(n)]), np.zeros(n), np.ones(n, bool),
+                       np.zeros(n), np.zeros((3, 3)))  # fmt: skip
+    first = int(rec.encoder.position[0])
+
+    def counted(most):  # the wheel's position: `first`, then a count more every 50 samples, `most` counts at most
+        return lambda rows: [[t, str((first + min(most, i // 50)) % 128)] for i, (t, _) in enumerate(rows)]
+
+    for name, edit in (("stuck", counted(0)), ("three", counted(3))):
+        odd = recording.load(_rewritten_encoder(calibrated_wheel_drive, tmp_path / name, edit), with_truth=False)
+        assert _encoder_latency(odd, moving) == (0.0, math.inf)
 
 
 def test_a_drive_that_mostly_saw_no_floor_fails_its_check_and_is_not_written(blank_drive, tmp_path):
     r = calibrate(blank_drive, distance_m=1.0)
     assert not r["check"]["passed"]
+    assert r["encoder_latency_s"] is None  # a drive that hardly saw the floor tells no latency worth writing
     assert r["frames_with_flow"] < 0.8 * r["frames"] and not r["check"]["checks"]["frames_with_flow"]
     assert any("gave a flow fit" in reason for reason in r["check"]["reasons"])
     cfg = _config(tmp_path)
@@ -186,6 +225,7 @@ def test_calibrate_cli(miscalibrated_drive, calibrated_wheel_drive, tmp_path):
     c = load(cfg)
     assert c.camera.calibration.mount.height_m == pytest.approx(r["height_m"], abs=1e-5)
     assert c.encoder.wheel_diameter_m == pytest.approx(r["wheel"]["wheel_diameter_m"], abs=1e-7)
+    assert "encoder.latency_s" in r["written"] and c.encoder.latency_s == pytest.approx(r["encoder_latency_s"])
     neither = _cli(str(miscalibrated_drive))
     assert neither.returncode == EXIT_USAGE and "--imu" in neither.stderr
     both = _cli(str(miscalibrated_drive), "--distance", "3", "--encoder")
@@ -229,6 +269,13 @@ def test_the_gyro_s_latency_from_the_turns_onsets(turns_drive, tmp_path):
     for lag in (0.006, -0.003):
         g = calibrate(_late_copy(turns_drive, tmp_path / f"late{lag}", lag), imu=True)["gyro"]
         assert g["latency_s"] == pytest.approx(lag, abs=0.0005) and g["latency_std_s"] < 0.001
+
+
+def test_an_imu_on_another_clock_fails_the_latency_check(turns_drive, tmp_path):
+    # 80 ms late: beyond the ±50 ms searched. Not a latency to write, and not one to pass over either.
+    g = calibrate(_late_copy(turns_drive, tmp_path / "far", 0.08), imu=True)
+    assert g["gyro"]["latency_s"] is None and not g["check"]["checks"]["gyro_latency_plausible"]
+    assert any("stamped more than 50 ms" in reason for reason in g["check"]["reasons"])
 
 
 def test_gyro_calibration_is_refused_without_turns_or_an_imu(miscalibrated_drive, turns_drive, tmp_path):

@@ -519,7 +519,7 @@ def _cli(argv: list[str] | None = None) -> int:
                          "--imu-latency-ms=-2:10)")  # fmt: skip
     ap.add_argument("--encoder-latency-ms", metavar="LO:HI",
                     help="the encoder's stamps moved later by a latency drawn per drive in LO..HI ms (a serial "
-                         "microcontroller's line)")  # fmt: skip
+                         "microcontroller's line; a negative LO: --encoder-latency-ms=-2:10)")  # fmt: skip
     args = ap.parse_args(argv)
     if args.legacy:
         print(legacy_main(args.workdir))

@@ -81,6 +81,8 @@ PLAUSIBLE_LATENCY_S = 0.03
 # than the gyro's: a window tells L·Δv against the wheel's quantisation (a count), so it gains with the speed's
 # change across it, up to a ramp's length.
 ENCODER_LATENCY_WINDOW_S = 0.3
+# A measurement less sure than this is reported, not written: a latency several ms off costs more than none.
+ENCODER_LATENCY_MAX_STD_S = 0.002
 PLAUSIBLE_ENCODER_LATENCY_S = 0.03  # an FTDI adapter's 16 ms latency timer and the line, with margin
 
 
@@ -260,16 +262,27 @@ def _mount(rec: recording.Recording, distance_m: float | None, distance_std_m: f
     }
     if rec.encoder is not None:
         # The flow with the recording's own height: a ratio to the wheel's is taken, so the height does not matter.
-        latency, latency_std = _encoder_latency(rec, own_track())
-        finite = math.isfinite(latency_std)
-        result["encoder_latency_s"] = round(latency, 5) if finite else None
-        result["encoder_latency_std_s"] = round(latency_std, 5) if finite else None
-        if finite:
-            verdict.test("encoder_latency_plausible", abs(latency) <= PLAUSIBLE_ENCODER_LATENCY_S,
-                         f"the encoder's samples are stamped {1e3 * latency:.1f} ms after the wheel was read (more "
-                         f"than {1e3 * PLAUSIBLE_ENCODER_LATENCY_S:.0f} ms): are the encoder and the camera on one "
-                         "clock?")  # fmt: skip
+        result.update(_encoder_latency_result(*_encoder_latency(rec, own_track()), verdict))
     return result
+
+
+def _encoder_latency_result(latency: float, latency_std: float, verdict: Verdict) -> dict:
+    """The encoder's latency as the result reports it: `encoder_latency_s` the value `--write` sets (None where
+    too few windows tell it, where it is further off than the search, or where it is too uncertain to be worth
+    setting: ENCODER_LATENCY_MAX_STD_S), `encoder_latency_measured_s` and its std what was measured."""
+    if math.isinf(latency_std):
+        return {"encoder_latency_s": None, "encoder_latency_measured_s": None, "encoder_latency_std_s": None}
+    beyond = math.isnan(latency_std)
+    verdict.test("encoder_latency_plausible", not beyond and abs(latency) <= PLAUSIBLE_ENCODER_LATENCY_S,
+                 f"the encoder's samples are stamped {_lag_text(latency, beyond)} after the wheel was read (more "
+                 f"than {1e3 * PLAUSIBLE_ENCODER_LATENCY_S:.0f} ms): are the encoder and the camera on one "
+                 "clock?")  # fmt: skip
+    if beyond:
+        return {"encoder_latency_s": None, "encoder_latency_measured_s": None, "encoder_latency_std_s": None}
+    sure = latency_std <= ENCODER_LATENCY_MAX_STD_S
+    measured = round(latency, 5)
+    return {"encoder_latency_s": measured if sure else None, "encoder_latency_measured_s": measured,
+            "encoder_latency_std_s": round(latency_std, 5)}  # fmt: skip
 
 
 # -- wheel ------------------------------------------------------------------------------------------------------
@@ -399,14 +412,25 @@ def _gyro(rec: recording.Recording, track: FlowTrack, ref: Configured, verdict: 
                  f"±{_pct(PLAUSIBLE_GYRO_SCALE_FRAC)}): is imu.mount right?")  # fmt: skip
     out.update(gyro_scale=round(scale, 6), gyro_scale_std=round(scale_std, 6))
     latency, latency_std = _latency(t, ti, integral, bias, scale, track)
-    if not math.isfinite(latency_std):  # too few windows with a fit on both ends to tell
+    if math.isinf(latency_std):  # too few windows with a fit on both ends to tell
         out.update(latency_s=None, latency_std_s=None)
         return out
-    verdict.test("gyro_latency_plausible", abs(latency) <= PLAUSIBLE_LATENCY_S,
-                 f"the IMU's readings are stamped {1e3 * latency:.1f} ms after the motion (more than "
+    beyond = math.isnan(latency_std)  # the best fit at the search's edge: further off than it looks
+    verdict.test("gyro_latency_plausible", not beyond and abs(latency) <= PLAUSIBLE_LATENCY_S,
+                 f"the IMU's readings are stamped {_lag_text(latency, beyond)} after the motion (more than "
                  f"{1e3 * PLAUSIBLE_LATENCY_S:.0f} ms): are the IMU and the camera on one clock?")  # fmt: skip
-    out.update(latency_s=round(latency, 5), latency_std_s=round(latency_std, 5))
+    if beyond:
+        out.update(latency_s=None, latency_std_s=None)
+    else:
+        out.update(latency_s=round(latency, 5), latency_std_s=round(latency_std, 5))
     return out
+
+
+def _lag_text(lag: float, beyond: bool) -> str:
+    """A measured lag for a check's reason: '12.3 ms', or 'more than 50 ms' (either way) at the search's edge."""
+    if beyond:
+        return f"{'more' if lag > 0 else 'less'} than {'' if lag > 0 else '-'}{1e3 * LATENCY_SEARCH_S:.0f} ms"
+    return f"{1e3 * lag:.1f} ms"
 
 
 def _latency(t: np.ndarray, ti: np.ndarray, integral: np.ndarray, bias: float, scale: float,
@@ -428,13 +452,16 @@ def _latency(t: np.ndarray, ti: np.ndarray, integral: np.ndarray, bias: float, s
 
 def _best_lag(misfit: Callable[[float], np.ndarray], k: int) -> tuple[float, float]:
     """The lag (s) that minimises |misfit(lag)|² (least squares on a grid of ±LATENCY_SEARCH_S, refined by a
-    parabola through the best three) and its standard error; (0, inf) where the cost has no minimum to tell. k:
-    how many of misfit's windows overlap each (they are counted k times over)."""
+    parabola through the best three) and its standard error; (0, inf) where there are too few windows or the cost
+    is flat, (±LATENCY_SEARCH_S, nan) where the least cost is at the grid's edge (the lag is further off than the
+    search). k: how many of misfit's windows overlap each (they are counted k times over)."""
     grid = np.arange(-LATENCY_SEARCH_S, LATENCY_SEARCH_S + 0.5 * LATENCY_STEP_S, LATENCY_STEP_S)
     cost = np.array([float(d @ d) for d in map(misfit, grid)])
     j = int(np.argmin(cost))
-    if len(misfit(0.0)) < 3 or not 0 < j < len(grid) - 1:  # too few windows, or no minimum inside the search
+    if len(misfit(0.0)) < 3:
         return 0.0, math.inf
+    if not 0 < j < len(grid) - 1:  # no minimum inside the search: the lag is beyond it, that way
+        return float(grid[j]), math.nan
     curve = cost[j - 1] - 2.0 * cost[j] + cost[j + 1]
     if curve <= 0.0:
         return 0.0, math.inf
@@ -445,6 +472,23 @@ def _best_lag(misfit: Callable[[float], np.ndarray], k: int) -> tuple[float, flo
     # k-fold, so their count overstates what is known k times.
     noise = float(d @ d) / (len(d) - 1)
     return lag, math.sqrt(noise * k / (curve / (2.0 * LATENCY_STEP_S**2)))
+
+
+def _count_edges(te: np.ndarray, counts: np.ndarray, metres_per_count: float) -> tuple[np.ndarray, np.ndarray]:
+    """When the wheel crossed its counts' edges, and where (m): each crossed between the sample before its count
+    changed and the sample after; the k edges of a step of k counts (a wheel faster than a count a sample) spread
+    evenly over that interval, as a steady speed crosses them, a single one at its middle. Count c spans
+    [c, c + 1) counts of distance, so going up the edge into c is at c, going down the edge out of c is at c."""
+    step = np.diff(counts)
+    changed = np.flatnonzero(step != 0)
+    k = np.abs(step[changed]).astype(np.intp)
+    which = np.repeat(np.arange(len(changed)), k)  # the step each edge belongs to
+    m = np.arange(len(which)) - np.repeat(np.cumsum(k) - k, k)  # 0 … k−1 within its step
+    i, kk = changed[which], k[which]
+    edge_t = te[i] + (m + 0.5) / kk * (te[i + 1] - te[i])
+    up = step[i] > 0
+    edge_c = np.where(up, counts[i] + m + 1, counts[i] - m)
+    return edge_t, edge_c * metres_per_count
 
 
 def _encoder_latency(rec: recording.Recording, track: FlowTrack) -> tuple[float, float]:
@@ -460,14 +504,15 @@ def _encoder_latency(rec: recording.Recording, track: FlowTrack) -> tuple[float,
     assert enc is not None
     t = rec.t_ns.astype(np.float64) * 1e-9
     te, counts = enc.t_ns.astype(np.float64) * 1e-9, enc.unwrapped_counts()
-    changed = np.flatnonzero(np.diff(counts) != 0) + 1
-    if len(changed) < 4:  # a wheel that hardly turned
+    edge_t, edge_m = _count_edges(te, counts, enc.info.metres_per_count)
+    if len(edge_t) < 4:  # a wheel that hardly turned
         return 0.0, math.inf
-    # The edge crossed between the sample before and this one: its time the middle of the two, its place the
-    # higher of the two counts (count c spans [c, c + 1) counts of distance, either way round).
-    edge_t = 0.5 * (te[changed - 1] + te[changed])
-    edge_m = np.maximum(counts[changed - 1], counts[changed]) * enc.info.metres_per_count
-    path = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(track.xy, axis=0).T))])
+    # The flow's distance along the drive (signed: a drive that backs up a little reads as the wheel does).
+    ahead = track.xy[-1] - track.xy[0]
+    norm = float(np.hypot(*ahead))
+    if norm <= 0.0:
+        return 0.0, math.inf
+    path = np.concatenate([[0.0], np.cumsum(np.diff(track.xy, axis=0) @ (ahead / norm))])
     seen = track.valid
     # Each edge paired with the first one a window later, both within the frames (and with a fit at the frames
     # either side of each: the flow's distance is read between them).
