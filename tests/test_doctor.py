@@ -489,3 +489,33 @@ def test_a_camera_that_stalls_fails_the_frame_rate_and_the_frame_checks_wait(tmp
     assert mark == FAIL and "no frame for 1 s" in text and "ribbon" not in text  # a sim camera: no cable to check
     assert checks["LED follows its duty"][0] == SKIP and checks["image sharpness"][0] == SKIP
     assert checks["encoder turns"][0] == PASS  # the drive goes on without the frames
+
+
+def test_the_encoder_s_stamps_are_checked_against_its_configured_latency():
+    # A serial encoder on a pty (no low-latency mode there): its latency left at 0 is a warning that says how to
+    # measure it; set, it passes. The GPIO encoder stamps its own reads; a replay's stamps are the recording's.
+    import os
+
+    from robotd.hardware.encoder import SerialAce128
+
+    master, slave = os.openpty()
+    enc = SerialAce128(os.ttyname(slave))
+    enc.start(lambda sample: None)
+    try:
+        assert enc.connected.wait(5)
+        for latency, mark in ((0.0, WARN), (0.012, PASS)):
+            report = Report(io.StringIO())
+            cfg = parse({"encoder": {"driver": "serial", "port": os.ttyname(slave), "latency_s": latency}})
+            doctor_devices.check_encoder_stamps(report, cfg, enc)
+            (check,) = report.checks
+            assert check.mark == mark and "no low-latency mode" in check.detail, check.line()
+            assert ("robotd calibrate" in check.todo) == (mark == WARN)
+        assert "12.0 ms" in check.detail
+    finally:
+        enc.close()
+        os.close(master)
+        os.close(slave)
+    for driver, mark in (("gpio", PASS), ("replay", SKIP)):
+        report = Report(io.StringIO())
+        doctor_devices.check_encoder_stamps(report, parse({"encoder": {"driver": driver}}), None)
+        assert report.checks[0].mark == mark

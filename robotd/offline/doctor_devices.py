@@ -101,15 +101,43 @@ def check_imu(report: Report, cfg: Config, imu: Any, seconds: float, failed: boo
         report.add(names[2], PASS, axes)
 
 
+def check_encoder_stamps(report: Report, cfg: Config, device: Any) -> None:
+    """How late the encoder's samples are stamped, as configured: a serial line's are stamped on arrival, after its
+    transmission and the USB adapter's buffering, and a latency left at 0 lets the flow's scale learn wrong
+    (docs/calibration.md, "The encoder's latency")."""
+    e, name = cfg.encoder, "encoder stamps"
+    if e.driver != "serial":
+        why = "read and stamped by robotd itself" if e.driver == "gpio" else f"encoder.driver: {e.driver}"
+        report.add(name, SKIP if e.driver != "gpio" else PASS, why if e.driver == "gpio" else f"skipped: {why}")
+        return
+    mode = ("low-latency mode on" if getattr(device, "low_latency", False)
+            else "the port has no low-latency mode (a USB adapter may hold lines up to 16 ms)")  # fmt: skip
+    if e.latency_s == 0.0:
+        report.add(name, WARN, f"encoder.latency_s is 0 ({mode})",
+                   "record a straight drive and run `robotd calibrate REC --distance M --write CONFIG`: it measures "
+                   "the line's latency")  # fmt: skip
+    else:
+        report.add(name, PASS, f"encoder.latency_s {1e3 * e.latency_s:.1f} ms ({mode})")
+
+
 def check_encoder(report: Report, cfg: Config, encoder: Watch | None, seconds: float, failed: bool) -> None:
     e = cfg.encoder
     names = ("encoder codes valid", "encoder turns")
     if failed or encoder is None:
         why = "the encoder did not open" if failed else (
             "encoder.driver: none" if e.driver == "none" else "the recording has no encoder.csv")  # fmt: skip
-        for name in names:
+        for name in (*names, "encoder stamps"):
             report.add(name, SKIP, f"skipped: {why}")
         return
+    try:
+        _check_encoder_readings(report, cfg, encoder, seconds, names)
+    finally:
+        check_encoder_stamps(report, cfg, encoder.device)
+
+
+def _check_encoder_readings(report: Report, cfg: Config, encoder: Watch, seconds: float,
+                            names: tuple[str, str]) -> None:  # fmt: skip
+    e = cfg.encoder
     live = e.driver in ("gpio", "serial")
     if live:
         report.ask(f"turn the wheel by hand now, for {seconds:g} s")
