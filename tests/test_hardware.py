@@ -384,6 +384,38 @@ def test_the_daemon_judges_the_frame_rate_against_the_rate_asked_of_the_camera(s
         assert h.state == "degraded" and "under half of the 58.9 asked of the camera" in h.reason
 
 
+def test_the_daemon_warns_of_pwm_stripes_and_of_a_readout_left_for_another_sensor_mode(stock_picamera2, caplog):
+    from gpiozero.pins.mock import MockFactory, MockPWMPin
+
+    from robotd.config import parse
+    from robotd.daemon.drivers import build_drivers
+    from robotd.hardware.illuminator import pwm_banding
+
+    # A whole number of the LED's PWM periods gives every row of the rolling shutter the same on-time; half a
+    # period more or less does not (at duty 0.5: 67 % between rows for 1.5 periods, 40 % for 2.5).
+    assert pwm_banding(0.002, 1000.0) == 0.0 and pwm_banding(0.001, 1000.0) == 0.0
+    assert pwm_banding(0.0015, 1000.0) == pytest.approx(2 / 3, abs=0.01)
+    assert pwm_banding(0.0025, 1000.0) == pytest.approx(0.4, abs=0.01)
+    assert pwm_banding(0.0015, 20000.0) < 0.05  # 30 periods: a fast PWM hardly bands
+
+    def warnings(**camera) -> list[str]:
+        caplog.clear()
+        cfg = parse({"camera": camera, "encoder": {"driver": "none"}, "illuminator": {"mock": True}})
+        with (
+            caplog.at_level(logging.WARNING, logger="robotd"),
+            build_drivers(cfg, pin_factory=MockFactory(pin_class=MockPWMPin)),
+        ):
+            pass
+        return [r.getMessage() for r in caplog.records if r.name == "robotd.daemon.drivers"]
+
+    assert warnings() == []  # the shipped settings: 2000 µs at 1 kHz, 640×480 with its own readout
+    (stripes,) = warnings(exposure_us=1500)
+    assert "1.50 periods" in stripes and "67 %" in stripes
+    (readout,) = warnings(sensor_size=[1296, 972])
+    assert "readout_s is the OV5647 640x480 mode's" in readout
+    assert warnings(sensor_size=[1296, 972], calibration={"readout_s": 0.02}) == []  # set for the mode: no warning
+
+
 def test_picamera2_missing_is_a_clear_error(monkeypatch):
     monkeypatch.setitem(sys.modules, "picamera2", None)
     from robotd.hardware.camera import CameraError

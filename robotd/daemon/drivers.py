@@ -24,7 +24,7 @@ from robotd.errors import ConfigError, DeviceUnavailable
 from robotd.estimator.camera_model import CameraModel, Intrinsics, Mount
 from robotd.hardware.camera import Camera, Picamera2Camera, ReplayCamera
 from robotd.hardware.encoder import Encoder, GpioAce128, ReplayEncoder, SerialAce128
-from robotd.hardware.illuminator import Illuminator, PwmIlluminator
+from robotd.hardware.illuminator import PWM_BANDING_WARN, Illuminator, PwmIlluminator, pwm_banding
 from robotd.hardware.imu import Imu
 from robotd.recording import ImuInfo, Recording
 
@@ -233,6 +233,12 @@ def build_drivers(cfg: Config, *, replay: Path | Recording | None = None, pin_fa
         else:
             if not Picamera2Camera.installed():
                 raise DeviceUnavailable(f"camera.driver: {Picamera2Camera.NOT_INSTALLED}")
+            banding = pwm_banding(c.exposure_us * 1e-6, i.frequency_hz)
+            if banding > PWM_BANDING_WARN:
+                log.warning("camera: camera.exposure_us %d is %.2f periods of the LED's %g Hz PWM: rows will differ "
+                            "by up to %.0f %% in brightness (moving stripes); make it a whole number of periods or "
+                            "raise illuminator.frequency_hz", c.exposure_us, c.exposure_us * 1e-6 * i.frequency_hz,
+                            i.frequency_hz, 100 * banding)  # fmt: skip
             if (c.sensor_size is not None and tuple(c.sensor_size) != (640, 480)
                     and "readout_s" not in c.calibration.model_fields_set):  # fmt: skip
                 log.warning("camera: camera.calibration.readout_s is the OV5647 640x480 mode's (%.4f s), not "

@@ -8,7 +8,31 @@ it on only until the next start — and whenever it is closed.
 
 from __future__ import annotations
 
+import math
 from typing import Protocol, runtime_checkable
+
+# A banding worth a warning: rows brighter and darker than each other by this share, peak to peak.
+PWM_BANDING_WARN = 0.05
+
+
+def pwm_banding(exposure_s: float, frequency_hz: float, duty: float = 0.5) -> float:
+    """How much brighter the brightest row is than the darkest, relative to their mean, when an exposure of
+    exposure_s integrates LEDs switched at frequency_hz with this duty: each row of a rolling shutter starts its
+    exposure at another phase of the PWM, and an exposure that is not a whole number of periods catches more or
+    less on-time by that phase (1500 µs of 1 kHz at duty 0.5: 67 %; 2000 µs: none). Moving stripes a PWM period of
+    rows apart, which the flow can take for texture."""
+    period = 1.0 / frequency_hz
+    whole, rest = divmod(exposure_s, period)
+    on = duty * period
+
+    def caught(phase: float) -> float:  # on-time in [phase, phase + rest) of one period's on-interval [0, on)
+        a, b = phase, phase + rest
+        return max(0.0, min(b, on) - a) + max(0.0, min(b, period + on) - max(a, period))
+
+    phases = [period * k / 256 for k in range(256)]
+    times = [whole * on + caught(ph) for ph in phases]
+    mean = sum(times) / len(times)
+    return (max(times) - min(times)) / mean if mean > 0 else math.inf
 
 
 @runtime_checkable
