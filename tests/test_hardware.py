@@ -10,10 +10,12 @@ import sys
 import threading
 import time
 import types
+from pathlib import Path
 from typing import ClassVar
 
 import numpy as np
 import pytest
+import yaml
 from gpiozero.pins.mock import MockFactory, MockPWMPin
 
 from robotd.estimator.wheel import WheelOdometer
@@ -414,6 +416,12 @@ def test_the_daemon_warns_of_pwm_stripes_and_of_a_readout_left_for_another_senso
     (readout,) = warnings(sensor_size=[1296, 972])
     assert "readout_s is the OV5647 640x480 mode's" in readout
     assert warnings(sensor_size=[1296, 972], calibration={"readout_s": 0.02}) == []  # set for the mode: no warning
+
+    # The shipped config.yaml writes the 640x480 readout out: a user who edits only sensor_size is warned too.
+    shipped = yaml.safe_load((Path(__file__).parents[1] / "config.yaml").read_text())
+    shipped_camera = {**shipped["camera"], "driver": "picamera2", "sensor_size": [1296, 972]}
+    (readout,) = warnings(**shipped_camera)
+    assert "sensor_size 1296x972's" in readout
 
 
 def test_picamera2_missing_is_a_clear_error(monkeypatch):

@@ -19,7 +19,7 @@ from pathlib import Path
 from typing import Any, TypeVar
 
 from robotd import recording
-from robotd.config import Config
+from robotd.config import OV5647_640X480_READOUT_S, Config
 from robotd.errors import ConfigError, DeviceUnavailable
 from robotd.estimator.camera_model import CameraModel, Intrinsics, Mount
 from robotd.hardware.camera import Camera, Picamera2Camera, ReplayCamera
@@ -239,8 +239,10 @@ def build_drivers(cfg: Config, *, replay: Path | Recording | None = None, pin_fa
                             "by up to %.0f %% in brightness (moving stripes); make it a whole number of periods or "
                             "raise illuminator.frequency_hz", c.exposure_us, c.exposure_us * 1e-6 * i.frequency_hz,
                             i.frequency_hz, 100 * banding)  # fmt: skip
+            # Judged by the value, not by whether the key was written: the shipped config.yaml writes the
+            # 640x480 mode's readout, so a user who changes only sensor_size keeps it.
             if (c.sensor_size is not None and tuple(c.sensor_size) != (640, 480)
-                    and "readout_s" not in c.calibration.model_fields_set):  # fmt: skip
+                    and math.isclose(c.calibration.readout_s, OV5647_640X480_READOUT_S, abs_tol=1e-5)):  # fmt: skip
                 log.warning("camera: camera.calibration.readout_s is the OV5647 640x480 mode's (%.4f s), not "
                             "sensor_size %dx%d's: set it (rows x line length / pixel rate)",
                             c.calibration.readout_s, *c.sensor_size)  # fmt: skip
