@@ -18,7 +18,15 @@ from robotd import recording
 from robotd.config import load
 from robotd.errors import EXIT_DATAERR, EXIT_USAGE
 from robotd.estimator.fusion import Fusion
-from robotd.offline.calibrate import CalibrationRejected, FlowTrack, _encoder_latency, calibrate, write_results
+from robotd.offline.calibrate import (
+    LATENCY_SEARCH_S,
+    CalibrationRejected,
+    FlowTrack,
+    _best_lag,
+    _encoder_latency,
+    calibrate,
+    write_results,
+)
 from robotd.sim.floor import Band
 from robotd.sim.imu import ImuSpec
 from robotd.sim.simulate import SimSpec, simulate
@@ -171,6 +179,25 @@ def test_the_encoder_s_latency_from_a_slow_microcontroller_and_from_none(calibra
     for name, edit in (("stuck", counted(0)), ("three", counted(3))):
         odd = recording.load(_rewritten_encoder(calibrated_wheel_drive, tmp_path / name, edit), with_truth=False)
         assert _encoder_latency(odd, moving) == (0.0, math.inf)
+
+
+def test_the_lag_search_tells_a_lag_beyond_it_from_a_drive_that_tells_none():
+    rng = np.random.default_rng(5)
+    noise = 0.01 * rng.standard_normal(200)
+    ramp = np.linspace(-1.0, 1.0, 200)  # the regressor: what a lag changes in each window
+    noise -= ramp * (noise @ ramp) / (ramp @ ramp)  # none of it along the regressor: the least cost at the true lag
+
+    def misfit(true_lag):
+        return lambda lag: (lag - true_lag) * ramp + noise
+
+    lag, se = _best_lag(misfit(0.012), 2)
+    assert lag == pytest.approx(0.012, abs=5e-4) and 0 < se < 0.005
+    for beyond in (0.08, -0.08):  # further off than the search: at its edge, no standard error
+        lag, se = _best_lag(misfit(beyond), 2)
+        assert lag == pytest.approx(math.copysign(LATENCY_SEARCH_S, beyond)) and math.isnan(se)
+    # A cost that does not depend on the lag (a steady drive), or hardly, tells no lag: not one beyond the search.
+    assert _best_lag(lambda lag: noise, 2) == (0.0, math.inf)
+    assert _best_lag(lambda lag: noise * (1.0 + 0.1 * lag), 2) == (0.0, math.inf)  # least at an edge, by 1 %
 
 
 def test_a_drive_that_mostly_saw_no_floor_fails_its_check_and_is_not_written(blank_drive, tmp_path):

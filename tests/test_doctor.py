@@ -519,3 +519,9 @@ def test_the_encoder_s_stamps_are_checked_against_its_configured_latency():
         report = Report(io.StringIO())
         doctor_devices.check_encoder_stamps(report, parse({"encoder": {"driver": driver}}), None)
         assert report.checks[0].mark == mark
+    # A port that never opened is not said to lack low-latency mode: nothing is known of it.
+    report = Report(io.StringIO())
+    never = SerialAce128("/dev/robotd-test-no-such-port")
+    doctor_devices.check_encoder_stamps(report, parse({"encoder": {"driver": "serial", "port": never.port}}), never)
+    (check,) = report.checks
+    assert check.mark == WARN and "the port did not open" in check.detail and "low-latency" not in check.detail

@@ -168,6 +168,22 @@ def test_serial_encoder_asks_for_low_latency_where_the_driver_has_it(monkeypatch
         enc.close()
         os.close(master)
         os.close(slave)
+    # On macOS and the BSDs pyserial's own method raises NotImplementedError: read all the same, not a dead thread.
+    monkeypatch.setattr(
+        serialposix.Serial, "set_low_latency_mode", serialposix.PlatformSpecificBase.set_low_latency_mode
+    )
+    master, slave = os.openpty()
+    enc = SerialAce128(os.ttyname(slave))
+    samples = Samples()
+    enc.start(samples)
+    try:
+        assert enc.connected.wait(5) and enc.low_latency is False
+        os.write(master, format_line(0, 23))
+        assert samples.wait_for(lambda s: s and s[-1].position == 23)
+    finally:
+        enc.close()
+        os.close(master)
+        os.close(slave)
 
 
 def test_serial_encoder_reads_pyserial_loop_url():
@@ -391,7 +407,7 @@ def test_the_daemon_warns_of_pwm_stripes_and_of_a_readout_left_for_another_senso
 
     from robotd.config import parse
     from robotd.daemon.drivers import build_drivers
-    from robotd.hardware.illuminator import pwm_banding
+    from robotd.hardware.illuminator import MIN_DUTY, pwm_banding, worst_pwm_banding
 
     # A whole number of the LED's PWM periods gives every row of the rolling shutter the same on-time; half a
     # period more or less does not (at duty 0.5: 67 % between rows for 1.5 periods, 40 % for 2.5).
@@ -413,9 +429,18 @@ def test_the_daemon_warns_of_pwm_stripes_and_of_a_readout_left_for_another_senso
     assert warnings() == []  # the shipped settings: 2000 µs at 1 kHz, 640×480 with its own readout
     (stripes,) = warnings(exposure_us=1500)
     assert "1.50 periods" in stripes and "67 %" in stripes
+    # A twentieth of a period off whole bands 5 % at duty 0.5, but 49 % at the loop's floor (a bright floor).
+    assert pwm_banding(0.00205, 1000.0) < 0.05
+    assert worst_pwm_banding(0.00205, 1000.0, 0.8) == (pytest.approx(0.49, abs=0.01), MIN_DUTY)
+    (stripes,) = warnings(exposure_us=2050)
+    assert "2.05 periods" in stripes and "49 %" in stripes and f"duty {MIN_DUTY:g}" in stripes
     (readout,) = warnings(sensor_size=[1296, 972])
     assert "readout_s is the OV5647 640x480 mode's" in readout
     assert warnings(sensor_size=[1296, 972], calibration={"readout_s": 0.02}) == []  # set for the mode: no warning
+    # With no sensor_size libcamera picks the mode: another one for an output beyond 640x480.
+    assert warnings(sensor_size=None) == []
+    (readout,) = warnings(sensor_size=None, width=1296, height=972)
+    assert "sensor_size the one libcamera picks" in readout
 
     # The shipped config.yaml writes the 640x480 readout out: a user who edits only sensor_size is warned too.
     shipped = yaml.safe_load((Path(__file__).parents[1] / "config.yaml").read_text())

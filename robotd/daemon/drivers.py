@@ -24,7 +24,7 @@ from robotd.errors import ConfigError, DeviceUnavailable
 from robotd.estimator.camera_model import CameraModel, Intrinsics, Mount
 from robotd.hardware.camera import Camera, Picamera2Camera, ReplayCamera
 from robotd.hardware.encoder import Encoder, GpioAce128, ReplayEncoder, SerialAce128
-from robotd.hardware.illuminator import PWM_BANDING_WARN, Illuminator, PwmIlluminator, pwm_banding
+from robotd.hardware.illuminator import PWM_BANDING_WARN, Illuminator, PwmIlluminator, worst_pwm_banding
 from robotd.hardware.imu import Imu
 from robotd.recording import ImuInfo, Recording
 
@@ -233,19 +233,25 @@ def build_drivers(cfg: Config, *, replay: Path | Recording | None = None, pin_fa
         else:
             if not Picamera2Camera.installed():
                 raise DeviceUnavailable(f"camera.driver: {Picamera2Camera.NOT_INSTALLED}")
-            banding = pwm_banding(c.exposure_us * 1e-6, i.frequency_hz)
+            banding, duty = worst_pwm_banding(c.exposure_us * 1e-6, i.frequency_hz, i.max_duty)
             if banding > PWM_BANDING_WARN:
                 log.warning("camera: camera.exposure_us %d is %.2f periods of the LED's %g Hz PWM: rows will differ "
-                            "by up to %.0f %% in brightness (moving stripes); make it a whole number of periods or "
-                            "raise illuminator.frequency_hz", c.exposure_us, c.exposure_us * 1e-6 * i.frequency_hz,
-                            i.frequency_hz, 100 * banding)  # fmt: skip
+                            "by up to %.0f %% of their mean brightness at duty %g (moving stripes); make it a whole "
+                            "number of periods or raise illuminator.frequency_hz", c.exposure_us,
+                            c.exposure_us * 1e-6 * i.frequency_hz, i.frequency_hz, 100 * banding, duty)  # fmt: skip
             # Judged by the value, not by whether the key was written: the shipped config.yaml writes the
             # 640x480 mode's readout, so a user who changes only sensor_size keeps it.
-            if (c.sensor_size is not None and tuple(c.sensor_size) != (640, 480)
-                    and math.isclose(c.calibration.readout_s, OV5647_640X480_READOUT_S, abs_tol=1e-5)):  # fmt: skip
+            # With sensor_size null libcamera picks the mode for the output: 640x480 for an output inside it, a
+            # larger one (with another readout) for an output beyond it.
+            other_mode = (c.sensor_size is not None and tuple(c.sensor_size) != (640, 480)) or (
+                c.sensor_size is None and (c.width > 640 or c.height > 480)
+            )
+            if other_mode and math.isclose(c.calibration.readout_s, OV5647_640X480_READOUT_S, abs_tol=1e-5):
+                size = c.sensor_size
+                mode = f"{size[0]}x{size[1]}'s" if size else "the one libcamera picks (name it)"
                 log.warning("camera: camera.calibration.readout_s is the OV5647 640x480 mode's (%.4f s), not "
-                            "sensor_size %dx%d's: set it (rows x line length / pixel rate)",
-                            c.calibration.readout_s, *c.sensor_size)  # fmt: skip
+                            "sensor_size %s: set it (rows x line length / pixel rate)",
+                            c.calibration.readout_s, mode)  # fmt: skip
             camera = Picamera2Camera(c.width, c.height, c.fps, exposure_us=c.exposure_us,
                                      analogue_gain=c.analogue_gain, sensor_size=c.sensor_size,
                                      readout_s=c.calibration.readout_s)  # fmt: skip

@@ -231,13 +231,14 @@ def _low_latency(port) -> bool:
     """Asks the port's driver for low latency (Linux's ASYNC_LOW_LATENCY, which pyserial sets): an FTDI adapter
     then hands on what it has after 1 ms instead of its default 16. Lines are stamped when they arrive, so every
     millisecond the adapter holds them is latency in the wheel's stamps (docs/calibration.md, "The encoder's
-    latency"). True if the driver took it; a pty, loop:// or a non-Linux port cannot, and that is fine."""
+    latency"). True if the driver took it; a pty, loop:// or a non-Linux port cannot, and that is fine (pyserial
+    raises ValueError for a Linux driver without it, NotImplementedError on macOS and the BSDs)."""
     set_mode = getattr(port, "set_low_latency_mode", None)
     if set_mode is None:
         return False
     try:
         set_mode(True)
-    except (ValueError, OSError) as e:
+    except (ValueError, OSError, NotImplementedError) as e:
         log.debug("encoder: %s has no low-latency mode (%s)", port.port, e)
         return False
     return True
@@ -260,7 +261,7 @@ class SerialAce128(EncoderThread):
         self.port, self.baudrate = port, baudrate
         self._reopen_max_s = reopen_max_s
         self._serial = None
-        self.low_latency = False  # whether the port's driver took ASYNC_LOW_LATENCY (_low_latency)
+        self.low_latency: bool | None = None  # whether the port's driver took ASYNC_LOW_LATENCY; None: never opened
         self._why_closed = "not opened yet"
         self.connected = threading.Event()
         self.imu = imu
@@ -277,7 +278,11 @@ class SerialAce128(EncoderThread):
         import serial
 
         port = serial.serial_for_url(self.port, baudrate=self.baudrate, timeout=0.1)
-        self.low_latency = _low_latency(port)
+        try:
+            self.low_latency = _low_latency(port)
+        except BaseException:
+            port.close()  # not left open behind a retry that opens it again
+            raise
         return port
 
     def _run(self) -> None:

@@ -13,6 +13,7 @@ from typing import Protocol, runtime_checkable
 
 # A banding worth a warning: rows brighter and darker than each other by this share, peak to peak.
 PWM_BANDING_WARN = 0.05
+MIN_DUTY = 0.02  # the loop's floor: a bright floor drives it down here
 
 
 def pwm_banding(exposure_s: float, frequency_hz: float, duty: float = 0.5) -> float:
@@ -33,6 +34,14 @@ def pwm_banding(exposure_s: float, frequency_hz: float, duty: float = 0.5) -> fl
     times = [whole * on + caught(ph) for ph in phases]
     mean = sum(times) / len(times)
     return (max(times) - min(times)) / mean if mean > 0 else math.inf
+
+
+def worst_pwm_banding(exposure_s: float, frequency_hz: float, max_duty: float) -> tuple[float, float]:
+    """(pwm_banding, duty) at the duty in the loop's range [MIN_DUTY, max_duty] where it is worst. The dimmer the
+    LED, the larger the share of its on-time a row's partial period catches or misses: an exposure a twentieth of
+    a period off whole bands 5 % at duty 0.5 and 40 % at 0.05, so the duty a bright floor asks matters."""
+    duties = sorted({MIN_DUTY, 0.05, 0.1, 0.2, 0.3, 0.5, *(d for d in (0.7, max_duty) if d <= max_duty)})
+    return max((pwm_banding(exposure_s, frequency_hz, d), d) for d in duties if d <= max_duty)
 
 
 @runtime_checkable
@@ -102,7 +111,7 @@ class PwmIlluminator:
             # Proportional to how far the level is from the middle of the band; brightness is about linear
             # in duty, so scaling the step by the duty keeps the loop's speed the same at any level.
             duty = self._led.value * (1.0 + self.gain * (target - grey_level)) if self._led.value > 0 else 0.05
-            self._led.value = min(self.max_duty, max(0.02, duty))
+            self._led.value = min(self.max_duty, max(MIN_DUTY, duty))
         return float(self._led.value)
 
     def close(self) -> None:

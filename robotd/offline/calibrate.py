@@ -453,14 +453,22 @@ def _latency(t: np.ndarray, ti: np.ndarray, integral: np.ndarray, bias: float, s
 def _best_lag(misfit: Callable[[float], np.ndarray], k: int) -> tuple[float, float]:
     """The lag (s) that minimises |misfit(lag)|² (least squares on a grid of ±LATENCY_SEARCH_S, refined by a
     parabola through the best three) and its standard error; (0, inf) where there are too few windows or the cost
-    is flat, (±LATENCY_SEARCH_S, nan) where the least cost is at the grid's edge (the lag is further off than the
-    search). k: how many of misfit's windows overlap each (they are counted k times over)."""
+    is flat (or falls towards an edge by no more than its noise), (±LATENCY_SEARCH_S, nan) where the least cost is
+    clearly at the grid's edge (the lag is further off than the search). k: how many of misfit's windows overlap
+    each (they are counted k times over)."""
     grid = np.arange(-LATENCY_SEARCH_S, LATENCY_SEARCH_S + 0.5 * LATENCY_STEP_S, LATENCY_STEP_S)
     cost = np.array([float(d @ d) for d in map(misfit, grid)])
     j = int(np.argmin(cost))
     if len(misfit(0.0)) < 3:
         return 0.0, math.inf
-    if not 0 < j < len(grid) - 1:  # no minimum inside the search: the lag is beyond it, that way
+    if not 0 < j < len(grid) - 1:
+        # No minimum inside the search: the lag is beyond it, that way, if the edge's cost is clearly below the cost
+        # of no lag (by more than 2 σ of the residual's variance, counted k-fold); else the drive does not tell the
+        # lag (a flat cost: steady speed throughout, or nothing moved), which is no reason to fail a calibration.
+        d = misfit(float(grid[j]))
+        noise = float(d @ d) / max(len(d) - 1, 1)
+        if cost[len(grid) // 2] - cost[j] <= 4.0 * k * noise:
+            return 0.0, math.inf
         return float(grid[j]), math.nan
     curve = cost[j - 1] - 2.0 * cost[j] + cost[j + 1]
     if curve <= 0.0:

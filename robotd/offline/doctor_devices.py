@@ -110,7 +110,8 @@ def check_encoder_stamps(report: Report, cfg: Config, device: Any) -> None:
         why = "read and stamped by robotd itself" if e.driver == "gpio" else f"encoder.driver: {e.driver}"
         report.add(name, SKIP if e.driver != "gpio" else PASS, why if e.driver == "gpio" else f"skipped: {why}")
         return
-    mode = ("low-latency mode on" if getattr(device, "low_latency", False)
+    low_latency = getattr(device, "low_latency", False)
+    mode = ("the port did not open" if low_latency is None else "low-latency mode on" if low_latency
             else "the port has no low-latency mode (a USB adapter may hold lines up to 16 ms)")  # fmt: skip
     if e.latency_s == 0.0:
         report.add(name, WARN, f"encoder.latency_s is 0 ({mode})",
@@ -209,7 +210,7 @@ def check_live_devices(report: Report, cfg: Config, seconds: float) -> None:
         if encoder is not None or encoder_failed or cfg.encoder.driver == "none":
             check_encoder(report, cfg, watch, seconds, encoder_failed)
         else:
-            for name in ("encoder codes valid", "encoder turns"):
+            for name in ("encoder codes valid", "encoder turns", "encoder stamps"):
                 report.add(name, SKIP, f"skipped: encoder.driver: {cfg.encoder.driver} waits for the camera")
     finally:
         for what, device in (("encoder", encoder), ("IMU", imu)):
