@@ -634,3 +634,45 @@ def test_biased_roll_and_pitch_gyros_shift_no_view():
         assert max(abs(a) for a in tilt) < 2e-4  # rad
     shift = max(math.hypot(a.x_m - b.x_m, a.y_m - b.y_m) for a, b in zip(runs[True], runs[False], strict=True))
     assert shift < 5e-5  # m
+
+
+def test_an_uncalibrated_gyro_s_bias_is_learnt_standing_where_the_flow_sees_no_turn():
+    # An MEMS gyro's zero-rate output is specified to ±20 °/s before calibration (MPU-6050); the filter's prior is
+    # 0.57 °/s. Standing for a second at the start, a 3 °/s bias is 5.2σ of it over a 0.25 s segment: it was taken
+    # for a knock and never learnt, and the drive's heading ran off. A reading steady over the segment, with the
+    # flow seeing the floor and no turn, is the bias whatever its size.
+    truth, distance, yaw_rate = arc(kappa=lambda s: 1.5 * math.sin(2 * s), start_s=1.0)
+    bias = math.radians(3.0)
+    odo, _ = drive(ScriptedFlow(truth), distance, 1.0, yaw_rate=yaw_rate, bias=bias)
+    assert odo._fusion.gyro.bias == pytest.approx(bias, rel=1e-3)
+    # Without the floor seen over the standstill, only the prior's 5σ decides: 3 °/s is held off.
+    blind = ScriptedFlow(truth, fit=lambda i: (i > FPS, 0.9))
+    odo, _ = drive(blind, distance, 1.0, yaw_rate=yaw_rate, bias=bias)
+    assert abs(odo._fusion.gyro.bias) < math.radians(0.1)
+
+
+def test_a_knock_while_standing_is_not_a_bias():
+    from robotd.estimator.fusion import _Standstill
+
+    noise = FusionParams().gyro_noise_rps_rthz
+    steady, knocked = _Standstill(), _Standstill()
+    for i in range(30):
+        rate = math.radians(3.0)
+        steady.add(rate / FPS, 1 / FPS, 0.0)
+        knocked.add((rate + (0.2 if i == 5 else 0.0)) / FPS, 1 / FPS, 0.0)  # one frame's jolt of 0.2 rad/s
+    assert steady.steady(noise) and steady.flow_still()
+    assert not knocked.steady(noise)
+    turned = _Standstill()
+    for _ in range(30):
+        turned.add(math.radians(3.0) / FPS, 1 / FPS, math.radians(3.0) / FPS)  # the flow saw the chassis turn
+    assert not turned.flow_still()
+
+
+def test_the_gyro_s_first_frame_spans_the_frame_s_interval():
+    # The IMU's first sample 5 ms after the first frame: the next frame's turn was integrated from that sample, not
+    # from the frame before, and read 40 % short; the first standstill segment's bias 1.6 % low (0.05 °/s of
+    # 3 °/s, 3 mrad over a 4 s drive). Held back to the frame before, as the latest is held on to the frame.
+    truth, distance, yaw_rate = arc(start_s=1.0)
+    bias = math.radians(0.3)
+    odo, _ = drive(ScriptedFlow(truth), distance, 0.3, yaw_rate=yaw_rate, bias=bias, gyro_gap=(0.0, 0.004))
+    assert odo._fusion.gyro.bias == pytest.approx(bias, rel=2e-3)  # (the prior's pull on one segment: 0.09 %)

@@ -166,6 +166,51 @@ class GyroLatency:
         self.seconds = self._start + math.copysign(max(0.0, abs(d) - math.sqrt(max(self._cov[0][0], 0.0))), d)
 
 
+GYRO_BIAS_MAX_RPS = math.radians(25.0)  # beyond an MPU-6050's ±20 °/s zero-rate tolerance: not a bias
+FLOW_STILL_RAD = 0.001  # the flow's turn over a standstill segment (0.25 s) below which the chassis did not turn
+
+
+class _Standstill:
+    """A standstill segment's gyro readings, frame by frame, and what the flow saw over it."""
+
+    __slots__ = ("_flow", "_flow_whole", "_frames", "seconds", "turn")
+
+    def __init__(self) -> None:
+        self.turn = self.seconds = self._flow = 0.0
+        self._frames: list[tuple[float, float]] = []
+        self._flow_whole = True
+
+    def add(self, turn: float, dt: float, flow_turn: float | None) -> None:
+        self.turn += turn
+        self.seconds += dt
+        self._frames.append((turn, dt))
+        if flow_turn is None:
+            self._flow_whole = False
+        else:
+            self._flow += flow_turn
+
+    def steady(self, noise_rps_rthz: float) -> bool:
+        """Whether the gyro read one rate over the segment: its two halves' mean rates agree within 5σ of the
+        gyro's white noise (doubled: the frames' turns share samples at their ends). A bias does; a knock or a
+        lift, which comes and goes, does not."""
+        first = [0.0, 0.0]
+        for turn, dt in self._frames:
+            if first[1] >= 0.5 * self.seconds:
+                break
+            first[0] += turn
+            first[1] += dt
+        t1, t2 = first[1], self.seconds - first[1]
+        if t1 <= 0.0 or t2 <= 0.0:
+            return False
+        diff = first[0] / t1 - (self.turn - first[0]) / t2
+        sigma = 2.0 * noise_rps_rthz * math.sqrt(1.0 / t1 + 1.0 / t2)
+        return abs(diff) <= 5.0 * sigma
+
+    def flow_still(self) -> bool:
+        """Whether the flow saw the floor on every frame of the segment and no turn over it."""
+        return self._flow_whole and abs(self._flow) < FLOW_STILL_RAD
+
+
 class GyroCalibration:
     """The gyro's yaw-rate bias b (rad/s) and scale error g, learnt against the flow's heading, and the heading the
     two give together at each keyframe renewal.
@@ -200,7 +245,7 @@ class GyroCalibration:
         self._turn = 0.0  # the gyro's turn since the keyframe, over _span seconds of driving
         self._span = 0.0
         self._whole = True  # every frame since the keyframe had a gyro reading
-        self._still = [0.0, 0.0]  # gyro turn, seconds of a standstill segment
+        self._still = _Standstill()
         self.tilt_rate = 0.0
         self._rate: float | None = None  # the measured yaw rate at the last frame (None: unknown, or after a gap)
         self._fix = 0.0  # the latency's correction of the turn since the keyframe…
@@ -244,11 +289,12 @@ class GyroCalibration:
 
     # -- per frame -------------------------------------------------------------------------------------------------
     def frame(self, gyro_turn: float, dt: float, still: bool, tilt_rate: float = 0.0, rate: float | None = None,
-              tilt_step: tuple[float, float] = (0.0, 0.0)) -> None:  # fmt: skip
+              tilt_step: tuple[float, float] = (0.0, 0.0), flow_turn: float | None = None) -> None:  # fmt: skip
         """One frame's gyro turn over dt: summed towards the next renewal, or, the wheel standing, its bias.
         tilt_rate: how fast the chassis rolls and pitches lately (rad/s rms), which sizes the chain's view offset;
         rate: the measured yaw rate at the frame (rad/s), whose change the stamps' latency shortens the turn by;
-        tilt_step: the chassis' roll and pitch change since the last frame (rad), which GyroLatency allows for."""
+        tilt_step: the chassis' roll and pitch change since the last frame (rad), which GyroLatency allows for;
+        flow_turn: the flow's turn over the frame (None: no fit), which tells a standstill from a creep."""
         self.tilt_rate = tilt_rate
         dw = 0.0 if rate is None or self._rate is None else rate - self._rate
         self._rate = rate
@@ -265,19 +311,18 @@ class GyroCalibration:
             self._tilt[0] += tilt_step[0]
             self._tilt[1] += tilt_step[1]
             self._span += dt
-            self._still = [0.0, 0.0]
+            self._still = _Standstill()
             return
         st = self._still
-        st[0] += gyro_turn
-        st[1] += dt
-        if st[1] >= self.p.gyro_segment_s:
-            self._standstill(st[0], st[1])
-            self._still = [0.0, 0.0]
+        st.add(gyro_turn, dt, flow_turn)
+        if st.seconds >= self.p.gyro_segment_s:
+            self._standstill(st)
+            self._still = _Standstill()
 
     def interrupted(self) -> None:
         """A frame without a gyro reading: the turn since the keyframe is not the gyro's to tell."""
         self._whole = False
-        self._still = [0.0, 0.0]
+        self._still = _Standstill()
         self._rate = None
 
     def restart(self, heading: float, heading_var: float) -> None:
@@ -366,16 +411,25 @@ class GyroCalibration:
         """The keyframe's heading: the filter's, or, while the gyro is not trusted, the chain's own."""
         return float(self.x[0]) if self.consistent else self.chain
 
-    def _standstill(self, gyro_turn: float, duration_s: float) -> None:
-        """The wheel stood for duration_s: the heading held, the gyro's whole reading is its bias."""
+    def _standstill(self, st: _Standstill) -> None:
+        """The wheel stood for a segment: the heading held, the gyro's whole reading is its bias."""
         p = self.p
         P = self.P
+        gyro_turn, duration_s = st.turn, st.seconds
         P[1, 1] += p.gyro_bias_walk_rps_rts**2 * duration_s
         innov = gyro_turn - float(self.x[1]) * duration_s
+        S = P[1, 1] * duration_s * duration_s + p.gyro_noise_rps_rthz**2 * duration_s
+        if innov * innov > 25.0 * S:
+            # 5σ off what the bias is thought to be: a knock, the robot lifted or pushed, not the gyro's error —
+            # unless the reading was steady over the segment and the flow, seeing the floor throughout, saw no
+            # turn. Then it is a bias the prior did not allow for (an uncalibrated MEMS gyro's is specified to
+            # ±20 °/s, the prior is 0.57 °/s), and the bias's variance is widened to take it.
+            rate = innov / duration_s
+            if not (st.steady(p.gyro_noise_rps_rthz) and st.flow_still() and abs(rate) < GYRO_BIAS_MAX_RPS):
+                return
+            P[1, 1] = max(P[1, 1], rate * rate)
+            S = P[1, 1] * duration_s * duration_s + p.gyro_noise_rps_rthz**2 * duration_s
         ph = P[:, 1] * duration_s
-        S = ph[1] * duration_s + p.gyro_noise_rps_rthz**2 * duration_s
-        if innov * innov > 25.0 * S:  # 5σ: a knock, the robot lifted or pushed: not the gyro's error
-            return
         k = ph / S
         k[0] = 0.0  # the heading stays where the chain has it (its correlation with b is tiny after a standstill)
         self.x += k * innov
@@ -713,12 +767,14 @@ class Fusion:
         return self.gyro is not None and self.gyro.consistent
 
     def gyro_frame(self, gyro_turn: float, dt: float, still: bool, tilt_rate: float = 0.0,
-                   rate: float | None = None, tilt_step: tuple[float, float] = (0.0, 0.0)) -> None:  # fmt: skip
+                   rate: float | None = None, tilt_step: tuple[float, float] = (0.0, 0.0),
+                   flow_turn: float | None = None) -> None:  # fmt: skip
         """This frame's gyro turn over dt, before the frame's fit is chained; still: the wheel stands; tilt_rate:
         the chassis' recent roll and pitch rate, rms (rad/s); rate: the measured yaw rate at the frame (rad/s);
-        tilt_step: the roll and pitch change since the last frame (rad)."""
+        tilt_step: the roll and pitch change since the last frame (rad); flow_turn: the flow's turn over the
+        frame (None: no fit)."""
         if self.gyro is not None:
-            self.gyro.frame(gyro_turn, dt, still, tilt_rate, rate, tilt_step)
+            self.gyro.frame(gyro_turn, dt, still, tilt_rate, rate, tilt_step, flow_turn)
 
     def gyro_interrupted(self) -> None:
         """No gyro this frame: the turn since the keyframe is the fit's alone; the standstill starts again."""

@@ -228,7 +228,8 @@ class Odometry:
             turned = (self._roll_turned, self._pitch_turned)
             step = (turned[0] - self._tilt_turned_prev[0], turned[1] - self._tilt_turned_prev[1])
             self._tilt_turned_prev = turned
-            fu.gyro_frame(gyro_turn, dt, still, math.sqrt(self._tilt_ms), self._gyro_last[1], step)
+            fu.gyro_frame(gyro_turn, dt, still, math.sqrt(self._tilt_ms), self._gyro_last[1], step,
+                          f.delta[2] if f.valid else None)  # fmt: skip
         elif self._yaw_axis is not None:  # an IMU whose readings stopped (without one there is nothing to restart)
             fu.gyro_interrupted()
         trusted = f.rel_cov is not None and fu.trusts(f.valid, f.quality)
@@ -356,6 +357,11 @@ class Odometry:
                 self._track_tilt(g, h)
             elif last is not None:
                 self._gyro_carry = 0.0  # a gap: what was held past the last frame is not integrated over either
+            elif self._t_ns is not None and smp.t_ns > self._t_ns:
+                # The IMU's first sample, after the last frame: its rate held back to that frame, as the latest is
+                # held on to this one, so that the frame's turn spans the frame's interval (without it the first
+                # frame read short by up to a sample period: 2 % of the first standstill's bias).
+                turn += wz * (smp.t_ns - self._t_ns) * 1e-9
             last = (smp.t_ns, wz)
         self._gyro_last = last
         if last is None or t_ns - last[0] > GYRO_GAP_NS:

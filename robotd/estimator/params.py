@@ -118,9 +118,13 @@ class FusionParams(_Params):
     # The gyro (yaw rate): white noise (the data sheets' rate noise density: MPU-6050 0.005 °/s/√Hz, LSM6DS3
     # 0.007, with margin), what the bias may be before it is learnt and how fast it wanders, and the scale error.
     gyro_noise_rps_rthz: float = Field(1.5e-4, gt=0, description="rad/s/√Hz")
+    # A standstill tells the bias (a reading steady over the segment, the flow seeing no turn) whatever its size: an
+    # uncalibrated MEMS gyro's zero-rate output is specified to ±20 °/s (MPU-6050), far beyond this prior.
     gyro_bias_sigma_rps: float = Field(0.01, gt=0, description="rad/s (0.57 °/s) before any calibration")
     gyro_bias_walk_rps_rts: float = Field(5e-5, ge=0, description="rad/s per √s")
-    gyro_scale_sigma: float = Field(0.01, ge=0)
+    # An uncalibrated MPU-6050's sensitivity is specified to ±3 % (±2 % more over temperature): at 0.01 a gyro 2.5 %
+    # off lost to the flow on 13 of 30 tuning drives, at 0.02 on 4, and a calibrated one's drives are as at 0.01.
+    gyro_scale_sigma: float = Field(0.02, ge=0)
     # The gyro's calibration the filter starts from (measured = gyro_scale · true + gyro_bias_rps). Its one home in
     # the config is the imu section (imu.gyro_bias_rps, imu.gyro_scale), which Config.fusion_params() puts here: not
     # a key of estimator.fusion, and left out of its dumps.
