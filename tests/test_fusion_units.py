@@ -676,3 +676,42 @@ def test_the_gyro_s_first_frame_spans_the_frame_s_interval():
     bias = math.radians(0.3)
     odo, _ = drive(ScriptedFlow(truth), distance, 0.3, yaw_rate=yaw_rate, bias=bias, gyro_gap=(0.0, 0.004))
     assert odo._fusion.gyro.bias == pytest.approx(bias, rel=2e-3)  # (the prior's pull on one segment: 0.09 %)
+
+
+def test_a_creep_the_wheel_does_not_count_is_no_bias_once_a_standstill_has_told_it():
+    # 3 mm/s on a 1 m radius: the wheel reads a standstill (a count in half a second), the chassis turns 3 mrad/s,
+    # under the flow's 1 mrad a segment. Past the 5σ of a bias learnt standing, such a segment was taken as a bias
+    # 3 mrad/s off; only the first standstill may tell a bias beyond the gate. (What the gate lets through as the
+    # bias's variance grows, 2e-4 rad/s per √s, is under a tenth of a °/s.)
+    bias = math.radians(0.3)
+    truth, distance, yaw_rate = arc(v=0.003, kappa=1.0, start_s=4.0)
+    learnt = []
+
+    def each(i, pose, odo):
+        if i >= 5 * FPS:
+            learnt.append(odo._fusion.gyro.bias)
+
+    drive(ScriptedFlow(truth), distance, 10.0, yaw_rate=yaw_rate, bias=bias, each=each)
+    assert max(abs(b - bias) for b in learnt) < 1e-3  # rad/s
+
+
+def test_the_gyro_s_turn_spans_the_frame_after_a_gap_and_not_before_the_first_frame():
+    # After a gap the first frame's turn started at the resumed sample, not at the frame before (2.8 % of a standstill
+    # segment's bias short); and the first frame got every sample queued before it (the daemon's IMU starts before
+    # the camera), a turn over dt = 0 that read 30 ms of samples as 11 % more bias.
+    truth, distance, yaw_rate = arc(start_s=2.0)
+    bias = math.radians(0.3)
+    odo, _ = drive(ScriptedFlow(truth), distance, 1.5, yaw_rate=yaw_rate, bias=bias, gyro_gap=(0.1, 0.255))
+    assert odo._fusion.gyro.bias == pytest.approx(bias, rel=2e-3)
+    odo = Odometry(camera(), imu_rotation=np.eye(3))
+    odo.estimator = ScriptedFlow(lambda t: (0.0, 0.0, 0.0))
+    t0 = 10**9
+    queued = [ImuSample(t0 - k * 5_000_000, (0.0, 0.0, bias), (0.0, 0.0, 9.81)) for k in range(6, -1, -1)]
+    first = odo.step(None, t0, [(t0 - 1000, 0)], queued)
+    assert first.yaw_rad == 0.0
+    for i in range(1, 200):
+        t = t0 + i * DT_NS
+        since = t0 + 5_000_000 * ((i - 1) * DT_NS // 5_000_000 + 1)
+        samples = [ImuSample(k, (0.0, 0.0, bias), (0.0, 0.0, 9.81)) for k in range(since, t + 1, 5_000_000)]
+        odo.step(None, t, [(t, 0)], samples)
+    assert odo._fusion.gyro.bias == pytest.approx(bias, rel=2e-3)

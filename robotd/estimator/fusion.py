@@ -166,17 +166,17 @@ class GyroLatency:
         self.seconds = self._start + math.copysign(max(0.0, abs(d) - math.sqrt(max(self._cov[0][0], 0.0))), d)
 
 
-GYRO_BIAS_MAX_RPS = math.radians(25.0)  # beyond an MPU-6050's ±20 °/s zero-rate tolerance: not a bias
+GYRO_BIAS_MAX_RPS = math.radians(25.0)  # a bias beyond an MPU-6050's ±20 °/s zero-rate tolerance is not one
 FLOW_STILL_RAD = 0.001  # the flow's turn over a standstill segment (0.25 s) below which the chassis did not turn
 
 
 class _Standstill:
     """A standstill segment's gyro readings, frame by frame, and what the flow saw over it."""
 
-    __slots__ = ("_flow", "_flow_whole", "_frames", "seconds", "turn")
+    __slots__ = ("_flow_whole", "_frames", "flow_turn", "seconds", "turn")
 
     def __init__(self) -> None:
-        self.turn = self.seconds = self._flow = 0.0
+        self.turn = self.seconds = self.flow_turn = 0.0
         self._frames: list[tuple[float, float]] = []
         self._flow_whole = True
 
@@ -187,12 +187,12 @@ class _Standstill:
         if flow_turn is None:
             self._flow_whole = False
         else:
-            self._flow += flow_turn
+            self.flow_turn += flow_turn
 
     def steady(self, noise_rps_rthz: float) -> bool:
-        """Whether the gyro read one rate over the segment: its two halves' mean rates agree within 5σ of the
-        gyro's white noise (doubled: the frames' turns share samples at their ends). A bias does; a knock or a
-        lift, which comes and goes, does not."""
+        """Whether the gyro read one rate over the segment: its two halves' mean rates agree within 10σ of the
+        gyro's white noise (5σ, doubled: the frames' turns share samples at their ends). A bias does; a knock or
+        a lift, which comes and goes, does not."""
         first = [0.0, 0.0]
         for turn, dt in self._frames:
             if first[1] >= 0.5 * self.seconds:
@@ -208,7 +208,7 @@ class _Standstill:
 
     def flow_still(self) -> bool:
         """Whether the flow saw the floor on every frame of the segment and no turn over it."""
-        return self._flow_whole and abs(self._flow) < FLOW_STILL_RAD
+        return self._flow_whole and abs(self.flow_turn) < FLOW_STILL_RAD
 
 
 class GyroCalibration:
@@ -261,6 +261,7 @@ class GyroCalibration:
         self.x[1:3] = (p.gyro_bias_rps, p.gyro_scale - 1.0)
         self.P[1:3, :] = self.P[:, 1:3] = 0.0
         self.P[1, 1], self.P[2, 2] = p.gyro_bias_sigma_rps**2, p.gyro_scale_sigma**2
+        self._bias_told = False  # no standstill has told the bias since
         self.latency = GyroLatency(p.gyro_latency_s, p.gyro_latency_sigma_s)
 
     @property
@@ -421,14 +422,20 @@ class GyroCalibration:
         S = P[1, 1] * duration_s * duration_s + p.gyro_noise_rps_rthz**2 * duration_s
         if innov * innov > 25.0 * S:
             # 5σ off what the bias is thought to be: a knock, the robot lifted or pushed, not the gyro's error —
-            # unless the reading was steady over the segment and the flow, seeing the floor throughout, saw no
-            # turn. Then it is a bias the prior did not allow for (an uncalibrated MEMS gyro's is specified to
-            # ±20 °/s, the prior is 0.57 °/s), and the bias's variance is widened to take it.
+            # unless no standstill has told the bias yet, the reading was steady over the segment, and the flow,
+            # seeing the floor throughout, saw no turn. Then it is a bias the prior did not allow for (an
+            # uncalibrated MEMS gyro's is specified to ±20 °/s, the prior is 0.57 °/s), and the bias's variance is
+            # widened to take it. Once told, a segment that far off is a creep the wheel does not count (3 mm/s on
+            # a 1 m radius turns 3 mrad/s and is under the flow's 1 mrad) as likely as a bias that jumped; and the
+            # flow's turn is not taken off the gyro's (its noise over a segment, 0.01–0.5 mrad, is more than the
+            # gyro's).
             rate = innov / duration_s
-            if not (st.steady(p.gyro_noise_rps_rthz) and st.flow_still() and abs(rate) < GYRO_BIAS_MAX_RPS):
+            if (self._bias_told or not st.steady(p.gyro_noise_rps_rthz) or not st.flow_still()
+                    or abs(float(self.x[1]) + rate) > GYRO_BIAS_MAX_RPS):  # fmt: skip
                 return
             P[1, 1] = max(P[1, 1], rate * rate)
             S = P[1, 1] * duration_s * duration_s + p.gyro_noise_rps_rthz**2 * duration_s
+        self._bias_told = True
         ph = P[:, 1] * duration_s
         k = ph / S
         k[0] = 0.0  # the heading stays where the chain has it (its correlation with b is tiny after a standstill)

@@ -355,13 +355,15 @@ class Odometry:
                 h = (smp.t_ns - last[0]) * 1e-9
                 turn += 0.5 * (wz + last[1]) * h
                 self._track_tilt(g, h)
-            elif last is not None:
-                self._gyro_carry = 0.0  # a gap: what was held past the last frame is not integrated over either
-            elif self._t_ns is not None and smp.t_ns > self._t_ns:
-                # The IMU's first sample, after the last frame: its rate held back to that frame, as the latest is
-                # held on to this one, so that the frame's turn spans the frame's interval (without it the first
-                # frame read short by up to a sample period: 2 % of the first standstill's bias).
-                turn += wz * (smp.t_ns - self._t_ns) * 1e-9
+            else:
+                if last is not None:
+                    self._gyro_carry = 0.0  # a gap: what was held past the last frame is not taken back either
+                if self._t_ns is not None:
+                    # The IMU's first sample, or the first after a gap: its rate held back to the last frame (taken
+                    # back, for a sample older than it), as the latest is held on to this one, so that the frame's
+                    # turn spans the frame's interval (without it such a frame read short by up to a sample period:
+                    # the first standstill's bias 2 % low).
+                    turn += wz * (smp.t_ns - self._t_ns) * 1e-9
             last = (smp.t_ns, wz)
         self._gyro_last = last
         if last is None or t_ns - last[0] > GYRO_GAP_NS:
@@ -371,6 +373,12 @@ class Odometry:
         # 1 rad/s is then 5 mrad off the chain's over the same frames): the latest rate held to the frame (or
         # taken back, for samples newer than it), and last frame's such share taken off again.
         held = last[1] * (t_ns - last[0]) * 1e-9
+        if self._t_ns is None:
+            # The first frame is the pose's origin: what the gyro turned before it (in the daemon, every sample since
+            # the IMU started) is not a turn of the path, and over dt = 0 it would read as a rate without end. The
+            # next frame's turn starts at this frame's time.
+            self._gyro_carry = held
+            return 0.0
         turn += held - self._gyro_carry
         self._gyro_carry = held
         return turn

@@ -121,7 +121,10 @@ class FusionParams(_Params):
     # A standstill tells the bias (a reading steady over the segment, the flow seeing no turn) whatever its size: an
     # uncalibrated MEMS gyro's zero-rate output is specified to ±20 °/s (MPU-6050), far beyond this prior.
     gyro_bias_sigma_rps: float = Field(0.01, gt=0, description="rad/s (0.57 °/s) before any calibration")
-    gyro_bias_walk_rps_rts: float = Field(5e-5, ge=0, description="rad/s per √s")
+    # The bias wanders most while the chip warms up after power-on (an MPU-6050's zero-rate output moves by ±20 °/s
+    # over its temperature range: a few tenths of a °/s a minute as a robot warms); 5e-5, its in-run stability,
+    # let a bias drifting 0.3 °/s a minute carry the blank stretches 0.16-0.20 % off (0.10-0.16 at 2e-4).
+    gyro_bias_walk_rps_rts: float = Field(2e-4, ge=0, description="rad/s per √s")
     # An uncalibrated MPU-6050's sensitivity is specified to ±3 % (±2 % more over temperature): at 0.01 a gyro 2.5 %
     # off lost to the flow on 13 of 30 tuning drives, at 0.02 on 4, and a calibrated one's drives are as at 0.01.
     gyro_scale_sigma: float = Field(0.02, ge=0)
