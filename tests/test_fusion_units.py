@@ -715,3 +715,37 @@ def test_the_gyro_s_turn_spans_the_frame_after_a_gap_and_not_before_the_first_fr
         samples = [ImuSample(k, (0.0, 0.0, bias), (0.0, 0.0, 9.81)) for k in range(since, t + 1, 5_000_000)]
         odo.step(None, t, [(t, 0)], samples)
     assert odo._fusion.gyro.bias == pytest.approx(bias, rel=2e-3)
+
+
+def test_a_standstill_the_flow_did_not_see_leaves_the_bias_to_one_it_does_see():
+    # Before the flow's first fit (or with the robot lifted) a segment under the gate but 1 °/s off the true bias
+    # (hands on the chassis) had marked the bias told, and the segments the flow then saw, 1 °/s off that, were
+    # shut out by the gate: the bias stayed 1 °/s wrong.
+    from robotd.estimator.fusion import GyroCalibration
+
+    p = FusionParams()
+    bias = math.radians(1.0)
+    gyro = GyroCalibration(p)
+    for flow in [None] * 31 + [0.0] * 31 * 8:  # a segment unseen, turning 1 °/s more; then two seconds seen
+        gyro.frame((bias + (math.radians(1.0) if flow is None else 0.0)) / FPS, 1 / FPS, True, flow_turn=flow)
+    assert gyro.bias == pytest.approx(bias, rel=0.02)
+
+
+def test_samples_delivered_late_are_not_counted_twice():
+    # The IMU's samples stamped over 150 ms arrive together later (a bus held up), the stamps without a gap: the
+    # frames meanwhile have no gyro, and the frame they arrive with had been given the whole stretch since the last
+    # sample before, of which the frame before the hold-up had counted its share already.
+    odo = Odometry(camera(), imu_rotation=np.eye(3))
+    odo.estimator = ScriptedFlow(lambda t: (0.0, 0.0, 0.0))
+    turns = []
+    gyro = odo._fusion.gyro
+    frame = gyro.frame
+    gyro.frame = lambda turn, dt, *a, **k: (turns.append((turn, dt)), frame(turn, dt, *a, **k))[1]
+    rate, held = 0.05, range(205_000_000, 360_000_001, 5_000_000)
+    for i in range(1, 60):
+        lo, hi = (i - 1) * DT_NS, i * DT_NS
+        stamps = [t for t in range(0, 600_000_000, 5_000_000) if lo < t <= hi and t not in held]
+        if lo < 360_000_000 <= hi:
+            stamps = sorted(stamps + list(held))
+        odo.step(None, hi, [(hi, 0)], [ImuSample(t, (0.0, 0.0, rate), (0.0, 0.0, 9.81)) for t in stamps])
+    assert all(turn == pytest.approx(rate * dt, rel=1e-6, abs=1e-12) for turn, dt in turns)

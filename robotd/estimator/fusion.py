@@ -435,7 +435,9 @@ class GyroCalibration:
                 return
             P[1, 1] = max(P[1, 1], rate * rate)
             S = P[1, 1] * duration_s * duration_s + p.gyro_noise_rps_rthz**2 * duration_s
-        self._bias_told = True
+        # Told only by a standstill the flow confirmed: one it did not see (before its first fit, the robot lifted)
+        # may hold a disturbance under the gate, which must not shut out a later segment that tells the truth.
+        self._bias_told = self._bias_told or (st.steady(p.gyro_noise_rps_rthz) and st.flow_still())
         ph = P[:, 1] * duration_s
         k = ph / S
         k[0] = 0.0  # the heading stays where the chain has it (its correlation with b is tiny after a standstill)

@@ -354,7 +354,8 @@ class Odometry:
             if last is not None and smp.t_ns - last[0] <= GYRO_GAP_NS:
                 h = (smp.t_ns - last[0]) * 1e-9
                 turn += 0.5 * (wz + last[1]) * h
-                self._track_tilt(g, h)
+                if self._t_ns is not None:  # samples queued before the first frame tell no tilt of the drive
+                    self._track_tilt(g, h)
             else:
                 if last is not None:
                     self._gyro_carry = 0.0  # a gap: what was held past the last frame is not taken back either
@@ -362,13 +363,16 @@ class Odometry:
                     # The IMU's first sample, or the first after a gap: its rate held back to the last frame (taken
                     # back, for a sample older than it), as the latest is held on to this one, so that the frame's
                     # turn spans the frame's interval (without it such a frame read short by up to a sample period:
-                    # the first standstill's bias 2 % low).
+                    # the first standstill's bias 1.6 % low).
                     turn += wz * (smp.t_ns - self._t_ns) * 1e-9
             last = (smp.t_ns, wz)
-        self._gyro_last = last
         if last is None or t_ns - last[0] > GYRO_GAP_NS:
+            # Gone quiet (or its samples delayed): the next sample starts afresh, held back to the last frame, not
+            # joined by trapezoids to this stale one (whose share past it the frame before already counted).
+            self._gyro_last = None
             self._gyro_carry = 0.0
             return None
+        self._gyro_last = last
         # To the frame's own time, not to its latest sample (up to a sample period off, 5 ms at 200 Hz: a turn at
         # 1 rad/s is then 5 mrad off the chain's over the same frames): the latest rate held to the frame (or
         # taken back, for samples newer than it), and last frame's such share taken off again.

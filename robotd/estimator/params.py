@@ -118,12 +118,15 @@ class FusionParams(_Params):
     # The gyro (yaw rate): white noise (the data sheets' rate noise density: MPU-6050 0.005 °/s/√Hz, LSM6DS3
     # 0.007, with margin), what the bias may be before it is learnt and how fast it wanders, and the scale error.
     gyro_noise_rps_rthz: float = Field(1.5e-4, gt=0, description="rad/s/√Hz")
-    # A standstill tells the bias (a reading steady over the segment, the flow seeing no turn) whatever its size: an
-    # uncalibrated MEMS gyro's zero-rate output is specified to ±20 °/s (MPU-6050), far beyond this prior.
+    # Until a standstill the flow confirmed has told the bias, one far beyond this prior is taken (up to 25 °/s; a
+    # reading steady over the segment, the flow seeing no turn): an uncalibrated MEMS gyro's zero-rate output is
+    # specified to ±20 °/s (MPU-6050).
     gyro_bias_sigma_rps: float = Field(0.01, gt=0, description="rad/s (0.57 °/s) before any calibration")
     # The bias wanders most while the chip warms up after power-on (an MPU-6050's zero-rate output moves by ±20 °/s
     # over its temperature range: a few tenths of a °/s a minute as a robot warms); 5e-5, its in-run stability,
-    # let a bias drifting 0.3 °/s a minute carry the blank stretches 0.16-0.20 % off (0.10-0.16 at 2e-4).
+    # let a bias drifting 0.3 °/s a minute carry the blank stretches 0.16-0.20 % off (0.10-0.16 at 2e-4), and shut
+    # later standstills out of the gate. The price: a creep the wheel does not count (1-2 mrad/s of turn) is taken
+    # into the bias more (2.1 mrad/s: 2.0 mrad/s of bias at 2e-4, 0.1 at 5e-5).
     gyro_bias_walk_rps_rts: float = Field(2e-4, ge=0, description="rad/s per √s")
     # An uncalibrated MPU-6050's sensitivity is specified to ±3 % (±2 % more over temperature): at 0.01 a gyro 2.5 %
     # off lost to the flow on 13 of 30 tuning drives, at 0.02 on 4, and a calibrated one's drives are as at 0.01.
