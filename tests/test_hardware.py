@@ -140,50 +140,38 @@ def test_serial_encoder_over_a_pty_counts_bad_lines_and_survives_the_port_vanish
         os.close(slave)
 
 
+def _read_on_a_pty(position: int) -> tuple[bool | None, str]:
+    """A serial encoder on a fresh pty reads a line there: (its low_latency, the pty's name)."""
+    master, slave = os.openpty()
+    enc = SerialAce128(os.ttyname(slave))
+    samples = Samples()
+    enc.start(samples)
+    try:
+        assert enc.connected.wait(5)
+        os.write(master, format_line(0, position))
+        assert samples.wait_for(lambda s: s and s[-1].position == position)
+        return enc.low_latency, os.ttyname(slave)
+    finally:
+        enc.close()
+        os.close(master)
+        os.close(slave)
+
+
 def test_serial_encoder_asks_for_low_latency_where_the_driver_has_it(monkeypatch):
     from serial import serialposix
 
     # A pty has no ASYNC_LOW_LATENCY (TIOCGSERIAL fails: pyserial raises ValueError): the port is read all the same.
-    master, slave = os.openpty()
-    enc = SerialAce128(os.ttyname(slave))
-    samples = Samples()
-    enc.start(samples)
-    try:
-        assert enc.connected.wait(5) and enc.low_latency is False
-        os.write(master, format_line(0, 17))
-        assert samples.wait_for(lambda s: s and s[-1].position == 17)
-    finally:
-        enc.close()
-        os.close(master)
-        os.close(slave)
+    assert _read_on_a_pty(17)[0] is False
     # Where the driver takes it (an FTDI or CDC adapter on Linux), pyserial's own call is made on the open port.
     asked = []
     monkeypatch.setattr(serialposix.Serial, "set_low_latency_mode", lambda self, on: asked.append((self.port, on)))
-    master, slave = os.openpty()
-    enc = SerialAce128(os.ttyname(slave))
-    enc.start(Samples())
-    try:
-        assert enc.connected.wait(5) and enc.low_latency is True and asked == [(os.ttyname(slave), True)]
-    finally:
-        enc.close()
-        os.close(master)
-        os.close(slave)
+    low_latency, port = _read_on_a_pty(19)
+    assert low_latency is True and asked == [(port, True)]
     # On macOS and the BSDs pyserial's own method raises NotImplementedError: read all the same, not a dead thread.
     monkeypatch.setattr(
         serialposix.Serial, "set_low_latency_mode", serialposix.PlatformSpecificBase.set_low_latency_mode
     )
-    master, slave = os.openpty()
-    enc = SerialAce128(os.ttyname(slave))
-    samples = Samples()
-    enc.start(samples)
-    try:
-        assert enc.connected.wait(5) and enc.low_latency is False
-        os.write(master, format_line(0, 23))
-        assert samples.wait_for(lambda s: s and s[-1].position == 23)
-    finally:
-        enc.close()
-        os.close(master)
-        os.close(slave)
+    assert _read_on_a_pty(23)[0] is False
 
 
 def test_serial_encoder_reads_pyserial_loop_url():
