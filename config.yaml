@@ -92,7 +92,9 @@ estimator:
     tilt_pivot_height_m: null # ...about a point this high above the rear axle (null: the camera's height)
     dropout_curvature_sigma: 0.005  # 1/m per √m a held steering may wander through a dropout without a gyro
     gyro_noise_rps_rthz: 1.5e-4     # the gyro's rate noise density (data sheet), with margin
-    gyro_bias_sigma_rps: 0.01       # its bias before it is learnt (0.57 °/s)
+    gyro_bias_sigma_rps: 0.01       # its bias before it is learnt (0.57 °/s; a first standstill tells more)
+    gyro_bias_walk_rps_rts: 2.0e-4  # how fast the bias wanders (a chip warming up after power-on)
+    gyro_scale_sigma: 0.02          # its scale before it is learnt (an MPU-6050: ±3 %; 0.01 once calibrated)
     slip_window_s: 0.15       # wheel and floor distances compared over this window...
     slip_tol_m: 0.004         # ...may differ by this...
     slip_tol_frac: 0.1        # ...plus this share of the distance before it is a slip
