@@ -286,6 +286,7 @@ def test_the_gyro_turn_of_a_frame_is_over_the_frame_interval_not_its_samples(new
         while j < len(samples) and samples[j].t_ns <= horizon:
             j += 1
         turn = odo._integrate_gyro(samples[k:j], t)
+        odo._t_ns = t  # as step() keeps it: the integrator holds the first sample back to the last frame
         if prev is not None:
             t0, t1 = prev * 1e-9, t * 1e-9
             true_turn = (t1 - t0) + 0.25 * (t1 * t1 - t0 * t0)
