@@ -420,6 +420,7 @@ class GyroCalibration:
         P[1, 1] += p.gyro_bias_walk_rps_rts**2 * duration_s
         innov = gyro_turn - float(self.x[1]) * duration_s
         S = P[1, 1] * duration_s * duration_s + p.gyro_noise_rps_rthz**2 * duration_s
+        confirmed = st.steady(p.gyro_noise_rps_rthz) and st.flow_still()  # one rate read, the flow saw no turn
         if innov * innov > 25.0 * S:
             # 5σ off what the bias is thought to be: a knock, the robot lifted or pushed, not the gyro's error —
             # unless no standstill has told the bias yet, the reading was steady over the segment, and the flow,
@@ -430,14 +431,13 @@ class GyroCalibration:
             # flow's turn is not taken off the gyro's (its noise over a segment, 0.01–0.5 mrad, is more than the
             # gyro's).
             rate = innov / duration_s
-            if (self._bias_told or not st.steady(p.gyro_noise_rps_rthz) or not st.flow_still()
-                    or abs(float(self.x[1]) + rate) > GYRO_BIAS_MAX_RPS):  # fmt: skip
+            if self._bias_told or not confirmed or abs(float(self.x[1]) + rate) > GYRO_BIAS_MAX_RPS:
                 return
             P[1, 1] = max(P[1, 1], rate * rate)
             S = P[1, 1] * duration_s * duration_s + p.gyro_noise_rps_rthz**2 * duration_s
         # Told only by a standstill the flow confirmed: one it did not see (before its first fit, the robot lifted)
         # may hold a disturbance under the gate, which must not shut out a later segment that tells the truth.
-        self._bias_told = self._bias_told or (st.steady(p.gyro_noise_rps_rthz) and st.flow_still())
+        self._bias_told = self._bias_told or confirmed
         ph = P[:, 1] * duration_s
         k = ph / S
         k[0] = 0.0  # the heading stays where the chain has it (its correlation with b is tiny after a standstill)

@@ -40,8 +40,8 @@ def worst_pwm_banding(exposure_s: float, frequency_hz: float, max_duty: float) -
     """(pwm_banding, duty) at the duty in the loop's range [MIN_DUTY, max_duty] where it is worst. The dimmer the
     LED, the larger the share of its on-time a row's partial period catches or misses: an exposure a twentieth of
     a period off whole bands 5 % at duty 0.5 and 40 % at 0.05, so the duty a bright floor asks matters."""
-    duties = sorted({MIN_DUTY, 0.05, 0.1, 0.2, 0.3, 0.5, *(d for d in (0.7, max_duty) if d <= max_duty)})
-    return max((pwm_banding(exposure_s, frequency_hz, d), d) for d in duties if d <= max_duty)
+    duties = sorted(d for d in {MIN_DUTY, 0.05, 0.1, 0.2, 0.3, 0.5, 0.7, max_duty} if d <= max_duty)
+    return max((pwm_banding(exposure_s, frequency_hz, d), d) for d in duties)
 
 
 @runtime_checkable

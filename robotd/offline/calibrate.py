@@ -270,14 +270,8 @@ def _encoder_latency_result(latency: float, latency_std: float, verdict: Verdict
     """The encoder's latency as the result reports it: `encoder_latency_s` the value `--write` sets (None where
     too few windows tell it, where it is further off than the search, or where it is too uncertain to be worth
     setting: ENCODER_LATENCY_MAX_STD_S), `encoder_latency_measured_s` and its std what was measured."""
-    if math.isinf(latency_std):
-        return {"encoder_latency_s": None, "encoder_latency_measured_s": None, "encoder_latency_std_s": None}
-    beyond = math.isnan(latency_std)
-    verdict.test("encoder_latency_plausible", not beyond and abs(latency) <= PLAUSIBLE_ENCODER_LATENCY_S,
-                 f"the encoder's samples are stamped {_lag_text(latency, beyond)} after the wheel was read (more "
-                 f"than {1e3 * PLAUSIBLE_ENCODER_LATENCY_S:.0f} ms): are the encoder and the camera on one "
-                 "clock?")  # fmt: skip
-    if beyond:
+    if not _lag_checked(verdict, "encoder_latency_plausible", latency, latency_std, PLAUSIBLE_ENCODER_LATENCY_S,
+                        "the encoder's samples", "the wheel was read", "the encoder"):  # fmt: skip
         return {"encoder_latency_s": None, "encoder_latency_measured_s": None, "encoder_latency_std_s": None}
     sure = latency_std <= ENCODER_LATENCY_MAX_STD_S
     measured = round(latency, 5)
@@ -412,18 +406,26 @@ def _gyro(rec: recording.Recording, track: FlowTrack, ref: Configured, verdict: 
                  f"±{_pct(PLAUSIBLE_GYRO_SCALE_FRAC)}): is imu.mount right?")  # fmt: skip
     out.update(gyro_scale=round(scale, 6), gyro_scale_std=round(scale_std, 6))
     latency, latency_std = _latency(t, ti, integral, bias, scale, track)
-    if math.isinf(latency_std):  # too few windows with a fit on both ends to tell
-        out.update(latency_s=None, latency_std_s=None)
-        return out
-    beyond = math.isnan(latency_std)  # the best fit at the search's edge: further off than it looks
-    verdict.test("gyro_latency_plausible", not beyond and abs(latency) <= PLAUSIBLE_LATENCY_S,
-                 f"the IMU's readings are stamped {_lag_text(latency, beyond)} after the motion (more than "
-                 f"{1e3 * PLAUSIBLE_LATENCY_S:.0f} ms): are the IMU and the camera on one clock?")  # fmt: skip
-    if beyond:
-        out.update(latency_s=None, latency_std_s=None)
-    else:
+    if _lag_checked(verdict, "gyro_latency_plausible", latency, latency_std, PLAUSIBLE_LATENCY_S,
+                    "the IMU's readings", "the motion", "the IMU"):  # fmt: skip
         out.update(latency_s=round(latency, 5), latency_std_s=round(latency_std, 5))
+    else:
+        out.update(latency_s=None, latency_std_s=None)
     return out
+
+
+def _lag_checked(verdict: Verdict, check: str, lag: float, lag_std: float, plausible_s: float, stamped: str,
+                 after: str, device: str) -> bool:  # fmt: skip
+    """Whether _best_lag's (lag, lag_std) is a measurement to report; testing the check `check` (within
+    ±plausible_s: else not one clock) unless too few windows told it (std inf). A lag beyond the search (std nan)
+    fails the check and is not reported."""
+    if math.isinf(lag_std):  # too few windows with a fit on both ends to tell
+        return False
+    beyond = math.isnan(lag_std)  # the best fit at the search's edge: further off than it looks
+    verdict.test(check, not beyond and abs(lag) <= plausible_s,
+                 f"{stamped} are stamped {_lag_text(lag, beyond)} after {after} (more than {1e3 * plausible_s:.0f} "
+                 f"ms): are {device} and the camera on one clock?")  # fmt: skip
+    return not beyond
 
 
 def _lag_text(lag: float, beyond: bool) -> str:

@@ -106,9 +106,11 @@ def check_encoder_stamps(report: Report, cfg: Config, device: Any) -> None:
     transmission and the USB adapter's buffering, and a latency left at 0 lets the flow's scale learn wrong
     (docs/calibration.md, "The encoder's latency")."""
     e, name = cfg.encoder, "encoder stamps"
+    if e.driver == "gpio":
+        report.add(name, PASS, "read and stamped by robotd itself")
+        return
     if e.driver != "serial":
-        why = "read and stamped by robotd itself" if e.driver == "gpio" else f"encoder.driver: {e.driver}"
-        report.add(name, SKIP if e.driver != "gpio" else PASS, why if e.driver == "gpio" else f"skipped: {why}")
+        report.add(name, SKIP, f"skipped: encoder.driver: {e.driver}")
         return
     low_latency = getattr(device, "low_latency", False)
     mode = ("the port did not open" if low_latency is None else "low-latency mode on" if low_latency
